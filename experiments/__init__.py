@@ -1,0 +1,1 @@
+"""Experiments: the paper end to end."""
