@@ -1,0 +1,126 @@
+"""Scene/Trajectory validation: each kind of bad input raises a ValueError naming the field."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from flowplan_jax.types import (
+    HISTORY_STEPS,
+    HORIZON_STEPS,
+    MAX_ACTORS,
+    NUM_CENTERLINE_POINTS,
+    NUM_MODES,
+    Scene,
+    Trajectory,
+)
+
+
+def _traj(n: int, value: float = 0.0) -> Trajectory:
+    return Trajectory(*(np.full((n,), value, np.float32) for _ in range(6)))
+
+
+def make_scene(num_actors: int = 2) -> Scene:
+    a, k, t, p, h = MAX_ACTORS, NUM_MODES, HORIZON_STEPS, NUM_CENTERLINE_POINTS, HISTORY_STEPS
+    amask = np.zeros(a, bool)
+    amask[:num_actors] = True
+    probs = np.zeros((a, k), np.float32)
+    probs[amask] = 1.0 / k
+    centerline = np.stack([np.linspace(-10, 80, p), np.zeros(p)], -1).astype(np.float32)
+    sizes = np.zeros((a, 2), np.float32)
+    sizes[amask] = (4.5, 1.8)
+    fmask = np.zeros((a, t), bool)
+    fmask[amask] = True
+    return Scene(
+        history=_traj(h + 1),
+        history_controls=np.zeros((h, 2), np.float32),
+        ego_size=np.array([4.8, 1.9], np.float32),
+        centerline=centerline,
+        centerline_mask=np.ones(p, bool),
+        actor_state=np.zeros((a, 4), np.float32),
+        actor_size=sizes,
+        actor_mask=amask,
+        predictions=np.zeros((a, k, t, 3), np.float32),
+        prediction_probs=probs,
+        actor_future=np.zeros((a, t, 3), np.float32),
+        actor_future_mask=fmask,
+        expert=_traj(t + 1),
+        expert_controls=np.zeros((t, 2), np.float32),
+    )
+
+
+def test_valid_scene_passes_and_is_a_pytree():
+    scene = make_scene()
+    scene.validate()
+    leaves = jax.tree_util.tree_leaves(scene)
+    assert len(leaves) == 12 + 2 * 6
+    doubled = jax.tree_util.tree_map(lambda x: x, scene)
+    doubled.validate()
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("centerline", np.zeros((64, 3), np.float32), "Scene.centerline"),
+        ("history_controls", np.zeros((20, 2), np.float64), "float32"),
+        ("actor_state", np.zeros((15, 4), np.float32), "Scene.actor_state"),
+        ("predictions", np.zeros((16, 3, 20, 2), np.float32), "Scene.predictions"),
+        ("ego_size", np.array([0.0, 1.9], np.float32), "Scene.ego_size"),
+        ("centerline_mask", np.ones(64, np.float32), "Scene.centerline_mask"),
+    ],
+)
+def test_wrong_shapes_and_dtypes_name_the_field(field, value, match):
+    scene = dataclasses.replace(make_scene(), **{field: value})
+    with pytest.raises(ValueError, match=match):
+        scene.validate()
+
+
+def test_non_finite_value_names_field_and_index():
+    scene = make_scene()
+    bad = scene.actor_state.copy()
+    bad[1, 2] = np.nan
+    with pytest.raises(ValueError, match=r"Scene.actor_state: non-finite value at index \(1, 2\)"):
+        dataclasses.replace(scene, actor_state=bad).validate()
+    traj = scene.expert
+    speed = traj.speed.copy()
+    speed[3] = np.inf
+    with pytest.raises(ValueError, match="Scene.expert.speed"):
+        dataclasses.replace(scene, expert=dataclasses.replace(traj, speed=speed)).validate()
+
+
+def test_masks_must_match_the_data():
+    scene = make_scene(num_actors=2)
+    probs = scene.prediction_probs.copy()
+    probs[5] = 1.0 / 3  # padded actor with probability mass
+    with pytest.raises(ValueError, match="padded actor"):
+        dataclasses.replace(scene, prediction_probs=probs).validate()
+    probs = scene.prediction_probs.copy()
+    probs[0] = 0.1  # valid actor whose modes do not sum to 1
+    with pytest.raises(ValueError, match="sum to 1"):
+        dataclasses.replace(scene, prediction_probs=probs).validate()
+    fmask = scene.actor_future_mask.copy()
+    fmask[7, 0] = True
+    with pytest.raises(ValueError, match="actor_future_mask"):
+        dataclasses.replace(scene, actor_future_mask=fmask).validate()
+    cmask = scene.centerline_mask.copy()
+    cmask[10] = False  # a hole, not a prefix
+    with pytest.raises(ValueError, match="prefix"):
+        dataclasses.replace(scene, centerline_mask=cmask).validate()
+    sizes = scene.actor_size.copy()
+    sizes[1] = 0.0
+    with pytest.raises(ValueError, match="actor_size"):
+        dataclasses.replace(scene, actor_size=sizes).validate()
+
+
+def test_trajectory_stack_round_trip_and_indexing():
+    rng = np.random.default_rng(0)
+    arr = rng.normal(size=(3, 21, 6)).astype(np.float32)
+    traj = Trajectory.from_stacked(arr)
+    np.testing.assert_array_equal(np.asarray(traj.stack()), arr)
+    np.testing.assert_array_equal(np.asarray(traj[1].xy), arr[1, :, :2])
+    assert traj.batch_shape == (3,)
+    with pytest.raises(ValueError, match="expected 20 steps"):
+        traj.validate(num_steps=20)
