@@ -1,0 +1,386 @@
+"""CommonRoad 2020a XML reader: lanelets and recorded vehicle tracks as plain numpy arrays.
+
+Only the standard library's `xml.etree.ElementTree` is used (no `commonroad-io`, whose
+protobuf pin breaks orbax-checkpoint). Positions are in metres in the file's map frame,
+angles in radians, time as integer steps of `Recording.dt` seconds (0.1 s for NGSIM).
+
+A malformed file never yields silently wrong data: truncated XML, a missing required
+element and a non-numeric value raise `CommonRoadError` (a `ValueError`) whose message
+names the file and the element (with the lanelet / obstacle id and state index).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "CommonRoadError",
+    "Lanelet",
+    "Recording",
+    "Track",
+    "centerline_from_bounds",
+    "map_id_of",
+    "location_of",
+    "read_recording",
+]
+
+
+class CommonRoadError(ValueError):
+    """A CommonRoad file is malformed; the message names the file and the element."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Lanelet:
+    """One lane piece.
+
+    - `left`, `right`: `(N, 2)` / `(M, 2)` float64 bound polylines (m), in driving direction,
+      consecutive duplicate points removed.
+    - `centerline`: `(C, 2)` float64, the pointwise mean of both bounds resampled to the
+      same normalised arc length (see `centerline_from_bounds`).
+    - `predecessors`, `successors`: lanelet ids.
+    - `adjacent_left` / `adjacent_right`: neighbour id or None; `*_same_dir`: True when the
+      neighbour is driven in the same direction (`drivingDir="same"`).
+    """
+
+    id: int
+    left: np.ndarray
+    right: np.ndarray
+    centerline: np.ndarray
+    predecessors: tuple[int, ...]
+    successors: tuple[int, ...]
+    adjacent_left: int | None
+    adjacent_left_same_dir: bool
+    adjacent_right: int | None
+    adjacent_right_same_dir: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class Track:
+    """One recorded vehicle (the initial state followed by its trajectory states).
+
+    - `length`, `width`: box size (m).
+    - `time`: `(N,)` int64 time steps, strictly increasing.
+    - `x`, `y` (m), `orientation` (rad), `velocity` (m/s), `acceleration` (m/s^2): `(N,)`
+      float64, one value per time step. `acceleration` is optional in CommonRoad: when a
+      track has none at all it is the central-difference derivative of `velocity`.
+    """
+
+    id: int
+    type: str
+    length: float
+    width: float
+    time: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    orientation: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.time.shape[0])
+
+    @property
+    def is_contiguous(self) -> bool:
+        """True when the time steps have no gaps."""
+        return bool(np.all(np.diff(self.time) == 1))
+
+
+@dataclasses.dataclass(frozen=True)
+class Recording:
+    """One CommonRoad scenario file.
+
+    - `benchmark_id`: e.g. `USA_US101-3_1_T-1`; `map_id`: e.g. `US101-3` (files sharing a
+      map id share road geometry); `location`: e.g. `US101` or `Lanker`.
+    - `dt`: time step size (s).
+    - `lanelets`: id -> Lanelet; `vehicles`: id -> Track (recorded dynamic obstacles).
+    """
+
+    path: Path
+    benchmark_id: str
+    map_id: str
+    location: str
+    dt: float
+    lanelets: dict[int, Lanelet]
+    vehicles: dict[int, Track]
+
+
+_BENCHMARK_RE = re.compile(r"^(?P<country>[A-Z]{2,3})_(?P<map>[A-Za-z0-9]+-\d+)_")
+
+
+def map_id_of(name: str) -> str:
+    """Map id of a benchmark id or file name: `USA_US101-3_1_T-1.xml` -> `US101-3`.
+
+    Falls back to the name without its scene suffix when the pattern does not match.
+    """
+    stem = Path(name).name.removesuffix(".xml")
+    match = _BENCHMARK_RE.match(stem)
+    if match:
+        return match.group("map")
+    parts = stem.split("_")
+    return parts[1] if len(parts) > 1 else stem
+
+
+def location_of(name: str) -> str:
+    """Location of a benchmark id or file name: `USA_US101-3_1_T-1` -> `US101`."""
+    return map_id_of(name).rsplit("-", 1)[0]
+
+
+def _remove_duplicates(points: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """Drop consecutive points closer than `tol` (m). `(N, 2)` -> `(M, 2)`, M >= 1."""
+    if len(points) < 2:
+        return points
+    step = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    keep = np.concatenate([[True], step > tol])
+    return points[keep]
+
+
+def _derivative(values: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """d values / d t by central differences (one-sided at the ends); zeros for one sample."""
+    if len(values) < 2:
+        return np.zeros_like(values)
+    return np.gradient(values, times)
+
+
+def _arc_length(points: np.ndarray) -> np.ndarray:
+    """Cumulative arc length `(N,)` of a polyline `(N, 2)`, starting at 0."""
+    step = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(step)])
+
+
+def _resample_fraction(points: np.ndarray, fractions: np.ndarray) -> np.ndarray:
+    """Points at the given fractions `(F,)` in [0, 1] of the polyline's arc length."""
+    s = _arc_length(points)
+    total = s[-1]
+    if total <= 0.0:
+        return np.repeat(points[:1], len(fractions), axis=0)
+    target = fractions * total
+    return np.stack([np.interp(target, s, points[:, 0]), np.interp(target, s, points[:, 1])], -1)
+
+
+def centerline_from_bounds(left: np.ndarray, right: np.ndarray, spacing: float = 1.0) -> np.ndarray:
+    """Lane centerline `(C, 2)` from its bounds `(N, 2)`, `(M, 2)` (m).
+
+    Both bounds are resampled at the same normalised arc-length fractions (about one point
+    every `spacing` m along the longer bound, at least the bounds' own vertex count) and
+    averaged pointwise.
+    """
+    length = max(_arc_length(left)[-1], _arc_length(right)[-1])
+    num = max(len(left), len(right), int(math.ceil(length / spacing)) + 1, 2)
+    fractions = np.linspace(0.0, 1.0, num)
+    center = 0.5 * (_resample_fraction(left, fractions) + _resample_fraction(right, fractions))
+    return _remove_duplicates(center)
+
+
+class _Reader:
+    """Parses one file; every lookup names the file and element on failure."""
+
+    def __init__(self, path: Path, dt: float = 0.1):
+        self.path = path
+        self.dt = dt
+
+    def fail(self, where: str, what: str) -> CommonRoadError:
+        return CommonRoadError(f"{self.path}: {where}: {what}")
+
+    def child(self, elem: ET.Element, tag: str, where: str) -> ET.Element:
+        found = elem.find(tag)
+        if found is None:
+            raise self.fail(where, f"missing required element <{tag}>")
+        return found
+
+    def number(self, elem: ET.Element, tag: str, where: str) -> float:
+        found = elem.find(tag)
+        if found is None:
+            raise self.fail(where, f"missing required element <{tag}>")
+        text = (found.text or "").strip()
+        try:
+            value = float(text)
+        except ValueError:
+            raise self.fail(where, f"<{tag}> is not a number: {text!r}") from None
+        if not math.isfinite(value):
+            raise self.fail(where, f"<{tag}> is not finite: {text!r}")
+        return value
+
+    def ref(self, elem: ET.Element, where: str) -> int:
+        text = elem.get("ref")
+        try:
+            return int(text)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise self.fail(where, f"<{elem.tag}> has no integer ref attribute: {text!r}") from None
+
+    def elem_id(self, elem: ET.Element, where: str) -> int:
+        text = elem.get("id")
+        try:
+            return int(text)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise self.fail(where, f"<{elem.tag}> has no integer id attribute: {text!r}") from None
+
+    def polyline(self, bound: ET.Element, where: str) -> np.ndarray:
+        points = bound.findall("point")
+        if len(points) < 2:
+            raise self.fail(where, f"<{bound.tag}> needs at least 2 <point> elements")
+        xy = np.empty((len(points), 2), np.float64)
+        for i, p in enumerate(points):
+            xy[i, 0] = self.number(p, "x", f"{where} <{bound.tag}> point {i}")
+            xy[i, 1] = self.number(p, "y", f"{where} <{bound.tag}> point {i}")
+        return xy
+
+    def lanelet(self, elem: ET.Element) -> Lanelet:
+        lid = self.elem_id(elem, "<lanelet>")
+        where = f"<lanelet id={lid}>"
+        left = _remove_duplicates(self.polyline(self.child(elem, "leftBound", where), where))
+        right = _remove_duplicates(self.polyline(self.child(elem, "rightBound", where), where))
+        if len(left) < 2 or len(right) < 2:
+            raise self.fail(where, "a bound has zero length")
+        adj = {}
+        for side in ("adjacentLeft", "adjacentRight"):
+            a = elem.find(side)
+            if a is None:
+                adj[side] = (None, False)
+            else:
+                direction = a.get("drivingDir", "same")
+                if direction not in ("same", "opposite"):
+                    what = f"<{side}> drivingDir must be same/opposite: {direction!r}"
+                    raise self.fail(where, what)
+                adj[side] = (self.ref(a, where), direction == "same")
+        return Lanelet(
+            id=lid,
+            left=left,
+            right=right,
+            centerline=centerline_from_bounds(left, right),
+            predecessors=tuple(self.ref(e, where) for e in elem.findall("predecessor")),
+            successors=tuple(self.ref(e, where) for e in elem.findall("successor")),
+            adjacent_left=adj["adjacentLeft"][0],
+            adjacent_left_same_dir=adj["adjacentLeft"][1],
+            adjacent_right=adj["adjacentRight"][0],
+            adjacent_right_same_dir=adj["adjacentRight"][1],
+        )
+
+    def state(self, elem: ET.Element, where: str) -> tuple[float, ...]:
+        point = self.child(self.child(elem, "position", where), "point", f"{where} <position>")
+        x = self.number(point, "x", f"{where} <position>")
+        y = self.number(point, "y", f"{where} <position>")
+        values = [x, y]
+        for tag in ("orientation", "velocity", "acceleration", "time"):
+            sub = elem.find(tag)
+            if sub is None and tag == "acceleration":
+                values.append(math.nan)  # optional in CommonRoad; derived from velocity later
+                continue
+            if sub is None:
+                raise self.fail(where, f"missing required element <{tag}>")
+            values.append(self.number(sub, "exact", f"{where} <{tag}>"))
+        t = values[-1]
+        if t != int(t):
+            raise self.fail(f"{where} <time>", f"time step must be an integer, got {t}")
+        return tuple(values)
+
+    def obstacle(self, elem: ET.Element) -> Track:
+        oid = self.elem_id(elem, "<dynamicObstacle>")
+        where = f"<dynamicObstacle id={oid}>"
+        kind = (self.child(elem, "type", where).text or "").strip()
+        rect = self.child(self.child(elem, "shape", where), "rectangle", f"{where} <shape>")
+        length = self.number(rect, "length", f"{where} <rectangle>")
+        width = self.number(rect, "width", f"{where} <rectangle>")
+        if length <= 0 or width <= 0:
+            raise self.fail(f"{where} <rectangle>", "length and width must be positive")
+        rows = [self.state(self.child(elem, "initialState", where), f"{where} <initialState>")]
+        traj = elem.find("trajectory")
+        if traj is not None:
+            for i, s in enumerate(traj.findall("state")):
+                rows.append(self.state(s, f"{where} <trajectory> state {i}"))
+        arr = np.asarray(rows, np.float64)
+        time = arr[:, 5].astype(np.int64)
+        if np.any(np.diff(time) <= 0):
+            raise self.fail(f"{where} <trajectory>", "time steps are not strictly increasing")
+        missing = np.isnan(arr[:, 4])
+        if np.all(missing):
+            arr[:, 4] = _derivative(arr[:, 3], time * self.dt)
+        elif np.any(missing):
+            i = int(np.argmax(missing))
+            state = "<initialState>" if i == 0 else f"<trajectory> state {i - 1}"
+            raise self.fail(f"{where} {state}", "missing <acceleration> (others have one)")
+        return Track(
+            id=oid,
+            type=kind,
+            length=length,
+            width=width,
+            time=time,
+            x=arr[:, 0],
+            y=arr[:, 1],
+            orientation=arr[:, 2],
+            velocity=arr[:, 3],
+            acceleration=arr[:, 4],
+        )
+
+
+def _truncation_error(path: Path, err: ET.ParseError) -> CommonRoadError:
+    """Name the innermost element left open when the parser failed."""
+    stack: list[str] = []
+    try:
+        for event, elem in ET.iterparse(path, events=("start", "end")):
+            if event == "start":
+                ident = elem.get("id")
+                stack.append(f"<{elem.tag} id={ident}>" if ident else f"<{elem.tag}>")
+            else:
+                stack.pop()
+    except ET.ParseError:
+        pass
+    line, col = getattr(err, "position", (0, 0))
+    inside = " inside " + " > ".join(stack[-3:]) if stack else ""
+    return CommonRoadError(
+        f"{path}: malformed or truncated XML at line {line}, column {col}{inside}: {err}"
+    )
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Parse one CommonRoad 2020a XML file into a `Recording`.
+
+    Every `<lanelet>` and `<dynamicObstacle>` is read; traffic lights, signs,
+    intersections and the planning problem are ignored. Raises `CommonRoadError` naming the
+    file and element for truncated XML, a missing required element (bounds, position,
+    orientation, velocity, acceleration, time, shape) or a non-numeric value.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CommonRoadError(f"{path}: no such file")
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as err:
+        raise _truncation_error(path, err) from None
+    reader = _Reader(path)
+    if root.tag != "commonRoad":
+        raise reader.fail(f"<{root.tag}>", "root element must be <commonRoad>")
+    dt_text = root.get("timeStepSize")
+    try:
+        dt = float(dt_text)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise reader.fail("<commonRoad>", f"timeStepSize is not a number: {dt_text!r}") from None
+    if not (dt > 0 and math.isfinite(dt)):
+        raise reader.fail("<commonRoad>", f"timeStepSize must be positive: {dt_text!r}")
+    reader.dt = dt
+    benchmark_id = root.get("benchmarkID") or path.stem
+    lanelets = {}
+    for elem in root.findall("lanelet"):
+        lanelet = reader.lanelet(elem)
+        lanelets[lanelet.id] = lanelet
+    if not lanelets:
+        raise reader.fail("<commonRoad>", "missing required element <lanelet>")
+    vehicles = {}
+    for elem in root.findall("dynamicObstacle"):
+        track = reader.obstacle(elem)
+        vehicles[track.id] = track
+    return Recording(
+        path=path,
+        benchmark_id=benchmark_id,
+        map_id=map_id_of(benchmark_id),
+        location=location_of(benchmark_id),
+        dt=dt,
+        lanelets=lanelets,
+        vehicles=vehicles,
+    )
