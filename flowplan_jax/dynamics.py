@@ -83,28 +83,39 @@ class BicycleConfig:
 
 @dataclasses.dataclass(frozen=True)
 class InverseConfig:
-    """Static parameters of `invert_bicycle` (damped Gauss-Newton on the re-roll error).
+    """Static parameters of `invert_bicycle` (Levenberg-Marquardt on the re-roll error).
 
     The residual of a control sequence u is the re-rolled states minus the logged states for
     steps 1..T, weighted: `position_weight * (x, y)` (per m), `heading_weight * theta`
-    (per rad), `speed_weight * v` (per m/s), plus `smoothness_weight * diff(u) / scale`
-    with scale = (max_accel, max_steer), which damps the frame-to-frame jitter that noisy
-    video-tracked positions would otherwise put into the controls (0 disables it).
+    (per rad), `speed_weight * v` (per m/s); plus two priors in units of the control bounds
+    (scale = (max_accel, max_steer)): `smoothness_weight * diff(u) / scale`, which damps the
+    frame-to-frame jitter that noisy video-tracked positions put into the controls, and
+    `control_weight * u / scale`, a weak pull of poorly observed controls towards 0, plus
+    `standstill_weight * (1 - v / standstill_speed)_+ * steer / max_steer` (v the logged
+    speed averaged over the step), which keeps a standing car from steering to chase
+    position and heading noise. Set a weight to 0 to disable its term; with all three at 0
+    the inverse is exact (re-roll error ~1e-6 m) on noise-free rollouts.
 
     Attributes:
-      num_iterations: Gauss-Newton iterations after the closed-form initial guess.
-      damping: Levenberg-Marquardt damping added to the normal-equation diagonal.
-      position_weight, heading_weight, speed_weight, smoothness_weight: residual weights.
+      num_iterations: LM iterations after the closed-form initial guess.
+      damping: initial LM damping (relative to the normal-equation diagonal); multiplied by
+        10 after a rejected step and by 0.3 after an accepted one.
+      position_weight, heading_weight, speed_weight: state residual weights.
+      smoothness_weight, control_weight, standstill_weight: prior weights (dimensionless).
+      standstill_speed: speed (m/s) below which the standstill steering prior fades in.
       min_distance: arc length (m) below which the steering of a step is unobservable: the
         initial guess fades its curvature to 0 (ds / (ds^2 + min_distance^2)).
     """
 
-    num_iterations: int = 6
+    num_iterations: int = 10
     damping: float = 1e-3
     position_weight: float = 1.0
     heading_weight: float = 2.0
     speed_weight: float = 0.3
     smoothness_weight: float = 0.0
+    control_weight: float = 1e-3
+    standstill_weight: float = 1.0
+    standstill_speed: float = 1.0
     min_distance: float = 0.05
 
 
@@ -247,7 +258,7 @@ def _invert_one(
     bic: BicycleConfig,
     inv: InverseConfig,
 ) -> jnp.ndarray:
-    """Damped Gauss-Newton for one sequence: `state0 (4,)`, `target (T, 4)`, `guess (T, 2)`."""
+    """Levenberg-Marquardt for one sequence: `state0 (4,)`, `target (T, 4)`, `guess (T, 2)`."""
     num_steps = guess.shape[0]
     w = jnp.array(
         [inv.position_weight, inv.position_weight, inv.heading_weight, inv.speed_weight],
@@ -257,30 +268,42 @@ def _invert_one(
     lo = jnp.array([bic.min_accel, -bic.max_steer], dtype=jnp.float32)
     hi = scale
 
+    # Prior weights (T, 2): control_weight on both, plus standstill_weight on the steering
+    # where the logged speed (mean over the step) is below standstill_speed.
+    v_log = jnp.maximum(jnp.concatenate([state0[3:4], target[:, 3]]), 0.0)
+    slow = jnp.clip(1.0 - 0.5 * (v_log[1:] + v_log[:-1]) / inv.standstill_speed, 0.0, 1.0)
+    prior_w = inv.control_weight + jnp.stack(
+        [jnp.zeros_like(slow), inv.standstill_weight * slow], axis=-1
+    )
+
     def residual(flat_u: jnp.ndarray) -> jnp.ndarray:
         u = flat_u.reshape(num_steps, 2)
         states, _ = _rollout_core(state0, u, bic)
         err = states - target
         err = err.at[:, 2].set(_wrap(err[:, 2]))
-        r = (err * w).reshape(-1)
+        parts = [(err * w).reshape(-1)]
         if inv.smoothness_weight > 0:
-            smooth = inv.smoothness_weight * jnp.diff(u, axis=0) / scale
-            r = jnp.concatenate([r, smooth.reshape(-1)])
-        return r
+            parts.append((inv.smoothness_weight * jnp.diff(u, axis=0) / scale).reshape(-1))
+        if inv.control_weight > 0 or inv.standstill_weight > 0:
+            parts.append((u / scale * prior_w).reshape(-1))
+        return jnp.concatenate(parts)
 
-    def iteration(flat_u, _):
+    def iteration(carry, _):
+        flat_u, lam = carry
         r = residual(flat_u)
         jac = jax.jacfwd(residual)(flat_u)
         jtj = jac.T @ jac
-        lam = inv.damping * (1.0 + jnp.diag(jtj))
-        delta = jnp.linalg.solve(jtj + jnp.diag(lam), -(jac.T @ r))
+        damp = lam * (jnp.diag(jtj) + 1e-6)
+        delta = jnp.linalg.solve(jtj + jnp.diag(damp), -(jac.T @ r))
         new = jnp.clip((flat_u + delta).reshape(num_steps, 2), lo, hi).reshape(-1)
         # Accept only improvements (keeps the iteration monotone on badly noisy tracks).
-        better = jnp.sum(residual(new) ** 2) <= jnp.sum(r**2)
-        new = jnp.where(better & jnp.all(jnp.isfinite(new)), new, flat_u)
-        return new, None
+        better = (jnp.sum(residual(new) ** 2) <= jnp.sum(r**2)) & jnp.all(jnp.isfinite(new))
+        new = jnp.where(better, new, flat_u)
+        lam = jnp.clip(jnp.where(better, lam * 0.3, lam * 10.0), 1e-7, 1e7)
+        return (new, lam), None
 
-    flat, _ = jax.lax.scan(iteration, guess.reshape(-1), None, length=inv.num_iterations)
+    init = (guess.reshape(-1), jnp.asarray(inv.damping, jnp.float32))
+    (flat, _), _ = jax.lax.scan(iteration, init, None, length=inv.num_iterations)
     return flat.reshape(num_steps, 2)
 
 
@@ -294,7 +317,7 @@ def invert_bicycle(
     Uses x, y, heading and speed of `states` (acceleration/curvature are ignored). A
     closed-form guess (accel = dv/dt; steer = arctan(L * dtheta / ds) with the arc length ds
     from the chord and the heading change, faded to 0 when ds < `inverse.min_distance`) is
-    refined by `inverse.num_iterations` damped Gauss-Newton steps on the weighted re-roll error
+    refined by `inverse.num_iterations` Levenberg-Marquardt steps on the weighted re-roll error
     of `rollout_bicycle(initial_state_from(states, 0), controls)` against steps 1..T, with
     the controls projected on the bounds after each step. Finite for stopped cars (the
     steering of a car that does not move is left at the guess, 0). Cost: one (2T x 2T) solve
