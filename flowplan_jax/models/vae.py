@@ -1,0 +1,487 @@
+"""Conditional sigma-VAE over 2 s control trajectories (paper: "Expert Demonstration Encoding").
+
+x = the expert's future controls `(T, 2)` (acceleration m/s^2, steering rad), c = the 2 s
+history `(H, 3)` (acceleration, steering, speed; see `vae_context`). Both are normalised per
+channel with training-split statistics (`Normalizer`, stored in the `VAEModel`).
+
+Architecture (paper appendix "Model Details": 3 convolutional layers with batch
+normalisation followed by 2 fully connected layers, on each side):
+
+- encoder q(z | x, c): the 4 s sequence [history ; future] `(H+T, 4)` (normalised
+  acceleration, steering, speed (0 in the future part), is-future flag) -> 3 x (Conv1D ->
+  BatchNorm -> ReLU) -> flatten -> Dense -> ReLU -> Dense -> (mean `(D,)`, log_std `(D,)`).
+- decoder p(x | z, c): the history `(H, 3)` with z tiled over time `(H, 3+D)` ->
+  3 x (Conv1D -> BatchNorm -> ReLU) -> flatten, concat z -> Dense -> ReLU -> Dense `(T*2,)`
+  -> u `(T, 2)`, squashed into the control bounds of the dynamics in physical units:
+
+      accel = mid + half * tanh(u_a + b_a),   steer = max_steer * tanh(u_s + b_s)
+
+  with mid, half the centre and half-width of [min_accel, max_accel] and b the constant
+  offset that maps u = 0 to the training mean (so training starts at the mean control).
+
+Loss (sigma-VAE, Rybkin et al. 2020, the "optimal sigma" variant of the reference code):
+with N = T*2 the dimensions of one example and the batch of B examples,
+
+    sigma^2    = mean_{b,t,c} (x_n - x_hat_n)^2            (analytic optimum over the batch)
+    log sigma  <- -6 + softplus(log sigma + 6)               (soft lower clip, as the reference)
+    NLL_b      = sum_{t,c} [ (x_n - x_hat_n)^2 / (2 sigma^2) + log sigma + log(2 pi) / 2 ]
+    KL_b       = sum_d 0.5 * (mu_d^2 + s_d^2 - 1 - log s_d^2)
+    loss       = mean_b (NLL_b + KL_b)
+
+i.e. summed over the dimensions of an example (not averaged away), averaged over the batch
+(the reference sums over the batch too; that only rescales the learning rate). sigma is not
+a parameter: gradients flow through its closed form (equivalent to the optimum of the
+learned-sigma loss). x_n, x_hat_n are in normalised units. This matches the paper's
+D ln sigma + D / (2 sigma^2) MSE + KL.
+
+Pure functions `encode`, `decode`, `reconstruct` take a `VAEModel` (params, batch_stats,
+normalisation, static config) and run in eval mode (frozen batch statistics); they accept
+one example or any leading batch shape, and jit / vmap / grad through them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from flowplan_jax.dynamics import BicycleConfig
+from flowplan_jax.types import HISTORY_STEPS, HORIZON_STEPS, Scene
+
+__all__ = [
+    "CVAE",
+    "Normalizer",
+    "VAEConfig",
+    "VAEModel",
+    "compute_normalizer",
+    "decode",
+    "encode",
+    "init_vae",
+    "load_vae",
+    "reconstruct",
+    "sample_controls",
+    "save_vae",
+    "sigma_vae_loss",
+    "vae_context",
+]
+
+LOG_SIGMA_MIN = -6.0  # soft lower clip on log sigma (normalised units), as Rybkin et al.
+LOG_STD_MIN = -10.0  # soft clips on the encoder's log std
+LOG_STD_MAX = 4.0
+_STD_FLOOR = 1e-3
+
+
+@dataclasses.dataclass(frozen=True)
+class VAEConfig:
+    """Static hyperparameters of the conditional sigma-VAE.
+
+    Attributes:
+      latent_dim: D, size of z (3, 5, 8, 16, 32 all work; paper default 5).
+      conv_channels: output channels of the 3 Conv1D layers (encoder and decoder).
+      kernel_size: Conv1D kernel size (time steps).
+      hidden: width of the first Dense layer (the second is the output layer).
+      horizon: T, future control steps.
+      history: H, history steps of the context.
+      bn_momentum: BatchNorm running-average momentum.
+      min_accel, max_accel, max_steer: control bounds (m/s^2, m/s^2, rad) of the decoder's
+        tanh squash; the defaults are `dynamics.BicycleConfig()`'s (`from_bicycle`).
+    """
+
+    latent_dim: int = 5
+    conv_channels: tuple[int, ...] = (32, 32, 32)
+    kernel_size: int = 3
+    hidden: int = 128
+    horizon: int = HORIZON_STEPS
+    history: int = HISTORY_STEPS
+    bn_momentum: float = 0.9
+    min_accel: float = BicycleConfig().min_accel
+    max_accel: float = BicycleConfig().max_accel
+    max_steer: float = BicycleConfig().max_steer
+
+    def __post_init__(self) -> None:
+        if self.latent_dim < 1:
+            raise ValueError(f"VAEConfig.latent_dim must be >= 1, got {self.latent_dim}")
+        if len(self.conv_channels) < 1 or min(self.conv_channels) < 1:
+            raise ValueError(f"VAEConfig.conv_channels invalid: {self.conv_channels}")
+        if self.horizon < 1 or self.history < 1:
+            raise ValueError(
+                f"VAEConfig: horizon and history must be >= 1, got {self.horizon}, {self.history}"
+            )
+        if not self.min_accel < self.max_accel:
+            raise ValueError(
+                f"VAEConfig: min_accel {self.min_accel} must be < max_accel {self.max_accel}"
+            )
+        if not self.max_steer > 0:
+            raise ValueError(f"VAEConfig.max_steer must be positive, got {self.max_steer}")
+
+    @classmethod
+    def from_bicycle(cls, bicycle: BicycleConfig, **kwargs: Any) -> VAEConfig:
+        """A config whose decoder bounds are those of `bicycle`."""
+        return cls(
+            min_accel=bicycle.min_accel,
+            max_accel=bicycle.max_accel,
+            max_steer=bicycle.max_steer,
+            **kwargs,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["conv_channels"] = list(self.conv_channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> VAEConfig:
+        d = dict(d)
+        d["conv_channels"] = tuple(d["conv_channels"])
+        return cls(**d)
+
+
+@flax.struct.dataclass
+class Normalizer:
+    """Per-channel statistics of the training split.
+
+    - `x_mean`, `x_std`: `(2,)` of the future controls (m/s^2, rad).
+    - `c_mean`, `c_std`: `(3,)` of the context (m/s^2, rad, m/s).
+    """
+
+    x_mean: Any
+    x_std: Any
+    c_mean: Any
+    c_std: Any
+
+
+@flax.struct.dataclass
+class VAEModel:
+    """A trained VAE as one pytree: Flax `params`, `batch_stats`, the `Normalizer` and the
+    static `config`. Pass it to `encode` / `decode` (eval mode)."""
+
+    params: Any
+    batch_stats: Any
+    norm: Normalizer
+    config: VAEConfig = flax.struct.field(pytree_node=False)
+
+    @property
+    def variables(self) -> dict[str, Any]:
+        return {"params": self.params, "batch_stats": self.batch_stats}
+
+
+def vae_context(scene: Scene) -> jnp.ndarray:
+    """Context features `(..., H, 3)` from a Scene (any leading batch shape).
+
+    Channel 0, 1: `history_controls` (acceleration m/s^2, steering rad) of step i -> i+1;
+    channel 2: `history.speed[..., 1:]` (m/s), the speed at the end of that step, so the
+    last row holds the current speed.
+    """
+    hc = jnp.asarray(scene.history_controls, dtype=jnp.float32)
+    speed = jnp.asarray(scene.history.speed, dtype=jnp.float32)
+    if hc.ndim < 2 or hc.shape[-1] != 2:
+        raise ValueError(f"Scene.history_controls: expected (..., H, 2), got {hc.shape}")
+    if speed.shape != (*hc.shape[:-2], hc.shape[-2] + 1):
+        raise ValueError(
+            f"Scene.history.speed: expected {(*hc.shape[:-2], hc.shape[-2] + 1)} to match "
+            f"history_controls {hc.shape}, got {speed.shape}"
+        )
+    return jnp.concatenate([hc, speed[..., 1:, None]], axis=-1)
+
+
+def compute_normalizer(controls: Any, context: Any) -> Normalizer:
+    """Statistics from training arrays: `controls (N, T, 2)`, `context (N, H, 3)` (numpy).
+
+    Std floored at 1e-3 so a constant channel never divides by zero.
+    """
+    x = np.asarray(controls, dtype=np.float64).reshape(-1, 2)
+    c = np.asarray(context, dtype=np.float64).reshape(-1, 3)
+    if x.shape[0] == 0 or c.shape[0] == 0:
+        raise ValueError("compute_normalizer: empty training arrays")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(c))):
+        raise ValueError("compute_normalizer: non-finite values in the training arrays")
+    f32 = lambda a: jnp.asarray(a, dtype=jnp.float32)  # noqa: E731
+    return Normalizer(
+        x_mean=f32(x.mean(0)),
+        x_std=f32(np.maximum(x.std(0), _STD_FLOOR)),
+        c_mean=f32(c.mean(0)),
+        c_std=f32(np.maximum(c.std(0), _STD_FLOOR)),
+    )
+
+
+def _soft_clip(x: jnp.ndarray, lo: float, hi: float | None = None) -> jnp.ndarray:
+    """Smooth clip: lo + softplus(x - lo), then hi - softplus(hi - .) (finite gradients)."""
+    y = lo + jax.nn.softplus(x - lo)
+    if hi is not None:
+        y = hi - jax.nn.softplus(hi - y)
+    return y
+
+
+class _ConvStack(nn.Module):
+    """Conv1D -> BatchNorm -> ReLU per entry of `channels`, then flatten. `(B, L, C)` in."""
+
+    channels: tuple[int, ...]
+    kernel_size: int
+    momentum: float
+
+    @nn.compact
+    def __call__(self, h: jnp.ndarray, train: bool) -> jnp.ndarray:
+        for ch in self.channels:
+            h = nn.Conv(ch, (self.kernel_size,), padding="SAME")(h)
+            h = nn.BatchNorm(use_running_average=not train, momentum=self.momentum)(h)
+            h = nn.relu(h)
+        return h.reshape(h.shape[0], -1)
+
+
+class _Encoder(nn.Module):
+    config: VAEConfig
+
+    @nn.compact
+    def __call__(
+        self, x_n: jnp.ndarray, c_n: jnp.ndarray, train: bool
+    ) -> tuple[jnp.ndarray, jnp.ndarray]:
+        cfg = self.config
+        b = x_n.shape[0]
+        hist = jnp.concatenate([c_n, jnp.zeros((b, cfg.history, 1), x_n.dtype)], -1)
+        fut = jnp.concatenate(
+            [x_n, jnp.zeros((b, cfg.horizon, 1), x_n.dtype), jnp.ones((b, cfg.horizon, 1))], -1
+        )
+        seq = jnp.concatenate([hist, fut], axis=1)  # (B, H+T, 4)
+        h = _ConvStack(cfg.conv_channels, cfg.kernel_size, cfg.bn_momentum)(seq, train)
+        h = nn.relu(nn.Dense(cfg.hidden)(h))
+        out = nn.Dense(2 * cfg.latent_dim)(h)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, _soft_clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+class _Decoder(nn.Module):
+    config: VAEConfig
+
+    @nn.compact
+    def __call__(self, z: jnp.ndarray, c_n: jnp.ndarray, train: bool) -> jnp.ndarray:
+        cfg = self.config
+        tiled = jnp.broadcast_to(z[:, None, :], (z.shape[0], cfg.history, cfg.latent_dim))
+        seq = jnp.concatenate([c_n, tiled], axis=-1)  # (B, H, 3 + D)
+        h = _ConvStack(cfg.conv_channels, cfg.kernel_size, cfg.bn_momentum)(seq, train)
+        h = jnp.concatenate([h, z], axis=-1)
+        h = nn.relu(nn.Dense(cfg.hidden)(h))
+        u = nn.Dense(cfg.horizon * 2, kernel_init=nn.initializers.variance_scaling(
+            0.1, "fan_in", "truncated_normal"))(h)
+        return u.reshape(z.shape[0], cfg.horizon, 2)
+
+
+class CVAE(nn.Module):
+    """Flax module: `encode(x_n, c_n, train)`, `decode(z, c_n, train)` on batched,
+    normalised inputs `x_n (B, T, 2)`, `c_n (B, H, 3)`, `z (B, D)`; `decode` returns the
+    unsquashed `u (B, T, 2)` (see `squash`)."""
+
+    config: VAEConfig
+
+    def setup(self) -> None:
+        self.encoder = _Encoder(self.config)
+        self.decoder = _Decoder(self.config)
+
+    def encode(self, x_n, c_n, train: bool = False):
+        return self.encoder(x_n, c_n, train)
+
+    def decode(self, z, c_n, train: bool = False):
+        return self.decoder(z, c_n, train)
+
+    def __call__(self, x_n, c_n, train: bool = False):
+        mean, log_std = self.encoder(x_n, c_n, train)
+        return self.decoder(mean, c_n, train), mean, log_std
+
+
+def squash(u: jnp.ndarray, norm: Normalizer, config: VAEConfig) -> jnp.ndarray:
+    """Map raw decoder output `u (..., T, 2)` into the control bounds, physical units."""
+    mid = jnp.array([0.5 * (config.min_accel + config.max_accel), 0.0], jnp.float32)
+    half = jnp.array([0.5 * (config.max_accel - config.min_accel), config.max_steer], jnp.float32)
+    rel = jnp.clip((norm.x_mean - mid) / half, -0.95, 0.95)
+    return mid + half * jnp.tanh(u + jnp.arctanh(rel))
+
+
+def _normalize_x(x: jnp.ndarray, norm: Normalizer) -> jnp.ndarray:
+    return (x - norm.x_mean) / norm.x_std
+
+
+def _normalize_c(c: jnp.ndarray, norm: Normalizer) -> jnp.ndarray:
+    return (c - norm.c_mean) / norm.c_std
+
+
+def _check_last(name: str, arr: jnp.ndarray, tail: tuple[int, ...]) -> tuple[int, ...]:
+    """Check `arr.shape[-len(tail):] == tail`; return the leading batch shape."""
+    shape = jnp.shape(arr)
+    if len(shape) < len(tail) or tuple(shape[-len(tail):]) != tuple(tail):
+        raise ValueError(f"{name}: expected shape (..., {', '.join(map(str, tail))}), got {shape}")
+    return tuple(shape[: len(shape) - len(tail)])
+
+
+def _flat(arr: jnp.ndarray, tail_ndim: int) -> jnp.ndarray:
+    return jnp.reshape(arr, (-1, *jnp.shape(arr)[jnp.ndim(arr) - tail_ndim:])).astype(jnp.float32)
+
+
+def encode(
+    model: VAEModel, controls: jnp.ndarray, context: jnp.ndarray
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """q(z | x, c) in eval mode.
+
+    Args:
+      model: the trained `VAEModel`.
+      controls: `(..., T, 2)` future controls, physical units (m/s^2, rad).
+      context: `(..., H, 3)` from `vae_context`, same leading shape.
+
+    Returns:
+      (mean `(..., D)`, log_std `(..., D)`).
+    """
+    cfg = model.config
+    bx = _check_last("controls", controls, (cfg.horizon, 2))
+    bc = _check_last("context", context, (cfg.history, 3))
+    if bx != bc:
+        raise ValueError(f"controls batch shape {bx} does not match context batch shape {bc}")
+    x_n = _normalize_x(_flat(controls, 2), model.norm)
+    c_n = _normalize_c(_flat(context, 2), model.norm)
+    mean, log_std = CVAE(cfg).apply(model.variables, x_n, c_n, False, method=CVAE.encode)
+    return mean.reshape(*bx, cfg.latent_dim), log_std.reshape(*bx, cfg.latent_dim)
+
+
+def decode(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray:
+    """p(x | z, c) mean in eval mode: controls `(..., T, 2)` (m/s^2, rad) inside the bounds.
+
+    Args:
+      model: the trained `VAEModel` (frozen; differentiable w.r.t. `z` and `context`).
+      z: `(..., D)` latents.
+      context: `(..., H, 3)` from `vae_context`, same leading shape as `z`.
+    """
+    cfg = model.config
+    bz = _check_last("z", z, (cfg.latent_dim,))
+    bc = _check_last("context", context, (cfg.history, 3))
+    if bz != bc:
+        raise ValueError(f"z batch shape {bz} does not match context batch shape {bc}")
+    c_n = _normalize_c(_flat(context, 2), model.norm)
+    u = CVAE(cfg).apply(model.variables, _flat(z, 1), c_n, False, method=CVAE.decode)
+    return squash(u, model.norm, cfg).reshape(*bz, cfg.horizon, 2)
+
+
+def reconstruct(model: VAEModel, controls: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray:
+    """decode(encode(x).mean): controls `(..., T, 2)` in physical units."""
+    mean, _ = encode(model, controls, context)
+    return decode(model, mean, context)
+
+
+def sample_controls(
+    model: VAEModel, context: jnp.ndarray, num_samples: int, *, key: jax.Array
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Decode `num_samples` z ~ N(0, I) for one context `(H, 3)`.
+
+    Returns (z `(N, D)`, controls `(N, T, 2)`).
+    """
+    z = jax.random.normal(key, (num_samples, model.config.latent_dim), jnp.float32)
+    ctx = jnp.broadcast_to(context, (num_samples, *jnp.shape(context)))
+    return z, decode(model, z, ctx)
+
+
+def init_vae(config: VAEConfig, norm: Normalizer, *, key: jax.Array) -> VAEModel:
+    """Fresh parameters and batch statistics."""
+    x = jnp.zeros((2, config.horizon, 2), jnp.float32)
+    c = jnp.zeros((2, config.history, 3), jnp.float32)
+    variables = CVAE(config).init(key, x, c, False)
+    return VAEModel(variables["params"], variables["batch_stats"], norm, config)
+
+
+def sigma_vae_loss(
+    params: Any,
+    batch_stats: Any,
+    norm: Normalizer,
+    controls: jnp.ndarray,
+    context: jnp.ndarray,
+    config: VAEConfig,
+    *,
+    key: jax.Array,
+    train: bool = True,
+) -> tuple[jnp.ndarray, tuple[Any, dict[str, jnp.ndarray]]]:
+    """The sigma-VAE loss of a batch (formula in the module docstring).
+
+    Args:
+      controls: `(B, T, 2)` physical units; context: `(B, H, 3)`.
+      key: PRNG key of the reparameterised sample z = mean + std * eps.
+      train: batch-norm mode; True uses batch statistics and returns updated running ones.
+
+    Returns:
+      (loss, (new_batch_stats, metrics)) with metrics: loss, nll, kl (per example, summed
+      over dims), mse (normalised units), log_sigma, sigma, kl_per_dim `(D,)`.
+    """
+    x_n = _normalize_x(controls.astype(jnp.float32), norm)
+    c_n = _normalize_c(context.astype(jnp.float32), norm)
+    module = CVAE(config)
+    variables = {"params": params, "batch_stats": batch_stats}
+
+    def run(mdl):
+        mean, log_std = mdl.encode(x_n, c_n, train)
+        eps = jax.random.normal(key, mean.shape, mean.dtype)
+        z = mean + jnp.exp(log_std) * eps
+        return mdl.decode(z, c_n, train), mean, log_std
+
+    if train:
+        (u, mean, log_std), updates = nn.apply(run, module, mutable=["batch_stats"])(variables)
+        new_stats = updates["batch_stats"]
+    else:
+        u, mean, log_std = nn.apply(run, module)(variables)
+        new_stats = batch_stats
+    x_hat_n = _normalize_x(squash(u, norm, config), norm)
+    sq = (x_n - x_hat_n) ** 2
+    mse = jnp.mean(sq)
+    log_sigma = _soft_clip(0.5 * jnp.log(mse + 1e-12), LOG_SIGMA_MIN)
+    per_dim_nll = 0.5 * sq * jnp.exp(-2.0 * log_sigma) + log_sigma + 0.5 * math.log(2 * math.pi)
+    nll = jnp.sum(per_dim_nll, axis=(1, 2))
+    kl_dims = 0.5 * (mean**2 + jnp.exp(2.0 * log_std) - 1.0 - 2.0 * log_std)
+    kl = jnp.sum(kl_dims, axis=-1)
+    loss = jnp.mean(nll + kl)
+    metrics = {
+        "loss": loss,
+        "nll": jnp.mean(nll),
+        "kl": jnp.mean(kl),
+        "mse": mse,
+        "log_sigma": log_sigma,
+        "sigma": jnp.exp(log_sigma),
+        "kl_per_dim": jnp.mean(kl_dims, axis=0),
+    }
+    return loss, (new_stats, metrics)
+
+
+def save_vae(model: VAEModel, directory: str | Path) -> Path:
+    """Write `model` to `directory` (arrays as .npz, config as JSON). Returns the folder."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    leaves = {"params": model.params, "batch_stats": model.batch_stats, "norm": model.norm}
+    flat, _ = jax.tree_util.tree_flatten_with_path(leaves)
+    arrays = {jax.tree_util.keystr(p): np.asarray(v) for p, v in flat}
+    np.savez(directory / "vae_arrays.npz", **arrays)
+    (directory / "vae_config.json").write_text(json.dumps(model.config.to_dict(), indent=1))
+    return directory
+
+
+def load_vae(directory: str | Path) -> VAEModel:
+    """Read a model written by `save_vae`. Raises ValueError naming a missing/bad file."""
+    directory = Path(directory)
+    cfg_path, arr_path = directory / "vae_config.json", directory / "vae_arrays.npz"
+    for p in (cfg_path, arr_path):
+        if not p.is_file():
+            raise ValueError(f"load_vae: missing {p}")
+    config = VAEConfig.from_dict(json.loads(cfg_path.read_text()))
+    template = init_vae(config, compute_normalizer(np.zeros((1, 1, 2)), np.zeros((1, 1, 3))),
+                        key=jax.random.PRNGKey(0))
+    target = {"params": template.params, "batch_stats": template.batch_stats,
+              "norm": template.norm}
+    flat, treedef = jax.tree_util.tree_flatten_with_path(target)
+    with np.load(arr_path) as data:
+        vals = []
+        for p, v in flat:
+            k = jax.tree_util.keystr(p)
+            if k not in data or data[k].shape != np.shape(v):
+                raise ValueError(f"load_vae: {arr_path} lacks {k} with shape {np.shape(v)}")
+            vals.append(jnp.asarray(data[k], dtype=jnp.float32))
+    tree = jax.tree_util.tree_unflatten(treedef, vals)
+    return VAEModel(tree["params"], tree["batch_stats"], tree["norm"], config)

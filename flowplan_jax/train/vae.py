@@ -1,0 +1,339 @@
+"""Train the conditional sigma-VAE on expert snippets; validate by bicycle rollouts.
+
+    python -m flowplan_jax.train.vae --data DIR --out DIR --latent-dim 5 --epochs N
+    python -m flowplan_jax.train.vae --data DIR --out DIR --sweep 3,5,8,16,32 --epochs N
+
+Validation after every epoch (on the val split, eval-mode batch norm, z = encoder mean):
+control MSE (normalised units, and per channel in m^2/s^4, rad^2), the position error of the
+reconstruction rolled out with `rollout_bicycle` from the expert's step-0 state, against the
+rollout of the expert's own controls (the VAE's target, so the number isolates the VAE's
+error) at 1 s and 2 s (median, p95, m), the same against the logged expert positions, the
+KL per latent dimension (nats) and sigma (normalised units, sqrt of the val MSE).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
+from flowplan_jax.models.vae import (
+    VAEConfig,
+    VAEModel,
+    compute_normalizer,
+    decode,
+    encode,
+    init_vae,
+    save_vae,
+    sigma_vae_loss,
+    vae_context,
+)
+from flowplan_jax.train.common import (
+    LoopConfig,
+    OptimizerConfig,
+    batched_apply,
+    create_train_state,
+    fit,
+    make_mesh,
+    make_optimizer,
+    make_train_step,
+)
+from flowplan_jax.types import DT, Scene
+
+__all__ = ["VAETrainConfig", "evaluate_vae", "main", "scene_arrays", "train_vae"]
+
+
+@dataclasses.dataclass(frozen=True)
+class VAETrainConfig:
+    """Settings of one VAE training run.
+
+    Attributes:
+      epochs, batch_size: loop length and global batch (multiple of the device count).
+      learning_rate, weight_decay, warmup_epochs, end_lr_factor, clip_norm: AdamW with a
+        warmup-cosine schedule over the whole run and global-norm clipping.
+      seed: parameter init, reparameterisation noise and data order.
+      latent_dim, conv_channels, kernel_size, hidden: the `VAEConfig`.
+      bicycle: dynamics (decoder bounds and validation rollouts).
+      eval_batch_size: validation batch; keep_checkpoints: orbax keeps the last k.
+      progress: tqdm bar.
+    """
+
+    epochs: int = 60
+    batch_size: int = 128
+    learning_rate: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup_epochs: float = 1.0
+    end_lr_factor: float = 0.02
+    clip_norm: float = 5.0
+    seed: int = 0
+    latent_dim: int = 5
+    conv_channels: tuple[int, ...] = VAEConfig().conv_channels
+    kernel_size: int = VAEConfig().kernel_size
+    hidden: int = VAEConfig().hidden
+    bicycle: BicycleConfig = BicycleConfig()
+    eval_batch_size: int = 1024
+    keep_checkpoints: int = 3
+    progress: bool = True
+
+    def vae_config(self) -> VAEConfig:
+        return VAEConfig.from_bicycle(
+            self.bicycle,
+            latent_dim=self.latent_dim,
+            conv_channels=tuple(self.conv_channels),
+            kernel_size=self.kernel_size,
+            hidden=self.hidden,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["conv_channels"] = list(self.conv_channels)
+        return d
+
+
+def scene_arrays(scenes: Scene, name: str = "scenes") -> dict[str, np.ndarray]:
+    """Host arrays of a batched Scene for the VAE: x `(N, T, 2)`, c `(N, H, 3)`, state0
+    `(N, 6)` (expert step 0), expert_xy `(N, T+1, 2)`. Raises ValueError on bad input."""
+    x = np.asarray(scenes.expert_controls, dtype=np.float32)
+    if x.ndim != 3 or x.shape[-1] != 2:
+        raise ValueError(f"{name}.expert_controls: expected (N, T, 2), got {x.shape}")
+    out = {
+        "x": x,
+        "c": np.asarray(vae_context(scenes), dtype=np.float32),
+        "state0": np.asarray(initial_state_from(scenes.expert, 0), dtype=np.float32),
+        "expert_xy": np.asarray(scenes.expert.xy, dtype=np.float32),
+    }
+    for k, v in out.items():
+        if v.shape[0] != x.shape[0]:
+            raise ValueError(f"{name}: {k} has {v.shape[0]} examples, expected {x.shape[0]}")
+        if not np.all(np.isfinite(v)):
+            bad = np.argwhere(~np.isfinite(v))[0]
+            raise ValueError(f"{name}: non-finite {k} at index {tuple(int(i) for i in bad)}")
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("bicycle",))
+def _eval_batch(model: VAEModel, batch: dict[str, jnp.ndarray],
+                bicycle: BicycleConfig) -> dict[str, jnp.ndarray]:
+    """Per-example validation quantities of one batch."""
+    mean, log_std = encode(model, batch["x"], batch["c"])
+    x_hat = decode(model, mean, batch["c"])
+    norm = model.norm
+    sq_n = ((x_hat - batch["x"]) / norm.x_std) ** 2
+    traj = rollout_bicycle(batch["state0"], x_hat, bicycle)
+    ref = rollout_bicycle(batch["state0"], batch["x"], bicycle)
+    err_ref = jnp.linalg.norm(traj.xy - ref.xy, axis=-1)
+    err_log = jnp.linalg.norm(traj.xy - batch["expert_xy"], axis=-1)
+    kl_dims = 0.5 * (mean**2 + jnp.exp(2.0 * log_std) - 1.0 - 2.0 * log_std)
+    return {
+        "mse_n": jnp.mean(sq_n, axis=(1, 2)),
+        "sq_phys": jnp.mean((x_hat - batch["x"]) ** 2, axis=1),
+        "err_ref": err_ref,
+        "err_log": err_log,
+        "kl_dims": kl_dims,
+    }
+
+
+def evaluate_vae(model: VAEModel, data: dict[str, np.ndarray], *, mesh: Any = None,
+                 batch_size: int = 1024, bicycle: BicycleConfig | None = None
+                 ) -> dict[str, Any]:
+    """Validation numbers (see the module docstring) over `data` from `scene_arrays`."""
+    mesh = make_mesh() if mesh is None else mesh
+    bicycle = BicycleConfig() if bicycle is None else bicycle
+    fn = functools.partial(_eval_batch, model, bicycle=bicycle)
+    out = batched_apply(fn, data, batch_size, mesh)
+    i1, i2 = round(1.0 / DT), min(round(2.0 / DT), out["err_ref"].shape[1] - 1)
+    mse = float(np.mean(out["mse_n"]))
+    res: dict[str, Any] = {
+        "mse": mse,
+        "mse_accel": float(np.mean(out["sq_phys"][:, 0])),
+        "mse_steer": float(np.mean(out["sq_phys"][:, 1])),
+        "sigma": float(np.sqrt(mse)),
+        "kl": float(np.mean(out["kl_dims"].sum(-1))),
+        "kl_per_dim": np.mean(out["kl_dims"], 0).tolist(),
+    }
+    for tag, key in (("", "err_ref"), ("_vs_log", "err_log")):
+        for sec, i in (("1s", i1), ("2s", i2)):
+            e = out[key][:, i]
+            res[f"pos_err_{sec}{tag}_median"] = float(np.median(e))
+            res[f"pos_err_{sec}{tag}_p95"] = float(np.percentile(e, 95))
+    return res
+
+
+def train_vae(
+    dataset: Any,
+    config: VAETrainConfig,
+    out_dir: str | Path,
+    *,
+    resume: bool = True,
+    mesh: Any = None,
+    stop_after_epoch: int | None = None,
+) -> tuple[VAEModel, dict[str, list[Any]]]:
+    """Train on `dataset.train`, validate on `dataset.val` every epoch.
+
+    Args:
+      dataset: an object with `.train` and `.val` batched Scenes (numpy, leading axis N).
+      config: run settings; out_dir: run folder (checkpoints/, metrics.jsonl, model/).
+      resume: continue from the last checkpoint of `out_dir`.
+      mesh: device mesh (default: all local devices on the "data" axis).
+      stop_after_epoch: stop early as if interrupted (testing / time budgets).
+
+    Returns:
+      (the model after the last epoch run, saved to `out_dir/model`; the history dict of
+      per-epoch lists, keys epoch, step, train_*, val_*, time_s).
+    """
+    out_dir = Path(out_dir)
+    mesh = make_mesh() if mesh is None else mesh
+    train = scene_arrays(dataset.train, "dataset.train")
+    val = scene_arrays(dataset.val, "dataset.val")
+    vcfg = config.vae_config()
+    if train["x"].shape[1] != vcfg.horizon or train["c"].shape[1] != vcfg.history:
+        raise ValueError(
+            f"dataset.train: horizon/history {train['x'].shape[1]}/{train['c'].shape[1]} do "
+            f"not match the VAEConfig {vcfg.horizon}/{vcfg.history}"
+        )
+    norm = compute_normalizer(train["x"], train["c"])
+    key_init, key_state = jax.random.split(jax.random.PRNGKey(config.seed))
+    model0 = init_vae(vcfg, norm, key=key_init)
+    n = train["x"].shape[0]
+    steps_per_epoch = max(1, n // config.batch_size)
+    opt_cfg = OptimizerConfig(
+        learning_rate=config.learning_rate,
+        weight_decay=config.weight_decay,
+        warmup_steps=int(config.warmup_epochs * steps_per_epoch),
+        total_steps=config.epochs * steps_per_epoch,
+        end_lr_factor=config.end_lr_factor,
+        clip_norm=config.clip_norm,
+    )
+    optimizer = make_optimizer(opt_cfg)
+
+    def loss_fn(params, model_state, batch, key):
+        loss, (stats, metrics) = sigma_vae_loss(
+            params, model_state["batch_stats"], norm, batch["x"], batch["c"], vcfg, key=key
+        )
+        return loss, ({"batch_stats": stats}, metrics)
+
+    step = make_train_step(loss_fn, optimizer, mesh)
+    state = create_train_state(model0.params, optimizer, key=key_state,
+                               model_state={"batch_stats": model0.batch_stats})
+
+    def to_model(st) -> VAEModel:
+        return VAEModel(st.params, st.model_state["batch_stats"], norm, vcfg)
+
+    def eval_fn(st, epoch):
+        return evaluate_vae(to_model(st), val, mesh=mesh, batch_size=config.eval_batch_size,
+                            bicycle=config.bicycle)
+
+    loop = LoopConfig(
+        epochs=config.epochs,
+        batch_size=config.batch_size,
+        seed=config.seed,
+        keep_checkpoints=config.keep_checkpoints,
+        progress=config.progress,
+    )
+    train_data = {"x": train["x"], "c": train["c"]}
+    state, history = fit(
+        state, step, train_data, loop, out_dir, mesh=mesh, eval_fn=eval_fn, resume=resume,
+        meta={"trainer": "vae", "config": config.to_dict()},
+        stop_after_epoch=stop_after_epoch, desc=f"vae D={config.latent_dim}",
+    )
+    model = jax.device_get(to_model(state))
+    save_vae(model, out_dir / "model")
+    return model, history
+
+
+# ----------------------------------------------------------------------------- CLI
+
+SUMMARY_KEYS = (
+    "val_pos_err_1s_median",
+    "val_pos_err_1s_p95",
+    "val_pos_err_2s_median",
+    "val_pos_err_2s_p95",
+    "val_pos_err_2s_vs_log_median",
+    "val_pos_err_2s_vs_log_p95",
+    "val_mse",
+    "val_kl",
+    "val_kl_per_dim",
+    "val_sigma",
+)
+
+
+def load_data(data: str | None, max_files: int | None = None, synthetic: int = 0) -> Any:
+    """The dataset for the CLI: real files via `data.dataset.load_dataset` or, with
+    `synthetic > 0`, that many synthetic scenes split 80/10/10."""
+    if synthetic > 0:
+        from flowplan_jax.data.synthetic import synthetic_scenes
+
+        scenes = synthetic_scenes(synthetic, seed=0)
+        n_tr, n_va = int(0.8 * synthetic), int(0.1 * synthetic)
+        part = lambda a, b: jax.tree.map(lambda x: np.asarray(x)[a:b], scenes)  # noqa: E731
+        return argparse.Namespace(train=part(0, n_tr), val=part(n_tr, n_tr + n_va),
+                                  test=part(n_tr + n_va, synthetic))
+    from flowplan_jax.data import dataset as ds_mod
+
+    kwargs = {} if max_files is None else {"max_files": max_files}
+    return ds_mod.load_dataset(data, ds_mod.DatasetConfig(**kwargs), cache=True)
+
+
+def _summary(history: dict[str, list[Any]], wall: float, latent_dim: int,
+             num_train: int) -> dict[str, Any]:
+    out: dict[str, Any] = {"latent_dim": latent_dim, "wall_time_s": wall,
+                           "epochs": len(history.get("epoch", [])), "num_train": num_train}
+    for k in SUMMARY_KEYS:
+        if k in history:
+            out[k] = history[k][-1]
+    if "train_time_s" in history:
+        out["train_time_s_total"] = float(np.sum(history["train_time_s"]))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m flowplan_jax.train.vae", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default=None, help="NGSIM CommonRoad folder (default: paths)")
+    p.add_argument("--out", required=True, help="run folder (per D a subfolder with --sweep)")
+    p.add_argument("--latent-dim", type=int, default=5)
+    p.add_argument("--sweep", default=None, help="comma-separated latent sizes, e.g. 3,5,8")
+    p.add_argument("--epochs", type=int, default=VAETrainConfig.epochs)
+    p.add_argument("--batch-size", type=int, default=VAETrainConfig.batch_size)
+    p.add_argument("--lr", type=float, default=VAETrainConfig.learning_rate)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-files", type=int, default=None, help="use only the first N files")
+    p.add_argument("--synthetic", type=int, default=0, help="N synthetic scenes instead")
+    p.add_argument("--no-resume", action="store_true", help="start over in --out")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+
+    dataset = load_data(args.data, args.max_files, args.synthetic)
+    dims = [args.latent_dim] if args.sweep is None else [int(s) for s in args.sweep.split(",")]
+    out = Path(args.out)
+    results = []
+    for d in dims:
+        cfg = VAETrainConfig(epochs=args.epochs, batch_size=args.batch_size,
+                             learning_rate=args.lr, seed=args.seed, latent_dim=d,
+                             progress=not args.no_progress)
+        run_dir = out if args.sweep is None else out / f"D{d}"
+        t0 = time.perf_counter()
+        _, history = train_vae(dataset, cfg, run_dir, resume=not args.no_resume)
+        wall = time.perf_counter() - t0
+        summary = _summary(history, wall, d, int(np.shape(dataset.train.expert_controls)[0]))
+        results.append(summary)
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+        print(json.dumps(summary))
+    if args.sweep is not None:
+        (out / "sweep.json").write_text(json.dumps(results, indent=1))
+        print(f"wrote {out / 'sweep.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
