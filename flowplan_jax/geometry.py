@@ -1,0 +1,462 @@
+"""Planar geometry: polylines, Frenet projection, oriented boxes, rigid frames.
+
+Conventions: SI units (m, rad), angles counter-clockwise from +x. A centerline is a
+`(P, 2)` array of points ordered along the driving direction plus a `(P,)` bool mask
+whose valid entries form a prefix (padding holds zeros). The Frenet coordinates of a
+point are `s`, the arc length of its closest point on the polyline (segments, not just
+vertices), and `d`, the signed lateral offset, positive to the LEFT of the driving
+direction.
+
+`remove_duplicate_points` and `resample_polyline` are host-side numpy (data preparation);
+everything else is pure `jax.numpy`, jit/vmap friendly, finite for finite input and
+differentiable where the planner cost uses it (sqrt and division are guarded at zero).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_EPS = 1e-12  # m^2, guard for squared lengths
+_BIG = 1e9  # "infinite" segment parameter for extrapolation beyond the polyline ends
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def safe_norm(v: jnp.ndarray, axis: int = -1, eps: float = _EPS) -> jnp.ndarray:
+    """Euclidean norm over `axis` with a finite (zero) gradient at the origin."""
+    sq = jnp.sum(v * v, axis=axis)
+    ok = sq > eps
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+
+
+def wrap_angle(angle: jnp.ndarray) -> jnp.ndarray:
+    """Wrap angles (rad) to [-pi, pi)."""
+    return (angle + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
+
+
+def _cross(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """z-component of the 2-D cross product, `a x b`, over the last axis."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+# ------------------------------------------------------------------- host-side polylines
+
+
+def _as_points(points: np.ndarray, name: str = "points") -> np.ndarray:
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise ValueError(f"{name}: expected shape (N, 2), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: non-finite coordinates")
+    return arr
+
+
+def remove_duplicate_points(points: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """Drop repeated points (zero-length segments) from a polyline (host numpy).
+
+    Args:
+      points: `(N, 2)` polyline (m).
+      tol: a point closer than `tol` (m) to the last kept point is dropped.
+
+    Returns:
+      `(M, 2)` float64 polyline, M <= N, consecutive points more than `tol` apart
+      (the first point is always kept).
+    """
+    arr = _as_points(points)
+    if arr.shape[0] == 0:
+        return arr
+    keep = [0]
+    last = arr[0]
+    for i in range(1, arr.shape[0]):
+        if np.hypot(*(arr[i] - last)) > tol:
+            keep.append(i)
+            last = arr[i]
+    return arr[keep]
+
+
+def resample_polyline(
+    points: np.ndarray, num_points: int, spacing: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Resample a polyline at uniform arc length (host numpy).
+
+    Duplicates are removed first. Without `spacing`, `num_points` points span the whole
+    length (first and last point kept). With `spacing` (m), points lie `spacing` apart
+    from the first point, as many as fit (at most `num_points`); the remaining rows are
+    zeros with mask False. A polyline shorter than one `spacing` yields its two end
+    points (a centerline always has at least 2 valid points).
+
+    Args:
+      points: `(N, 2)` polyline (m), ordered along the driving direction.
+      num_points: P >= 2, the output length.
+      spacing: optional point spacing (m), > 0.
+
+    Returns:
+      `(P, 2)` float32 points and `(P,)` bool mask (valid points first).
+
+    Raises:
+      ValueError: bad shape, non-finite input, fewer than 2 distinct points,
+        `num_points < 2` or `spacing <= 0`.
+    """
+    if num_points < 2:
+        raise ValueError(f"resample_polyline: num_points must be >= 2, got {num_points}")
+    if spacing is not None and not (spacing > 0 and math.isfinite(spacing)):
+        raise ValueError(f"resample_polyline: spacing must be positive, got {spacing}")
+    pts = remove_duplicate_points(points)
+    if pts.shape[0] < 2:
+        raise ValueError(
+            f"resample_polyline: need at least 2 distinct points, got {pts.shape[0]} "
+            f"(from {np.shape(points)[0]} input points)"
+        )
+    seg = np.hypot(*(np.diff(pts, axis=0).T))
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = cum[-1]
+    if spacing is None:
+        s = np.linspace(0.0, total, num_points)
+    else:
+        n = min(num_points, int(np.floor(total / spacing + 1e-9)) + 1)
+        s = np.arange(n) * spacing if n >= 2 else np.array([0.0, total])
+    out = np.zeros((num_points, 2), np.float32)
+    out[: len(s), 0] = np.interp(s, cum, pts[:, 0])
+    out[: len(s), 1] = np.interp(s, cum, pts[:, 1])
+    mask = np.zeros((num_points,), bool)
+    mask[: len(s)] = True
+    return out, mask
+
+
+# ------------------------------------------------------------------------ jnp polylines
+
+
+def arc_length(points: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """Cumulative arc length of a masked polyline.
+
+    Args:
+      points: `(P, 2)` (m); mask: `(P,)` bool, valid prefix.
+
+    Returns:
+      `(P,)` arc length (m) at each point, 0 at the first, constant past the last valid.
+    """
+    seg_valid = mask[1:] & mask[:-1]
+    seg = safe_norm(points[1:] - points[:-1]) * seg_valid
+    return jnp.concatenate([jnp.zeros((1,), seg.dtype), jnp.cumsum(seg)])
+
+
+class _Segments:
+    """Per-segment table of a centerline (S = P - 1 segments), built once per call."""
+
+    def __init__(self, centerline: jnp.ndarray, mask: jnp.ndarray):
+        centerline = jnp.asarray(centerline, jnp.float32)
+        mask = jnp.asarray(mask, bool)
+        if centerline.ndim != 2 or centerline.shape[-1] != 2:
+            raise ValueError(f"centerline: expected shape (P, 2), got {centerline.shape}")
+        if mask.shape != centerline.shape[:1]:
+            raise ValueError(
+                f"centerline_mask: expected shape {centerline.shape[:1]}, got {mask.shape}"
+            )
+        if centerline.shape[0] < 2:
+            raise ValueError(f"centerline: need P >= 2 points, got {centerline.shape}")
+        # Drop repeated points (zero-length segments) by moving them behind the valid
+        # prefix, so every valid segment has a positive length.
+        step = safe_norm(centerline[1:] - centerline[:-1])
+        keep = mask & jnp.concatenate([jnp.ones((1,), bool), step > 1e-6])
+        order = jnp.argsort(~keep, stable=True)
+        centerline = centerline[order]
+        mask = keep[order]
+        self.points = centerline
+        self.mask = mask
+        self.num_valid = jnp.maximum(jnp.sum(mask.astype(jnp.int32)), 2)
+        self.last = self.num_valid - 2  # index of the last valid segment
+        a = centerline[:-1]
+        e = centerline[1:] - a
+        l2 = jnp.sum(e * e, axis=-1)
+        length = safe_norm(e)
+        self.a = a  # (S, 2) segment starts
+        self.e = e  # (S, 2) segment vectors
+        self.l2 = jnp.maximum(l2, _EPS)  # (S,)
+        self.length = length  # (S,)
+        self.e_hat = e / jnp.maximum(length, 1e-6)[:, None]  # (S, 2) unit directions
+        self.cum = arc_length(centerline, mask)  # (P,)
+
+    def table(self) -> jnp.ndarray:
+        """`(S, 9)`: start x, y; vector x, y; 1/length^2; length; start arc length;
+        unit direction x, y (one row gather per query instead of nine)."""
+        return jnp.concatenate(
+            [
+                self.a,
+                self.e,
+                (1.0 / self.l2)[:, None],
+                self.length[:, None],
+                self.cum[:-1, None],
+                self.e_hat,
+            ],
+            axis=-1,
+        )
+
+
+def project_to_centerline(
+    points: jnp.ndarray, centerline: jnp.ndarray, mask: jnp.ndarray
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Frenet coordinates `(s, d)` of points relative to a masked centerline.
+
+    Algorithm (O(M * P) with a cheap inner loop, then O(M) refinement): the nearest
+    valid vertex `i` is found from squared distances `|c_j|^2 - 2 p . c_j` (one fused
+    multiply-add pass plus an argmin); the point is then projected exactly onto the two
+    segments adjacent to `i` and the closer foot wins. For a polyline whose segments are
+    short compared with its radius of curvature (e.g. `resample_polyline` output) this
+    equals the exact closest point on the polyline. The first and last valid segments
+    are extended to infinity, so a point before the start gets `s < 0` and one past the
+    end `s > length` (progress stays monotone); padded points are never selected and
+    repeated points (zero-length segments) are dropped inside (fixed shapes kept).
+
+    `d = cross(e_hat, p - a)` when the foot lies inside the segment (a linear function
+    with exact gradients); when the closest point is a vertex (outside of a bend),
+    `d = sign * |p - vertex|` (continuous, gradient guarded at the vertex).
+
+    Args:
+      points: `(..., 2)` query points (m).
+      centerline: `(P, 2)` (m); mask: `(P,)` bool, valid prefix, >= 2 valid points.
+
+    Returns:
+      s: `(...)` arc length (m) of the closest point; d: `(...)` signed lateral offset (m),
+      positive to the left of the driving direction.
+    """
+    points = jnp.asarray(points, jnp.float32)
+    if points.shape[-1] != 2:
+        raise ValueError(f"points: expected shape (..., 2), got {points.shape}")
+    seg = _Segments(centerline, mask)
+    batch = points.shape[:-1]
+    p = points.reshape(-1, 2)
+
+    # Nearest valid vertex. argmin is slow on XLA:CPU, so the index is packed into the
+    # low bits of the (non-negative, hence int-ordered) float32 squared distance and a
+    # plain integer min is taken. This quantises distances to ~2^-(23-bits) relative,
+    # enough to pick a nearest vertex (the exact projection follows).
+    num_pts = seg.points.shape[0]
+    bits = max(1, (num_pts - 1).bit_length())
+    c = jnp.where(seg.mask[:, None], seg.points, 1e15)  # padding is never nearest
+    d2 = (p[:, :1] - c[None, :, 0]) ** 2 + (p[:, 1:] - c[None, :, 1]) ** 2  # (M, P)
+    key = (jax.lax.bitcast_convert_type(d2, jnp.int32) & ~((1 << bits) - 1)) | jnp.arange(
+        num_pts, dtype=jnp.int32
+    )
+    i = jnp.min(key, axis=-1) & ((1 << bits) - 1)  # (M,)
+    i = jax.lax.stop_gradient(i)
+
+    j0 = jnp.clip(i - 1, 0, seg.last)
+    j1 = jnp.clip(i, 0, seg.last)
+    table = seg.table()
+    s0, d0, q0 = _project_on_segment(p, j0, table[j0], seg.last)
+    s1, d1, q1 = _project_on_segment(p, j1, table[j1], seg.last)
+    take1 = q1 < q0
+    s = jnp.where(take1, s1, s0)
+    d = jnp.where(take1, d1, d0)
+    return s.reshape(batch), d.reshape(batch)
+
+
+def _project_on_segment(
+    p: jnp.ndarray, j: jnp.ndarray, row: jnp.ndarray, last: jnp.ndarray
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Project `p` `(M, 2)` onto segments `j` `(M,)` with table rows `row` `(M, 9)`.
+
+    Returns s, d and the squared distance, each `(M,)`.
+    """
+    ax, ay, ex, ey, inv_l2, length, cum, hx, hy = (row[:, k] for k in range(9))
+    wx = p[:, 0] - ax
+    wy = p[:, 1] - ay
+    t_raw = (wx * ex + wy * ey) * inv_l2
+    lo = jnp.where(j == 0, -_BIG, 0.0)
+    hi = jnp.where(j == last, _BIG, 1.0)
+    t = jnp.clip(t_raw, lo, hi)
+    rx = wx - t * ex  # foot -> point
+    ry = wy - t * ey
+    dist2 = rx * rx + ry * ry
+    s = cum + t * length
+    perp = (t_raw >= lo) & (t_raw <= hi)
+    d_perp = hx * wy - hy * wx
+    ok = dist2 > _EPS
+    r_norm = jnp.where(ok, jnp.sqrt(jnp.where(ok, dist2, 1.0)), 0.0)
+    d_vertex = jnp.sign(ex * wy - ey * wx) * r_norm
+    d = jnp.where(perp, d_perp, d_vertex)
+    return s, d, dist2
+
+
+def frenet_to_cartesian(
+    s: jnp.ndarray, d: jnp.ndarray, centerline: jnp.ndarray, mask: jnp.ndarray
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Cartesian position of Frenet `(s, d)` and the centerline heading/curvature at `s`.
+
+    Position: the point at arc length `s` on the polyline (the first/last segment extended
+    beyond the ends) plus `d` along that segment's left normal, the exact inverse of
+    `project_to_centerline` wherever the foot is inside a segment.
+
+    Heading and curvature (smoothed, documented choice): each segment's heading is
+    assigned to its midpoint arc length; `heading(s)` is the piecewise-linear
+    interpolation of the unwrapped segment headings between midpoints (constant before
+    the first and after the last midpoint), and `curvature(s) = dheading/ds`, piecewise
+    constant `(theta_{j+1} - theta_j) / (m_{j+1} - m_j)` between midpoints and 0 outside.
+    Repeated points (zero-length segments) are dropped first, as in the projection.
+
+    Args:
+      s: `(...)` arc length (m); d: `(...)` lateral offset (m), left positive.
+      centerline: `(P, 2)` (m); mask: `(P,)` bool, valid prefix.
+
+    Returns:
+      xy `(..., 2)` (m), heading `(...)` (rad, unwrapped, continuous in s) and
+      curvature `(...)` (1/m) of the centerline at `s`.
+    """
+    seg = _Segments(centerline, mask)
+    s = jnp.asarray(s, jnp.float32)
+    d = jnp.broadcast_to(jnp.asarray(d, jnp.float32), s.shape)
+    num_seg = seg.a.shape[0]
+    idx = jnp.arange(num_seg)
+
+    cum_start = seg.cum[:-1]  # (S,)
+    j = jnp.clip(jnp.searchsorted(cum_start, s, side="right") - 1, 0, seg.last)
+    t_len = s - cum_start[j]
+    pos = seg.a[j] + t_len[..., None] * seg.e_hat[j]
+    normal = jnp.stack([-seg.e_hat[j][..., 1], seg.e_hat[j][..., 0]], axis=-1)
+    xy = pos + d[..., None] * normal
+
+    # Segment headings, degenerate/padded segments copy the last good one.
+    good = (seg.length > 1e-6) & (idx <= seg.last)
+    src = jax.lax.cummax(jnp.where(good, idx, 0), axis=0)
+    e_src = seg.e[src]
+    e_src = jnp.where(good[src][:, None], e_src, jnp.array([1.0, 0.0], jnp.float32))
+    theta = jnp.arctan2(e_src[:, 1], e_src[:, 0])
+    dtheta = wrap_angle(jnp.diff(theta))
+    theta = jnp.concatenate([theta[:1], theta[0] + jnp.cumsum(dtheta)])
+    # Midpoints, strictly increasing past the last valid segment (heading constant there).
+    mid = cum_start + 0.5 * seg.length
+    mid_last = mid[seg.last]
+    mid = jnp.where(idx <= seg.last, mid, mid_last + (idx - seg.last).astype(jnp.float32))
+    theta = jnp.where(idx <= seg.last, theta, theta[seg.last])
+    mid = jax.lax.cummax(mid, axis=0)  # non-decreasing (jnp.interp guards equal knots)
+    heading = jnp.interp(s, mid, theta)
+    k = jnp.searchsorted(mid, s, side="right") - 1
+    k_ok = (k >= 0) & (k < seg.last)
+    kc = jnp.clip(k, 0, num_seg - 2)
+    slope = (theta[kc + 1] - theta[kc]) / jnp.maximum(mid[kc + 1] - mid[kc], 1e-6)
+    curvature = jnp.where(k_ok, slope, 0.0)
+    return xy, heading, curvature
+
+
+# ---------------------------------------------------------------------- oriented boxes
+
+
+def box_corners(
+    center: jnp.ndarray, heading: jnp.ndarray, length: jnp.ndarray, width: jnp.ndarray
+) -> jnp.ndarray:
+    """Corners of oriented boxes, counter-clockwise from front-left.
+
+    Args:
+      center: `(..., 2)` (m); heading: `(...)` (rad); length, width: `(...)` (m)
+        (broadcastable).
+
+    Returns:
+      `(..., 4, 2)`: front-left, rear-left, rear-right, front-right.
+    """
+    c, s = jnp.cos(heading), jnp.sin(heading)
+    fwd = jnp.stack([c, s], axis=-1) * (0.5 * jnp.asarray(length))[..., None]
+    left = jnp.stack([-s, c], axis=-1) * (0.5 * jnp.asarray(width))[..., None]
+    center = jnp.asarray(center)
+    return jnp.stack(
+        [center + fwd + left, center - fwd + left, center - fwd - left, center + fwd - left],
+        axis=-2,
+    )
+
+
+def boxes_overlap(
+    corners_a: jnp.ndarray, corners_b: jnp.ndarray, tol: float = 1e-4
+) -> jnp.ndarray:
+    """Separating-axis test for two (batches of) rectangles.
+
+    The candidate axes are the two edge directions of each box (normalised). The boxes
+    are separated iff on some axis the projected intervals are apart by more than `tol`
+    (m); touching boxes (gap <= `tol`, default 0.1 mm, above float32 round-off for
+    coordinates within ~1 km) count as overlapping.
+
+    Args:
+      corners_a, corners_b: `(..., 4, 2)` (m), corners in order around each box (as from
+        `box_corners`), broadcastable against each other.
+
+    Returns:
+      `(...)` bool, True where the boxes overlap or touch.
+    """
+    corners_a = jnp.asarray(corners_a)
+    corners_b = jnp.asarray(corners_b)
+    corners_a, corners_b = jnp.broadcast_arrays(corners_a, corners_b)
+
+    def axes(c: jnp.ndarray) -> jnp.ndarray:
+        edges = jnp.stack([c[..., 1, :] - c[..., 0, :], c[..., 2, :] - c[..., 1, :]], axis=-2)
+        n = safe_norm(edges)[..., None]
+        return jnp.where(n > 0, edges / jnp.maximum(n, 1e-12), 0.0)
+
+    ax = jnp.concatenate([axes(corners_a), axes(corners_b)], axis=-2)  # (..., 4, 2)
+    pa = jnp.einsum("...ki,...ji->...kj", ax, corners_a)  # (..., axis, corner)
+    pb = jnp.einsum("...ki,...ji->...kj", ax, corners_b)
+    separated = (pa.max(-1) < pb.min(-1) - tol) | (pb.max(-1) < pa.min(-1) - tol)
+    return ~jnp.any(separated, axis=-1)
+
+
+def box_circles(
+    center: jnp.ndarray,
+    heading: jnp.ndarray,
+    length: jnp.ndarray,
+    width: jnp.ndarray,
+    num_circles: int = 3,
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Equal circles covering an oriented box, centred on its longitudinal axis.
+
+    The box is cut into `num_circles` equal slices along its length; each circle is the
+    circumcircle of one slice: radius `sqrt((length / (2 C))^2 + (width / 2)^2)`, centres
+    at `-length/2 + (i + 1/2) length / C` along the heading.
+
+    Args:
+      center: `(..., 2)` (m); heading, length, width: `(...)` (broadcastable).
+      num_circles: C >= 1 (static).
+
+    Returns:
+      centers `(..., C, 2)` (m) and radius `(...)` (m).
+    """
+    if num_circles < 1:
+        raise ValueError(f"box_circles: num_circles must be >= 1, got {num_circles}")
+    length = jnp.asarray(length, jnp.float32)
+    width = jnp.asarray(width, jnp.float32)
+    heading = jnp.asarray(heading, jnp.float32)
+    frac = (jnp.arange(num_circles, dtype=jnp.float32) + 0.5) / num_circles - 0.5  # (C,)
+    offset = length[..., None] * frac  # (..., C)
+    fwd = jnp.stack([jnp.cos(heading), jnp.sin(heading)], axis=-1)  # (..., 2)
+    centers = jnp.asarray(center)[..., None, :] + offset[..., None] * fwd[..., None, :]
+    radius = jnp.sqrt((0.5 * length / num_circles) ** 2 + (0.5 * width) ** 2)
+    return centers, radius
+
+
+# -------------------------------------------------------------------------- rigid frames
+
+
+def to_frame(
+    xy: jnp.ndarray,
+    heading: jnp.ndarray,
+    origin_xy: jnp.ndarray,
+    origin_heading: jnp.ndarray,
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Express poses in the frame at `origin_xy` with x-axis along `origin_heading`.
+
+    `xy' = R(-origin_heading) (xy - origin_xy)`, `heading' = wrap(heading - origin_heading)`
+    in [-pi, pi).
+
+    Args:
+      xy: `(..., 2)` (m); heading: `(...)` (rad); origin_xy: `(2,)`; origin_heading: `()`.
+
+    Returns:
+      xy `(..., 2)` and heading `(...)` in the new frame.
+    """
+    xy = jnp.asarray(xy)
+    c, s = jnp.cos(origin_heading), jnp.sin(origin_heading)
+    dx = xy[..., 0] - origin_xy[..., 0]
+    dy = xy[..., 1] - origin_xy[..., 1]
+    out = jnp.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+    return out, wrap_angle(jnp.asarray(heading) - origin_heading)
