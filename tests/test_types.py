@@ -7,49 +7,9 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
+from scene_factory import make_scene
 
-from flowplan_jax.types import (
-    HISTORY_STEPS,
-    HORIZON_STEPS,
-    MAX_ACTORS,
-    NUM_CENTERLINE_POINTS,
-    NUM_MODES,
-    Scene,
-    Trajectory,
-)
-
-
-def _traj(n: int, value: float = 0.0) -> Trajectory:
-    return Trajectory(*(np.full((n,), value, np.float32) for _ in range(6)))
-
-
-def make_scene(num_actors: int = 2) -> Scene:
-    a, k, t, p, h = MAX_ACTORS, NUM_MODES, HORIZON_STEPS, NUM_CENTERLINE_POINTS, HISTORY_STEPS
-    amask = np.zeros(a, bool)
-    amask[:num_actors] = True
-    probs = np.zeros((a, k), np.float32)
-    probs[amask] = 1.0 / k
-    centerline = np.stack([np.linspace(-10, 80, p), np.zeros(p)], -1).astype(np.float32)
-    sizes = np.zeros((a, 2), np.float32)
-    sizes[amask] = (4.5, 1.8)
-    fmask = np.zeros((a, t), bool)
-    fmask[amask] = True
-    return Scene(
-        history=_traj(h + 1),
-        history_controls=np.zeros((h, 2), np.float32),
-        ego_size=np.array([4.8, 1.9], np.float32),
-        centerline=centerline,
-        centerline_mask=np.ones(p, bool),
-        actor_state=np.zeros((a, 4), np.float32),
-        actor_size=sizes,
-        actor_mask=amask,
-        predictions=np.zeros((a, k, t, 3), np.float32),
-        prediction_probs=probs,
-        actor_future=np.zeros((a, t, 3), np.float32),
-        actor_future_mask=fmask,
-        expert=_traj(t + 1),
-        expert_controls=np.zeros((t, 2), np.float32),
-    )
+from flowplan_jax.types import Trajectory
 
 
 def test_valid_scene_passes_and_is_a_pytree():
@@ -59,6 +19,7 @@ def test_valid_scene_passes_and_is_a_pytree():
     assert len(leaves) == 12 + 2 * 6
     doubled = jax.tree_util.tree_map(lambda x: x, scene)
     doubled.validate()
+    make_scene(num_actors=0).validate()
 
 
 @pytest.mark.parametrize(
