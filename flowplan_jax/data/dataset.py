@@ -1,0 +1,382 @@
+"""Expert snippets from a folder of CommonRoad files: windows, filters, split, cache.
+
+Windows: for every recorded vehicle (the ego) t0 runs over its track from H steps after
+its first step to T steps before its last, every `stride` steps (10 = 1 s).
+
+Filters (each counted in `Dataset.filtered`):
+- `window`: the track covers t0 - H .. t0 + T without gaps (by construction of the windows).
+- `no_route`: the track is map-matched to no lanelet (see `scenes.prepare_recording`).
+- `off_lane`: the ego at t0 is more than `max_route_offset` m from its route centerline.
+- `short_route`: less than `min_route_ahead` m of route ahead of the ego (map edge).
+- `slow`: ego speed at t0 below `min_speed` (0 by default: queues at lights are kept).
+
+Split: by whole files, files sharing a map id (`USA_US101-3_1_T-1` -> `US101-3`) on one
+side. Per location, map ids are taken largest first (ties in a seeded order); the first
+three go to train, test, val (so every split sees every location that has >= 3 map ids,
+and test before val when there are only two), the rest to the split furthest below its
+target file fraction. NGSIM has two Lankershim map ids, so Lankershim is in train (Lanker-2)
+and test (Lanker-1) but not val.
+
+Cache: a compressed `.npz` under `paths.cache_dir()` named by a hash of the source files'
+bytes (`Dataset.data_hash`), the config and `CACHE_VERSION`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from flowplan_jax.data.commonroad import location_of, map_id_of, read_recording
+from flowplan_jax.data.scenes import (
+    SceneBatch,
+    SceneConfig,
+    SceneError,
+    empty_scenes,
+    finish_scenes,
+    prepare_recording,
+    raw_scene,
+    window_starts,
+)
+from flowplan_jax.paths import cache_dir
+from flowplan_jax.types import Scene
+
+__all__ = [
+    "CACHE_VERSION",
+    "SPLITS",
+    "Dataset",
+    "DatasetConfig",
+    "assign_splits",
+    "data_hash",
+    "load_dataset",
+    "select_files",
+]
+
+CACHE_VERSION = 1
+SPLITS = ("train", "val", "test")
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetConfig:
+    """Static dataset parameters.
+
+    Attributes:
+      scene: scene-building parameters.
+      stride: steps between consecutive t0 of one vehicle (10 = 1 s).
+      min_speed: minimum ego speed at t0 (m/s).
+      max_route_offset: maximum ego distance to its route centerline at t0 (m).
+      min_route_ahead: minimum route length ahead of the ego (m).
+      split_fractions: target (train, val, test) fractions of files.
+      seed: tie-breaking order of the split.
+      max_files: keep only this many files (interleaved over splits and locations; the
+        split itself is always decided on the whole folder), for tests and quick runs.
+      files: keep only these file names (after the split of the whole folder).
+      synthetic_sizes: (train, val, test) scene counts when there is no data folder.
+    """
+
+    scene: SceneConfig = SceneConfig()
+    stride: int = 10
+    min_speed: float = 0.0
+    max_route_offset: float = 2.0
+    min_route_ahead: float = 20.0
+    split_fractions: tuple[float, float, float] = (0.7, 0.15, 0.15)
+    seed: int = 0
+    max_files: int | None = None
+    files: tuple[str, ...] | None = None
+    synthetic_sizes: tuple[int, int, int] = (1024, 128, 128)
+
+    def __post_init__(self) -> None:
+        if self.stride < 1:
+            raise ValueError(f"DatasetConfig.stride must be >= 1, got {self.stride}")
+        fr = self.split_fractions
+        if len(fr) != 3 or any(f < 0 for f in fr) or abs(sum(fr) - 1.0) > 1e-6:
+            raise ValueError(f"DatasetConfig.split_fractions must be 3 values summing to 1: {fr}")
+        if self.max_files is not None and self.max_files < 1:
+            raise ValueError(f"DatasetConfig.max_files must be >= 1, got {self.max_files}")
+
+
+@dataclasses.dataclass
+class Dataset:
+    """Train / val / test `SceneBatch`es plus provenance.
+
+    - `data_hash`: sha256 (hex, 16 chars) of the source files' names and bytes
+      ("synthetic-<seed>" for the built-in scenes).
+    - `split_of`: file name -> split; `filtered`: filter name -> snippets dropped.
+    - `source`: the data folder (None for synthetic); `from_cache`: loaded from the cache;
+      `build_seconds`: time spent building (None when loaded from the cache).
+    """
+
+    train: SceneBatch
+    val: SceneBatch
+    test: SceneBatch
+    data_hash: str
+    split_of: dict[str, str]
+    filtered: dict[str, int]
+    source: Path | None
+    from_cache: bool = False
+    build_seconds: float | None = None
+
+    def split(self, name: str) -> SceneBatch:
+        if name not in SPLITS:
+            raise ValueError(f"unknown split {name!r}; expected one of {SPLITS}")
+        return getattr(self, name)
+
+
+def _seeded_key(seed: int, name: str) -> str:
+    return hashlib.sha256(f"{seed}:{name}".encode()).hexdigest()
+
+
+def assign_splits(
+    names: list[str], fractions: tuple[float, float, float] = (0.7, 0.15, 0.15), seed: int = 0
+) -> dict[str, str]:
+    """Deterministic file -> split map; files sharing a map id always share a split."""
+    groups: dict[str, list[str]] = {}
+    for name in sorted(names):
+        groups.setdefault(map_id_of(name), []).append(name)
+    by_location: dict[str, list[str]] = {}
+    for gid in groups:
+        by_location.setdefault(location_of(groups[gid][0]), []).append(gid)
+    target = dict(zip(SPLITS, fractions, strict=True))
+    out: dict[str, str] = {}
+    for location in sorted(by_location):
+        gids = sorted(by_location[location], key=lambda g: (-len(groups[g]), _seeded_key(seed, g)))
+        total = sum(len(groups[g]) for g in gids)
+        counts = dict.fromkeys(SPLITS, 0)
+        seeding = [s for s in ("train", "test", "val") if target[s] > 0]
+        for i, gid in enumerate(gids):
+            if i < len(seeding):
+                split = seeding[i]
+            else:
+                split = max(SPLITS, key=lambda s: (target[s] * total - counts[s], target[s]))
+            counts[split] += len(groups[gid])
+            for name in groups[gid]:
+                out[name] = split
+    return out
+
+
+def select_files(split_of: dict[str, str], config: DatasetConfig) -> list[str]:
+    """The file names to load: all, `config.files`, or `max_files` interleaved over
+    (split, location) so that a small slice still fills every split."""
+    names = sorted(split_of)
+    if config.files is not None:
+        missing = [f for f in config.files if f not in split_of]
+        if missing:
+            raise ValueError(f"DatasetConfig.files: not in the data folder: {missing}")
+        names = sorted(config.files)
+    if config.max_files is None:
+        return names
+    queues: dict[tuple[str, str], list[str]] = {}
+    for name in names:
+        queues.setdefault((split_of[name], location_of(name)), []).append(name)
+    order = sorted(queues, key=lambda k: (SPLITS.index(k[0]), k[1]))
+    picked: list[str] = []
+    while len(picked) < min(config.max_files, len(names)):
+        for key in order:
+            if queues[key] and len(picked) < config.max_files:
+                picked.append(queues[key].pop(0))
+    return sorted(picked)
+
+
+def _file_digest(path: Path, memo: dict[str, Any]) -> str:
+    stat = path.stat()
+    key = f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}"
+    if key not in memo:
+        memo[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return memo[key]
+
+
+def data_hash(paths: list[Path]) -> str:
+    """sha256 (16 hex chars) of the files' names and contents, in name order.
+
+    Per-file digests are memoised in the cache folder keyed by path, size and mtime.
+    """
+    memo_path = cache_dir() / "file-digests.json"
+    try:
+        memo = json.loads(memo_path.read_text())
+    except (OSError, ValueError):
+        memo = {}
+    h = hashlib.sha256()
+    for path in sorted(paths, key=lambda p: p.name):
+        h.update(path.name.encode())
+        h.update(_file_digest(path, memo).encode())
+    try:
+        memo_path.write_text(json.dumps(memo))
+    except OSError:
+        pass
+    return h.hexdigest()[:16]
+
+
+def _flatten(scenes: Scene) -> dict[str, np.ndarray]:
+    leaves, _ = jax.tree_util.tree_flatten_with_path(scenes)
+    return {jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in leaves}
+
+
+def _unflatten(arrays: dict[str, np.ndarray], config: SceneConfig) -> Scene:
+    template = empty_scenes(config, 0)
+    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
+    return jax.tree_util.tree_unflatten(
+        treedef, [arrays[jax.tree_util.keystr(p)] for p, _ in paths]
+    )
+
+
+def _save(path: Path, dataset: Dataset) -> None:
+    arrays: dict[str, np.ndarray] = {}
+    for split in SPLITS:
+        for key, arr in _flatten(dataset.split(split).scenes).items():
+            arrays[f"{split}/{key}"] = arr
+    info = {
+        "meta": {s: dataset.split(s).meta for s in SPLITS},
+        "data_hash": dataset.data_hash,
+        "split_of": dataset.split_of,
+        "filtered": dataset.filtered,
+    }
+    arrays["info"] = np.frombuffer(json.dumps(info).encode(), np.uint8)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(buf.getvalue())
+    tmp.replace(path)
+
+
+def _load(path: Path, config: DatasetConfig, source: Path) -> Dataset:
+    with np.load(path) as data:
+        info = json.loads(data["info"].tobytes().decode())
+        splits = {}
+        for split in SPLITS:
+            prefix = f"{split}/"
+            arrays = {k[len(prefix) :]: data[k] for k in data.files if k.startswith(prefix)}
+            splits[split] = SceneBatch(_unflatten(arrays, config.scene), info["meta"][split])
+    return Dataset(
+        **splits,
+        data_hash=info["data_hash"],
+        split_of=info["split_of"],
+        filtered=info["filtered"],
+        source=source,
+        from_cache=True,
+    )
+
+
+def _progress(items: list, enabled: bool, desc: str):
+    if not enabled:
+        return items
+    from tqdm.auto import tqdm
+
+    return tqdm(items, desc=desc, unit="file")
+
+
+def _build(
+    paths: list[Path], split_of: dict[str, str], config: DatasetConfig, progress: bool
+) -> tuple[dict[str, SceneBatch], dict[str, int]]:
+    raws: dict[str, list[dict]] = {s: [] for s in SPLITS}
+    metas: dict[str, list[dict]] = {s: [] for s in SPLITS}
+    filtered = dict.fromkeys(("no_route", "off_lane", "short_route", "slow"), 0)
+    for path in _progress(paths, progress, "building scenes"):
+        rec = read_recording(path)
+        prep = prepare_recording(rec, config.scene)
+        split = split_of[path.name]
+        for vid, track in rec.vehicles.items():
+            for k0 in window_starts(track.num_steps, config.scene, config.stride):
+                t0 = int(track.time[k0])
+                if float(track.velocity[k0]) < config.min_speed:
+                    filtered["slow"] += 1
+                    continue
+                try:
+                    raw, meta = raw_scene(prep, vid, t0)
+                except SceneError:
+                    filtered["no_route"] += 1
+                    continue
+                if meta["route_offset_m"] > config.max_route_offset:
+                    filtered["off_lane"] += 1
+                    continue
+                if meta["route_ahead_m"] < config.min_route_ahead:
+                    filtered["short_route"] += 1
+                    continue
+                raws[split].append(raw)
+                metas[split].append(meta)
+    out = {}
+    for split in SPLITS:
+        if raws[split]:
+            scenes = finish_scenes(raws[split], config.scene)
+        else:
+            scenes = empty_scenes(config.scene, 0)
+        out[split] = SceneBatch(scenes, metas[split])
+    return out, filtered
+
+
+def _synthetic(config: DatasetConfig) -> Dataset:
+    from flowplan_jax.data.synthetic import synthetic_scenes
+
+    batches = {
+        split: synthetic_scenes(n, seed=config.seed * 1000 + i, config=config.scene)
+        for i, (split, n) in enumerate(zip(SPLITS, config.synthetic_sizes, strict=True))
+    }
+    return Dataset(
+        **batches,
+        data_hash=f"synthetic-{config.seed}",
+        split_of={},
+        filtered={},
+        source=None,
+    )
+
+
+def load_dataset(
+    data_dir: Path | str | None,
+    config: DatasetConfig = DatasetConfig(),
+    *,
+    cache: bool = True,
+    progress: bool = True,
+) -> Dataset:
+    """Load (or build and cache) the snippets of a folder of CommonRoad XML files.
+
+    Args:
+      data_dir: folder with `*.xml` scenario files; None -> the built-in synthetic scenes
+        (`config.synthetic_sizes`, seeded by `config.seed`).
+      config: windows, filters, split, subset.
+      cache: read / write the compressed cache under `paths.cache_dir()`.
+      progress: show a tqdm bar while building.
+
+    Raises:
+      ValueError: the folder is missing or holds no `*.xml`; `CommonRoadError` for a
+        malformed file.
+    """
+    if data_dir is None:
+        return _synthetic(config)
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise ValueError(f"data folder {data_dir} does not exist")
+    all_paths = sorted(data_dir.glob("*.xml"))
+    if not all_paths:
+        raise ValueError(f"data folder {data_dir} holds no *.xml CommonRoad files")
+    split_of = assign_splits([p.name for p in all_paths], config.split_fractions, config.seed)
+    names = select_files(split_of, config)
+    paths = [data_dir / n for n in names]
+    digest = data_hash(paths)
+    key = hashlib.sha256(
+        f"{CACHE_VERSION}|{digest}|{config!r}|{sorted(split_of.items())}".encode()
+    ).hexdigest()[:16]
+    cache_path = cache_dir() / f"dataset-{key}.npz"
+    if cache and cache_path.is_file():
+        try:
+            return _load(cache_path, config, data_dir)
+        except (OSError, ValueError, KeyError):
+            pass  # a corrupt or stale cache is rebuilt
+    start = time.perf_counter()
+    splits, filtered = _build(paths, split_of, config, progress)
+    dataset = Dataset(
+        **splits,
+        data_hash=digest,
+        split_of={n: split_of[n] for n in names},
+        filtered=filtered,
+        source=data_dir,
+        build_seconds=round(time.perf_counter() - start, 1),
+    )
+    if cache:
+        _save(cache_path, dataset)
+    return dataset
