@@ -1,0 +1,257 @@
+"""The planner: `plan(params, scene, key, config) -> Plan`, one pure function for every sampler.
+
+    sample N candidates (FlowPlan / sigma-VAE / NAF / IL latents, or polynomial Frenet)
+      -> decode -> bicycle rollout -> cost      (Frenet trajectories are costed directly)
+    [+ CEM in the latent space on the flow density or on the planner cost]
+    [+ gradient refinement of the top-m candidates]
+    + safety fallbacks (max braking, keep-lane), always in the candidate set
+    -> argmin of the planner cost
+
+`params` is a `PlannerParams` pytree (trained weights; fields a sampler does not use may be
+None); `config` is a frozen, hashable `PlannerConfig` of static choices, so
+`jax.jit(plan, static_argnames="config")` compiles once per (config, shapes) and
+`jax.vmap(plan, in_axes=(None, 0, 0, None))` plans a batch of scenes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from flowplan_jax import fallbacks as fb
+from flowplan_jax.cem import CEMConfig, fit_gaussian, run_cem
+from flowplan_jax.costs import CostConfig, batched_planner_cost
+from flowplan_jax.dynamics import BicycleConfig, initial_state_from, invert_bicycle, rollout_bicycle
+from flowplan_jax.refine import RefineConfig, refine_controls
+from flowplan_jax.samplers import learned
+from flowplan_jax.samplers.frenet import FrenetConfig, frenet_grid, frenet_random
+from flowplan_jax.types import Plan, Scene, Trajectory
+
+LATENT_SAMPLERS = learned.LATENT_SAMPLERS  # ("flowplan", "vae", "naf", "il")
+FRENET_SAMPLERS = ("frenet_grid", "frenet_random")
+SAMPLERS = LATENT_SAMPLERS + FRENET_SAMPLERS + ("fallback",)
+CEM_OBJECTIVES = ("cost", "density")
+
+PlannerParams = learned.SamplerParams
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Static planner choices (hashable: pass as a static argument to `jax.jit`).
+
+    Attributes:
+      sampler: one of `SAMPLERS`. "frenet_grid" ignores `num_samples` (the grid size is
+        fixed by `frenet`); "fallback" plans with the safety fallbacks alone.
+      num_samples: N initial samples.
+      cem: CEM settings (`cem.iterations = 0` disables it); latent samplers only.
+      cem_objective: "cost" (planner cost of the decoded sample) or "density" (minus the
+        sampler's log-density; the paper's "CEM on flow density" experiment).
+      refine: gradient-refinement settings (`refine.steps = 0` disables it).
+      include_fallbacks: add the safety fallbacks to the candidate set (default True).
+      return_candidates: also return every candidate trajectory and cost.
+      cost, bicycle, frenet, fallback: configs of the parts.
+    """
+
+    sampler: str = "flowplan"
+    num_samples: int = 256
+    cem: CEMConfig = CEMConfig()
+    cem_objective: str = "cost"
+    refine: RefineConfig = RefineConfig()
+    include_fallbacks: bool = True
+    return_candidates: bool = False
+    cost: CostConfig = CostConfig()
+    bicycle: BicycleConfig = BicycleConfig()
+    frenet: FrenetConfig = FrenetConfig()
+    fallback: fb.FallbackConfig = fb.FallbackConfig()
+
+    def __post_init__(self) -> None:
+        if self.sampler not in SAMPLERS:
+            raise ValueError(
+                f"PlannerConfig.sampler: expected one of {SAMPLERS}, got {self.sampler!r}"
+            )
+        if self.num_samples < 1:
+            raise ValueError(f"PlannerConfig.num_samples: must be >= 1, got {self.num_samples}")
+        if self.cem_objective not in CEM_OBJECTIVES:
+            raise ValueError(
+                f"PlannerConfig.cem_objective: expected one of {CEM_OBJECTIVES}, "
+                f"got {self.cem_objective!r}"
+            )
+        if self.cem.iterations and self.sampler not in LATENT_SAMPLERS:
+            raise ValueError(
+                f"PlannerConfig.cem: CEM runs in a latent space; sampler {self.sampler!r} has none"
+            )
+        if self.sampler == "fallback" and not self.include_fallbacks:
+            raise ValueError("PlannerConfig: sampler 'fallback' needs include_fallbacks=True")
+
+    @property
+    def num_fallbacks(self) -> int:
+        return len(fb.FALLBACK_NAMES) if self.include_fallbacks else 0
+
+
+class _Candidates(NamedTuple):
+    trajectories: Trajectory  # (N, T+1)
+    controls: jnp.ndarray | None  # (N, T, 2), None for Frenet (recovered on demand)
+    log_prob: jnp.ndarray  # (N,)
+
+
+def _concat(parts: list[_Candidates]) -> _Candidates:
+    trajs = jax.tree_util.tree_map(
+        lambda *x: jnp.concatenate(x, 0), *[p.trajectories for p in parts]
+    )
+    if all(p.controls is not None for p in parts):
+        controls = jnp.concatenate([p.controls for p in parts], 0)
+    else:
+        controls = None
+    return _Candidates(trajs, controls, jnp.concatenate([p.log_prob for p in parts], 0))
+
+
+def _roll(scene: Scene, controls: jnp.ndarray, bicycle: BicycleConfig) -> Trajectory:
+    state = initial_state_from(scene.history, -1)
+    states = jnp.broadcast_to(state, (*controls.shape[:-2], state.shape[-1]))
+    return rollout_bicycle(states, controls, bicycle)
+
+
+def _latent_candidates(
+    params: PlannerParams, scene: Scene, key: jax.Array, config: PlannerConfig
+) -> tuple[list[_Candidates], int]:
+    ops = learned.latent_ops(config.sampler, params, scene, config.bicycle)
+    k_init, k_cem = jax.random.split(key)
+    z, log_q = ops.sample(k_init, config.num_samples)
+    controls = ops.decode(z)
+    parts = [_Candidates(_roll(scene, controls, config.bicycle), controls, log_q)]
+    total = config.num_samples
+    if config.cem.iterations:
+
+        def cost_objective(zz: jnp.ndarray) -> jnp.ndarray:
+            trajs = _roll(scene, ops.decode(zz), config.bicycle)
+            return batched_planner_cost(trajs, scene, config.cost)[0]
+
+        if config.cem_objective == "cost":
+            objective = cost_objective
+            init_obj = batched_planner_cost(parts[0].trajectories, scene, config.cost)[0]
+        else:
+            objective = lambda zz: -ops.log_prob(zz)  # noqa: E731
+            init_obj = -log_q
+        num_elites = min(config.cem.num_elites, config.num_samples)
+        mean, std = fit_gaussian(z, init_obj, num_elites)
+        result = run_cem(objective, mean, std, config.cem, key=k_cem)
+        zs = result.samples.reshape(-1, z.shape[-1])
+        # The final CEM mean is a candidate too (the paper's MAP estimate).
+        zs = jnp.concatenate([zs, result.mean[None]], 0)
+        c = ops.decode(zs)
+        parts.append(_Candidates(_roll(scene, c, config.bicycle), c, ops.log_prob(zs)))
+        total += config.cem.total_samples + 1
+    return parts, total
+
+
+def _frenet_candidates(
+    scene: Scene, key: jax.Array, config: PlannerConfig
+) -> tuple[list[_Candidates], int]:
+    if config.sampler == "frenet_grid":
+        trajs = frenet_grid(scene, config.frenet)
+    else:
+        trajs = frenet_random(scene, config.num_samples, key=key, config=config.frenet)
+    n = trajs.x.shape[0]
+    return [_Candidates(trajs, None, jnp.zeros((n,), jnp.float32))], n
+
+
+def plan(params: PlannerParams, scene: Scene, key: jax.Array, config: PlannerConfig) -> Plan:
+    """Plan one scene: the lowest-cost candidate among samples (+ CEM, refinement, fallbacks).
+
+    Args:
+      params: trained weights (`PlannerParams`); unused fields may be None. For the Frenet
+        and fallback samplers it may be None altogether.
+      scene: one unbatched `Scene` (vmap for batches).
+      key: PRNG key (the plan is a deterministic function of it).
+      config: static `PlannerConfig`.
+
+    Returns:
+      A `Plan`: best trajectory `(T+1,)`, its controls `(T, 2)` (for Frenet candidates the
+      controls recovered by `invert_bicycle`), total cost and weighted terms, log-probability
+      under the sampler (0 for Frenet and fallbacks), the candidate index, whether it is a
+      fallback, optionally all candidates, and `num_samples`, the number of sampled
+      candidates costed (CEM iterations included, fallbacks excluded).
+    """
+    if config.sampler in LATENT_SAMPLERS:
+        parts, total = _latent_candidates(params, scene, key, config)
+    elif config.sampler in FRENET_SAMPLERS:
+        parts, total = _frenet_candidates(scene, key, config)
+    else:
+        parts, total = [], 0
+    num_sampled = sum(p.log_prob.shape[0] for p in parts)
+    if config.include_fallbacks:
+        f_trajs, f_controls = fb.fallback_trajectories(scene, config.bicycle, config.fallback)
+        parts.append(_Candidates(f_trajs, f_controls, jnp.zeros((f_controls.shape[0],))))
+    cands = _concat(parts)
+    costs, terms = batched_planner_cost(cands.trajectories, scene, config.cost)
+    costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
+    best = jnp.argmin(costs).astype(jnp.int32)
+    best_traj = cands.trajectories[best]
+    if cands.controls is not None:
+        best_controls = cands.controls[best]
+    else:
+        best_controls = invert_bicycle(best_traj, config.bicycle)
+    best_cost = costs[best]
+    best_terms = {k: v[best] for k, v in terms.items()}
+    log_prob = cands.log_prob[best]
+    is_fallback = best >= num_sampled
+
+    if config.refine.steps:
+        m = min(config.refine.top_m, costs.shape[0])
+        _, top = jax.lax.top_k(-costs, m)
+        if cands.controls is not None:
+            start = cands.controls[top]
+        else:
+            start = invert_bicycle(cands.trajectories[top], config.bicycle)
+
+        def cost_of(u: jnp.ndarray) -> jnp.ndarray:
+            traj = _roll(scene, u[None], config.bicycle)
+            return batched_planner_cost(traj, scene, config.cost)[0][0]
+
+        refined, refined_costs = refine_controls(cost_of, start, config.refine)
+        j = jnp.argmin(refined_costs)
+        improved = refined_costs[j] < best_cost
+        r_traj = _roll(scene, refined[j], config.bicycle)
+        r_terms = jax.tree_util.tree_map(
+            lambda v: v[0], batched_planner_cost(r_traj[None], scene, config.cost)[1]
+        )
+        pick = lambda new, old: jnp.where(improved, new, old)  # noqa: E731
+        best_traj = jax.tree_util.tree_map(pick, r_traj, best_traj)
+        best_controls = pick(refined[j], best_controls)
+        best_cost = pick(refined_costs[j], best_cost)
+        best_terms = {k: pick(r_terms[k], best_terms[k]) for k in best_terms}
+        best = pick(top[j].astype(jnp.int32), best)
+        is_fallback = pick(top[j] >= num_sampled, is_fallback)
+        # A refined plan has left the sampler's support: its density is not defined.
+        log_prob = pick(jnp.float32(0.0), log_prob)
+
+    return Plan(
+        trajectory=best_traj,
+        controls=best_controls,
+        cost=best_cost,
+        cost_terms=best_terms,
+        log_prob=log_prob,
+        index=best,
+        is_fallback=is_fallback,
+        candidates=cands.trajectories if config.return_candidates else None,
+        candidate_costs=costs if config.return_candidates else None,
+        num_samples=total,
+    )
+
+
+plan_jit = jax.jit(plan, static_argnames="config")
+
+
+def plan_batch(
+    params: PlannerParams, scenes: Scene, key: jax.Array, config: PlannerConfig
+) -> Plan:
+    """Plan a batch of scenes (leading axis B) with one key split per scene."""
+    keys = jax.random.split(key, scenes.actor_mask.shape[0])
+    return jax.vmap(plan, in_axes=(None, 0, 0, None))(params, scenes, keys, config)
+
+
+plan_batch_jit = jax.jit(plan_batch, static_argnames="config")
+

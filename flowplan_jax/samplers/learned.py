@@ -1,0 +1,119 @@
+"""Latent samplers of the paper as uniform operations for the planner and CEM.
+
+Each variant gives, for one scene, three pure functions over its latent space:
+
+- `sample(key, n) -> (z (n, D), log_q (n,))`: n samples and their log-density;
+- `decode(z (n, D)) -> controls (n, T, 2)`: physical controls inside the bicycle bounds;
+- `log_prob(z (n, D)) -> (n,)`: the sampler's log-density of given latents (CEM on density).
+
+Variants (paper, table "Motion Planning Metrics"):
+
+- "flowplan": the scene-conditioned DSF flow in the sigma-VAE latent, trained by reverse KL
+  to exp(-cost / temperature); IAF direction, one parallel pass.
+- "vae": z ~ N(0, I) decoded by the sigma-VAE (no flow).
+- "naf": the flow directly over the 2T-dimensional control space, no VAE; z is squashed
+  into the control bounds by `controls_from_unbounded`.
+- "il": a flow fit by maximum likelihood to encoded expert latents, sampled through its
+  bisection inverse.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from flowplan_jax.dynamics import BicycleConfig
+from flowplan_jax.models import flow as flow_lib
+from flowplan_jax.models import vae as vae_lib
+from flowplan_jax.types import Scene
+
+LATENT_SAMPLERS = ("flowplan", "vae", "naf", "il")
+
+
+@flax.struct.dataclass
+class SamplerParams:
+    """Trained weights for every sampler; a field a sampler does not use may be None.
+
+    - `vae`: the sigma-VAE (`models.vae.VAEModel`), for "flowplan", "vae" and "il".
+    - `flowplan`, `naf`, `il`: a `models.flow.ConditionalFlowModel` each (flow + scene
+      encoder weights and their static configs).
+    """
+
+    vae: Any = None
+    flowplan: Any = None
+    naf: Any = None
+    il: Any = None
+
+
+class LatentOps(NamedTuple):
+    dim: int
+    sample: Callable[[jax.Array, int], tuple[jnp.ndarray, jnp.ndarray]]
+    decode: Callable[[jnp.ndarray], jnp.ndarray]
+    log_prob: Callable[[jnp.ndarray], jnp.ndarray]
+
+
+def controls_from_unbounded(u: jnp.ndarray, bicycle: BicycleConfig) -> jnp.ndarray:
+    """Map unbounded `(..., 2T)` to controls `(..., T, 2)` inside the bounds (tanh squash).
+
+    acceleration = mid + half * tanh(u_a), steering = max_steer * tanh(u_s), with mid/half
+    the centre/half-width of [min_accel, max_accel]. The "naf" variant's decoder.
+    """
+    u = u.reshape(*u.shape[:-1], -1, 2)
+    mid = 0.5 * (bicycle.max_accel + bicycle.min_accel)
+    half = 0.5 * (bicycle.max_accel - bicycle.min_accel)
+    accel = mid + half * jnp.tanh(u[..., 0])
+    steer = bicycle.max_steer * jnp.tanh(u[..., 1])
+    return jnp.stack([accel, steer], axis=-1)
+
+
+def _require(value: Any, name: str, sampler: str) -> Any:
+    if value is None:
+        raise ValueError(f"sampler {sampler!r} needs SamplerParams.{name}, which is None")
+    return value
+
+
+def latent_ops(
+    sampler: str, params: SamplerParams, scene: Scene, bicycle: BicycleConfig
+) -> LatentOps:
+    """The `LatentOps` of `sampler` for one scene (closures over params and the scene)."""
+    if sampler not in LATENT_SAMPLERS:
+        raise ValueError(f"latent_ops: sampler must be one of {LATENT_SAMPLERS}, got {sampler!r}")
+    if params is None:
+        raise ValueError(f"sampler {sampler!r} needs trained SamplerParams, got None")
+
+    if sampler == "naf":
+        model = _require(params.naf, "naf", sampler)
+        context = model.context(scene)
+        return LatentOps(
+            dim=model.flow_config.dim,
+            sample=lambda key, n: model.sample(context, key=key, n=n),
+            decode=lambda z: controls_from_unbounded(z, bicycle),
+            log_prob=lambda z: model.log_prob(z, context),
+        )
+
+    vae = _require(params.vae, "vae", sampler)
+    vctx = vae_lib.vae_context(scene)
+
+    def decode(z: jnp.ndarray) -> jnp.ndarray:
+        return vae_lib.decode(vae, z, jnp.broadcast_to(vctx, (z.shape[0], *vctx.shape)))
+
+    if sampler == "vae":
+        dim = vae.config.latent_dim
+
+        def sample(key: jax.Array, n: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+            z = jax.random.normal(key, (n, dim), jnp.float32)
+            return z, flow_lib.standard_normal_log_prob(z)
+
+        return LatentOps(dim, sample, decode, flow_lib.standard_normal_log_prob)
+
+    model = _require(getattr(params, sampler), sampler, sampler)
+    context = model.context(scene)
+    if sampler == "flowplan":
+        sample = lambda key, n: model.sample(context, key=key, n=n)  # noqa: E731
+    else:  # "il": trained zN -> z0 by maximum likelihood, sampled through the inverse
+        sample = lambda key, n: model.inverse_sample(context, key=key, n=n)  # noqa: E731
+    return LatentOps(model.flow_config.dim, sample, decode, lambda z: model.log_prob(z, context))
