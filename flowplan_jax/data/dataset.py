@@ -32,19 +32,24 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from flowplan_jax.data.commonroad import location_of, map_id_of, read_recording
 from flowplan_jax.data.scenes import (
+    YAW_HISTORY_STEPS,
     SceneBatch,
     SceneConfig,
     SceneError,
     empty_scenes,
     finish_scenes,
+    predict_batch,
     prepare_recording,
     raw_scene,
     window_starts,
 )
+from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
+from flowplan_jax.geometry import project_to_centerline
 from flowplan_jax.paths import cache_dir
 from flowplan_jax.types import Scene
 
@@ -55,11 +60,13 @@ __all__ = [
     "DatasetConfig",
     "assign_splits",
     "data_hash",
+    "dataset_stats",
+    "snippet_metrics",
     "load_dataset",
     "select_files",
 ]
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 SPLITS = ("train", "val", "test")
 
 
@@ -226,11 +233,19 @@ def _unflatten(arrays: dict[str, np.ndarray], config: SceneConfig) -> Scene:
     )
 
 
-def _save(path: Path, dataset: Dataset) -> None:
+_NOT_CACHED = (".predictions", ".prediction_probs")
+
+
+def _save(path: Path, dataset: Dataset, headings: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """Write the cache. Predictions are not stored: they are recomputed on load from the
+    stored actor heading histories (`headings[split]` = (N, A, M) values, mask), which is
+    bit-identical and halves the file (and the load time)."""
     arrays: dict[str, np.ndarray] = {}
     for split in SPLITS:
         for key, arr in _flatten(dataset.split(split).scenes).items():
-            arrays[f"{split}/{key}"] = arr
+            if key not in _NOT_CACHED:
+                arrays[f"{split}/{key}"] = arr
+        arrays[f"{split}:yaw_history"], arrays[f"{split}:yaw_history_mask"] = headings[split]
     info = {
         "meta": {s: dataset.split(s).meta for s in SPLITS},
         "data_hash": dataset.data_hash,
@@ -252,6 +267,18 @@ def _load(path: Path, config: DatasetConfig, source: Path) -> Dataset:
         for split in SPLITS:
             prefix = f"{split}/"
             arrays = {k[len(prefix) :]: data[k] for k in data.files if k.startswith(prefix)}
+            if len(arrays[".actor_mask"]):
+                preds, probs = predict_batch(
+                    arrays[".actor_state"],
+                    arrays[".actor_mask"],
+                    data[f"{split}:yaw_history"],
+                    data[f"{split}:yaw_history_mask"],
+                    config.scene,
+                )
+            else:
+                empty = empty_scenes(config.scene, 0)
+                preds, probs = empty.predictions, empty.prediction_probs
+            arrays[".predictions"], arrays[".prediction_probs"] = preds, probs
             splits[split] = SceneBatch(_unflatten(arrays, config.scene), info["meta"][split])
     return Dataset(
         **splits,
@@ -273,7 +300,7 @@ def _progress(items: list, enabled: bool, desc: str):
 
 def _build(
     paths: list[Path], split_of: dict[str, str], config: DatasetConfig, progress: bool
-) -> tuple[dict[str, SceneBatch], dict[str, int]]:
+) -> tuple[dict[str, SceneBatch], dict[str, int], dict[str, tuple]]:
     raws: dict[str, list[dict]] = {s: [] for s in SPLITS}
     metas: dict[str, list[dict]] = {s: [] for s in SPLITS}
     filtered = dict.fromkeys(("no_route", "off_lane", "short_route", "slow"), 0)
@@ -300,14 +327,20 @@ def _build(
                     continue
                 raws[split].append(raw)
                 metas[split].append(meta)
-    out = {}
+    out, headings = {}, {}
+    num_a, num_h = config.scene.max_actors, YAW_HISTORY_STEPS
     for split in SPLITS:
         if raws[split]:
             scenes = finish_scenes(raws[split], config.scene)
+            yaw = np.stack([r["yaw_history"] for r in raws[split]]).astype(np.float32)
+            yaw_mask = np.stack([r["yaw_history_mask"] for r in raws[split]])
         else:
             scenes = empty_scenes(config.scene, 0)
+            yaw = np.zeros((0, num_a, num_h), np.float32)
+            yaw_mask = np.zeros((0, num_a, num_h), bool)
         out[split] = SceneBatch(scenes, metas[split])
-    return out, filtered
+        headings[split] = (yaw, yaw_mask)
+    return out, filtered, headings
 
 
 def _synthetic(config: DatasetConfig) -> Dataset:
@@ -368,7 +401,7 @@ def load_dataset(
         except (OSError, ValueError, KeyError):
             pass  # a corrupt or stale cache is rebuilt
     start = time.perf_counter()
-    splits, filtered = _build(paths, split_of, config, progress)
+    splits, filtered, headings = _build(paths, split_of, config, progress)
     dataset = Dataset(
         **splits,
         data_hash=digest,
@@ -378,5 +411,87 @@ def load_dataset(
         build_seconds=round(time.perf_counter() - start, 1),
     )
     if cache:
-        _save(cache_path, dataset)
+        _save(cache_path, dataset, headings)
     return dataset
+
+
+def snippet_metrics(
+    batch: SceneBatch, bicycle: BicycleConfig = BicycleConfig(), *, chunk: int = 1024
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-snippet data-quality figures.
+
+    Returns:
+      reconstruction_error `(N,)` (m): distance at step T between the logged expert
+        position and `rollout_bicycle` of the recovered `expert_controls` from the
+        expert's step-0 state.
+      max_offset `(N,)` (m): max over the expert's T+1 logged positions of |d| to the route
+        centerline (`geometry.project_to_centerline`).
+    """
+
+    @jax.jit
+    def metrics(expert, controls, centerline, mask):
+        roll = rollout_bicycle(initial_state_from(expert, 0), controls, bicycle)
+        err = jnp.hypot(roll.x[:, -1] - expert.x[:, -1], roll.y[:, -1] - expert.y[:, -1])
+        _, d = jax.vmap(project_to_centerline)(expert.xy, centerline, mask)
+        return err, jnp.max(jnp.abs(d), axis=-1)
+
+    errs, offs = [], []
+    sc = batch.scenes
+    for start in range(0, len(batch), chunk):
+        sl = slice(start, start + chunk)
+        err, off = metrics(
+            sc.expert[sl], sc.expert_controls[sl], sc.centerline[sl], sc.centerline_mask[sl]
+        )
+        errs.append(np.asarray(err))
+        offs.append(np.asarray(off))
+    if not errs:
+        return np.zeros((0,), np.float32), np.zeros((0,), np.float32)
+    return np.concatenate(errs), np.concatenate(offs)
+
+
+def dataset_stats(dataset: Dataset, bicycle: BicycleConfig = BicycleConfig()) -> dict[str, Any]:
+    """The figures of `python -m flowplan_jax.data stats` (see the module docstring).
+
+    `centerline_within_1m`: share of snippets whose logged expert positions (steps 0..T) all
+    stay within 1 m of the route centerline; `reconstruction_error_m`: median / p95 of
+    `snippet_metrics`' reconstruction error, over all splits.
+    """
+    errs, offs, locs = [], [], []
+    by_location: dict[str, dict[str, Any]] = {}
+    for split in SPLITS:
+        batch = dataset.split(split)
+        err, off = snippet_metrics(batch, bicycle)
+        errs.append(err)
+        offs.append(off)
+        for m in batch.meta:
+            loc = by_location.setdefault(m["location"], {"files": set(), "snippets": 0})
+            loc["files"].add(m["file"])
+            loc["snippets"] += 1
+            locs.append(m["location"])
+    for name, split in dataset.split_of.items():
+        loc = by_location.setdefault(location_of(name), {"files": set(), "snippets": 0})
+        loc["files"].add(name)
+        loc.setdefault("splits", {}).setdefault(split, set()).add(name)
+    err = np.concatenate(errs)
+    off = np.concatenate(offs)
+    within = off <= 1.0
+    loc_arr = np.asarray(locs)
+    for name, loc in by_location.items():
+        loc["files"] = len(loc["files"])
+        loc["splits"] = {s: len(v) for s, v in sorted(loc.get("splits", {}).items())}
+        sel = loc_arr == name
+        loc["centerline_within_1m"] = float(within[sel].mean()) if sel.any() else None
+    num_files = len(dataset.split_of) if dataset.split_of else len({m["file"] for m in
+                                                                     dataset.train.meta})
+    return {
+        "files": num_files,
+        "snippets": {s: len(dataset.split(s)) for s in SPLITS},
+        "by_location": dict(sorted(by_location.items())),
+        "reconstruction_error_m": {
+            "median": float(np.median(err)) if err.size else None,
+            "p95": float(np.percentile(err, 95)) if err.size else None,
+        },
+        "centerline_within_1m": float(within.mean()) if within.size else None,
+        "filtered": dataset.filtered,
+        "data_hash": dataset.data_hash,
+    }

@@ -65,6 +65,8 @@ __all__ = [
     "build_scene",
     "empty_scenes",
     "finish_scenes",
+    "invert_controls",
+    "predict_batch",
     "prepare_recording",
     "raw_scene",
     "stack_scenes",
@@ -638,27 +640,75 @@ def raw_scene(prep: PreparedRecording, vehicle_id: int, t0: int) -> tuple[dict, 
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted_finish(config: SceneConfig):
+def _jitted_inverse(config: SceneConfig):
     bic = config.bicycle
-    horizon = config.horizon_steps
 
-    def states_to_traj(s: jnp.ndarray) -> Trajectory:
-        zeros = jnp.zeros_like(s[..., 0])
-        return Trajectory(s[..., 0], s[..., 1], s[..., 2], s[..., 3], zeros, zeros)
+    def inverse(states: jnp.ndarray) -> jnp.ndarray:
+        zeros = jnp.zeros_like(states[..., 0])
+        traj = Trajectory(states[..., 0], states[..., 1], states[..., 2], states[..., 3],
+                          zeros, zeros)
+        return invert_bicycle(traj, bic)
 
-    def finish(hist, expert, actor_state, actor_mask, yaw_hist, yaw_mask):
-        hist_controls = invert_bicycle(states_to_traj(hist), bic)
-        exp_controls = invert_bicycle(states_to_traj(expert), bic)
+    return jax.jit(inverse)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_predict(config: SceneConfig):
+    def predict(actor_state, actor_mask, yaw_hist, yaw_mask):
         zero_xy = jnp.zeros(yaw_hist.shape + (2,), jnp.float32)
         history = jnp.concatenate([zero_xy, yaw_hist[..., None]], -1)
-        preds, probs = jax.vmap(
+        return jax.vmap(
             lambda s, m, hh, hm: predict_actors(
-                s, m, horizon=horizon, dt=bic.dt, history=hh, history_mask=hm
+                s, m, horizon=config.horizon_steps, dt=config.dt, history=hh, history_mask=hm
             )
         )(actor_state, actor_mask, history, yaw_mask)
-        return hist_controls, exp_controls, preds, probs
 
-    return jax.jit(finish)
+    return jax.jit(predict)
+
+
+def _chunked(fn, arrays: list[np.ndarray], chunk: int) -> list[np.ndarray]:
+    """Apply a jitted `fn` over the leading axis in fixed-size chunks (the last padded)."""
+    num = len(arrays[0])
+    size = min(chunk, num)
+    outs: list[list[np.ndarray]] = []
+    for start in range(0, num, size):
+        part = []
+        for arr in arrays:
+            arr = arr[start : start + size]
+            if len(arr) < size:
+                arr = np.concatenate([arr, np.repeat(arr[-1:], size - len(arr), axis=0)])
+            part.append(arr.astype(bool if arr.dtype == bool else np.float32))
+        res = fn(*part)
+        res = res if isinstance(res, tuple) else (res,)
+        take = min(size, num - start)
+        if not outs:
+            outs = [[] for _ in res]
+        for i, r in enumerate(res):
+            outs[i].append(np.asarray(r)[:take])
+    return [np.concatenate(o) for o in outs]
+
+
+def invert_controls(states: np.ndarray, config: SceneConfig, *, chunk: int = 256) -> np.ndarray:
+    """`dynamics.invert_bicycle` of logged states `(N, S+1, 4)` (x, y, heading, speed) ->
+    controls `(N, S, 2)` float32, jitted in chunks."""
+    return _chunked(_jitted_inverse(config), [states], chunk)[0]
+
+
+def predict_batch(
+    actor_state: np.ndarray,
+    actor_mask: np.ndarray,
+    yaw_history: np.ndarray,
+    yaw_history_mask: np.ndarray,
+    config: SceneConfig,
+    *,
+    chunk: int = 1024,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`predict_actors` over scenes: `(N, A, 4)`, `(N, A)`, actor headings `(N, A, M)` (last
+    at t0) and their mask -> predictions `(N, A, 3, T, 3)`, probs `(N, A, 3)` (float32)."""
+    preds, probs = _chunked(
+        _jitted_predict(config), [actor_state, actor_mask, yaw_history, yaw_history_mask], chunk
+    )
+    return preds, probs
 
 
 def _controls_to_fields(
@@ -683,31 +733,23 @@ def finish_scenes(raws: list[dict], config: SceneConfig, *, chunk: int = 256) ->
     """Batch the jitted parts (control inverse, predictions) of `raw_scene` outputs.
 
     Returns a `Scene` whose numpy arrays have a leading batch axis `(N, ...)` (float32/bool
-    as `types.Scene` documents). Chunks of `chunk` scenes (the last padded) keep one compile.
+    as `types.Scene` documents). Chunks of `chunk` scenes (the last padded) keep one compile;
+    predictions always use chunks of 1024 (`predict_batch`), so that a cache that stores
+    the actor headings and recomputes the predictions reproduces them bit for bit.
     """
     if not raws:
         raise SceneError("finish_scenes: no scenes")
     keys = list(raws[0])
     stacked = {k: np.stack([r[k] for r in raws]) for k in keys}
-    num = len(raws)
-    size = min(chunk, num) if num < chunk else chunk
-    fn = _jitted_finish(config)
-    outs: list[list[np.ndarray]] = [[], [], [], []]
-    inputs = ["history_states", "expert_states", "actor_state", "actor_mask", "yaw_history",
-              "yaw_history_mask"]
-    for start in range(0, num, size):
-        part = []
-        for k in inputs:
-            arr = stacked[k][start : start + size]
-            if len(arr) < size:
-                pad = np.repeat(arr[-1:], size - len(arr), axis=0)
-                arr = np.concatenate([arr, pad])
-            part.append(arr.astype(bool if arr.dtype == bool else np.float32))
-        res = fn(*part)
-        take = min(size, num - start)
-        for i, r in enumerate(res):
-            outs[i].append(np.asarray(r)[:take])
-    hist_controls, exp_controls, preds, probs = (np.concatenate(o) for o in outs)
+    hist_controls = invert_controls(stacked["history_states"], config, chunk=chunk)
+    exp_controls = invert_controls(stacked["expert_states"], config, chunk=chunk)
+    preds, probs = predict_batch(
+        stacked["actor_state"],
+        stacked["actor_mask"],
+        stacked["yaw_history"],
+        stacked["yaw_history_mask"],
+        config,
+    )
     wheelbase = config.bicycle.wheelbase
     history = _controls_to_fields(
         stacked["history_states"], hist_controls, hist_controls[:, 0], wheelbase

@@ -1,0 +1,93 @@
+"""Command line: `python -m flowplan_jax.data stats|plot`.
+
+    python -m flowplan_jax.data stats --data DIR --json OUT.json
+    python -m flowplan_jax.data plot --data DIR --out PNG [--num 6 --seed 0 --split test]
+
+`--data` defaults to `paths.default_data_dir()`; `--data synthetic` uses the built-in scenes.
+Works on any folder of CommonRoad 2020a files (the dataset cache is keyed by their bytes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flowplan_jax.data.dataset import SPLITS, DatasetConfig, dataset_stats, load_dataset
+from flowplan_jax.paths import default_data_dir
+
+
+def _data_arg(value: str | None) -> Path | None:
+    if value is None:
+        return default_data_dir()
+    if value == "synthetic":
+        return None
+    return Path(value)
+
+
+def _config(args: argparse.Namespace) -> DatasetConfig:
+    return DatasetConfig(max_files=args.max_files, seed=args.split_seed)
+
+
+def _load(args: argparse.Namespace):
+    start = time.perf_counter()
+    ds = load_dataset(_data_arg(args.data), _config(args), cache=not args.no_cache)
+    where = "cache" if ds.from_cache else f"built in {ds.build_seconds} s"
+    print(f"loaded {sum(len(ds.split(s)) for s in SPLITS)} snippets ({where}) "
+          f"in {time.perf_counter() - start:.1f} s", file=sys.stderr)
+    return ds
+
+
+def _stats(args: argparse.Namespace) -> int:
+    ds = _load(args)
+    stats = dataset_stats(ds)
+    text = json.dumps(stats, indent=2)
+    print(text)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(text + "\n")
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from flowplan_jax.data.plot import plot_scenes
+
+    ds = _load(args)
+    batch = ds.split(args.split)
+    if len(batch) == 0:
+        print(f"split {args.split} is empty", file=sys.stderr)
+        return 1
+    rng = np.random.default_rng(args.seed)
+    indices = sorted(rng.choice(len(batch), size=min(args.num, len(batch)), replace=False))
+    out = plot_scenes(batch, [int(i) for i in indices], args.out, data_dir=_data_arg(args.data))
+    print(f"wrote {out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m flowplan_jax.data", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in ("stats", "plot"):
+        p = sub.add_parser(name)
+        p.add_argument("--data", default=None, help="CommonRoad folder, or 'synthetic'")
+        p.add_argument("--max-files", type=int, default=None, help="load a slice of the folder")
+        p.add_argument("--split-seed", type=int, default=0)
+        p.add_argument("--no-cache", action="store_true")
+        if name == "stats":
+            p.add_argument("--json", default=None, help="also write the figures here")
+        else:
+            p.add_argument("--out", required=True, help="PNG path")
+            p.add_argument("--num", type=int, default=6)
+            p.add_argument("--seed", type=int, default=0)
+            p.add_argument("--split", default="test", choices=SPLITS)
+    args = parser.parse_args(argv)
+    return _stats(args) if args.command == "stats" else _plot(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
