@@ -387,7 +387,7 @@ def init_vae(config: VAEConfig, norm: Normalizer, *, key: jax.Array) -> VAEModel
     """Fresh parameters and batch statistics."""
     x = jnp.zeros((2, config.horizon, 2), jnp.float32)
     c = jnp.zeros((2, config.history, 3), jnp.float32)
-    variables = CVAE(config).init(key, x, c, False)
+    variables = jax.jit(lambda k: CVAE(config).init(k, x, c, False))(key)
     return VAEModel(variables["params"], variables["batch_stats"], norm, config)
 
 
@@ -471,8 +471,8 @@ def load_vae(directory: str | Path) -> VAEModel:
         if not p.is_file():
             raise ValueError(f"load_vae: missing {p}")
     config = VAEConfig.from_dict(json.loads(cfg_path.read_text()))
-    template = init_vae(config, compute_normalizer(np.zeros((1, 1, 2)), np.zeros((1, 1, 3))),
-                        key=jax.random.PRNGKey(0))
+    norm0 = compute_normalizer(np.zeros((1, 1, 2)), np.zeros((1, 1, 3)))
+    template = jax.eval_shape(lambda k: init_vae(config, norm0, key=k), jax.random.PRNGKey(0))
     target = {"params": template.params, "batch_stats": template.batch_stats,
               "norm": template.norm}
     flat, treedef = jax.tree_util.tree_flatten_with_path(target)

@@ -1,0 +1,285 @@
+"""Tests of the conditional sigma-VAE (flowplan_jax.models.vae)."""
+
+from __future__ import annotations
+
+import math
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from flowplan_jax.dynamics import BicycleConfig
+from flowplan_jax.models import vae as V
+from flowplan_jax.types import Trajectory
+
+SMALL = {"conv_channels": (4, 4, 4), "kernel_size": 3, "hidden": 16}
+T, H = 20, 20
+
+
+def _arrays(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    x = (rng.normal(size=(n, T, 2)) * [1.0, 0.05]).astype(np.float32)
+    c = np.concatenate(
+        [rng.normal(size=(n, H, 2)) * [1.0, 0.05], 10.0 + 3.0 * rng.normal(size=(n, H, 1))], -1
+    ).astype(np.float32)
+    return x, c
+
+
+@pytest.fixture(scope="module")
+def data():
+    return _arrays(32)
+
+
+@pytest.fixture(scope="module")
+def norm(data):
+    return V.compute_normalizer(*data)
+
+
+@pytest.fixture(scope="module")
+def model(norm):
+    return V.init_vae(V.VAEConfig(latent_dim=5, **SMALL), norm, key=jax.random.PRNGKey(0))
+
+
+def test_normalizer_matches_numpy(data, norm):
+    x, c = data
+    np.testing.assert_allclose(norm.x_mean, x.reshape(-1, 2).mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(norm.x_std, x.reshape(-1, 2).std(0), rtol=1e-5)
+    np.testing.assert_allclose(norm.c_mean, c.reshape(-1, 3).mean(0), rtol=1e-5)
+    np.testing.assert_allclose(norm.c_std, c.reshape(-1, 3).std(0), rtol=1e-5)
+    const = V.compute_normalizer(np.ones((3, T, 2)), np.ones((3, H, 3)))
+    assert np.all(np.asarray(const.x_std) > 0) and np.all(np.asarray(const.c_std) > 0)
+    with pytest.raises(ValueError, match="non-finite"):
+        V.compute_normalizer(np.full((3, T, 2), np.nan), c[:3])
+
+
+def test_vae_context_channels():
+    rng = np.random.default_rng(1)
+    hc = rng.normal(size=(4, H, 2)).astype(np.float32)
+    speed = rng.uniform(0, 20, size=(4, H + 1)).astype(np.float32)
+    zeros = np.zeros((4, H + 1), np.float32)
+    hist = Trajectory(zeros, zeros, zeros, speed, zeros, zeros)
+
+    class _S:  # only the two fields vae_context reads
+        history_controls = hc
+        history = hist
+
+    ctx = np.asarray(V.vae_context(_S()))
+    assert ctx.shape == (4, H, 3)
+    np.testing.assert_array_equal(ctx[..., :2], hc)
+    np.testing.assert_array_equal(ctx[..., 2], speed[:, 1:])
+    np.testing.assert_array_equal(ctx[:, -1, 2], speed[:, -1])  # the current speed is last
+
+    class _Bad:
+        history_controls = hc
+        history = Trajectory(zeros[:, :5], zeros, zeros, speed[:, :5], zeros, zeros)
+
+    with pytest.raises(ValueError, match="history.speed"):
+        V.vae_context(_Bad())
+
+
+@pytest.mark.parametrize("latent_dim", [3, 5, 8, 16, 32])
+def test_shapes_every_latent_dim(latent_dim, data, norm):
+    """Abstract evaluation (no compile) of init, encode, decode, sampling and the loss."""
+    x, c = data
+    cfg = V.VAEConfig(latent_dim=latent_dim, **SMALL)
+    m = jax.eval_shape(lambda k: V.init_vae(cfg, norm, key=k), jax.random.PRNGKey(0))
+    f32 = jnp.float32
+    mean, log_std = jax.eval_shape(V.encode, m, x[:7], c[:7])
+    assert mean.shape == log_std.shape == (7, latent_dim) and mean.dtype == f32
+    assert jax.eval_shape(V.encode, m, x[0], c[0])[0].shape == (latent_dim,)
+    z = jax.ShapeDtypeStruct((7, latent_dim), f32)
+    assert jax.eval_shape(V.decode, m, z, c[:7]).shape == (7, T, 2)
+    z1 = jax.ShapeDtypeStruct((latent_dim,), f32)
+    assert jax.eval_shape(V.decode, m, z1, c[0]).shape == (T, 2)
+    zz, ctrl = jax.eval_shape(lambda mm, k: V.sample_controls(mm, c[0], 6, key=k), m,
+                              jax.random.PRNGKey(1))
+    assert zz.shape == (6, latent_dim) and ctrl.shape == (6, T, 2)
+    loss, (stats, metrics) = jax.eval_shape(
+        lambda mm, k: V.sigma_vae_loss(mm.params, mm.batch_stats, norm, x, c, cfg, key=k),
+        m, jax.random.PRNGKey(1))
+    assert loss.shape == () and metrics["kl_per_dim"].shape == (latent_dim,)
+    assert jax.tree.structure(stats) == jax.tree.structure(m.batch_stats)
+
+
+def test_largest_latent_dim_runs(data, norm):
+    x, c = data
+    cfg = V.VAEConfig(latent_dim=32, **SMALL)
+    m = V.init_vae(cfg, norm, key=jax.random.PRNGKey(32))
+    loss, (_, metrics) = jax.jit(
+        lambda mm: V.sigma_vae_loss(mm.params, mm.batch_stats, norm, x, c, cfg,
+                                    key=jax.random.PRNGKey(1)))(m)
+    assert np.isfinite(loss) and metrics["kl_per_dim"].shape == (32,)
+    mean, _ = jax.jit(V.encode)(m, x, c)
+    out = jax.jit(V.decode)(m, mean, c)
+    assert out.shape == (32, T, 2) and np.all(np.isfinite(out))
+
+
+def test_bad_shapes_raise(model, data):
+    x, c = data
+    with pytest.raises(ValueError, match="z: expected shape"):
+        V.decode(model, jnp.zeros((4, 3)), c[:4])
+    with pytest.raises(ValueError, match="context: expected shape"):
+        V.decode(model, jnp.zeros((4, 5)), c[:4, :10])
+    with pytest.raises(ValueError, match="batch shape"):
+        V.decode(model, jnp.zeros((3, 5)), c[:4])
+    with pytest.raises(ValueError, match="controls: expected shape"):
+        V.encode(model, x[:4, :, :1], c[:4])
+    with pytest.raises(ValueError, match="latent_dim"):
+        V.VAEConfig(latent_dim=0)
+
+
+def test_decoder_stays_inside_bounds(model, data):
+    _, c = data
+    bic = BicycleConfig(min_accel=-5.0, max_accel=2.0, max_steer=0.3)
+    cfg = V.VAEConfig.from_bicycle(bic, latent_dim=5, **SMALL)
+    m = model.replace(config=cfg)  # the bounds are static: same parameters
+    # Blow up the output layer so the tanh saturates at both ends.
+    params = jax.tree.map(lambda p: p * 50.0, m.params)
+    m = m.replace(params=params)
+    z = 30.0 * jax.random.normal(jax.random.PRNGKey(2), (32, 5))
+    out = np.asarray(jax.jit(V.decode)(m, z, c))
+    assert np.all(np.isfinite(out))
+    assert out[..., 0].min() >= bic.min_accel and out[..., 0].max() <= bic.max_accel
+    assert np.abs(out[..., 1]).max() <= bic.max_steer
+    # The saturation really is reached (else the test could not fail).
+    assert out[..., 0].min() < bic.min_accel + 0.5 and out[..., 0].max() > bic.max_accel - 0.5
+
+
+def test_squash_maps_zero_to_training_mean(norm):
+    cfg = V.VAEConfig(**SMALL)
+    out = np.asarray(V.squash(jnp.zeros((T, 2)), norm, cfg))
+    np.testing.assert_allclose(out, np.broadcast_to(np.asarray(norm.x_mean), (T, 2)),
+                               rtol=1e-5, atol=1e-6)
+
+
+def test_batchnorm_train_vs_eval(model, norm, data):
+    x, c = data
+    cfg = model.config
+    module = V.CVAE(cfg)
+    x_n = (x - np.asarray(norm.x_mean)) / np.asarray(norm.x_std)
+    c_n = (c - np.asarray(norm.c_mean)) / np.asarray(norm.c_std)
+    x_alt = x_n.copy()
+    x_alt[1:] = 3.0 * x_alt[1:] + 1.0  # change every example except the first
+    c_alt = c_n.copy()
+    c_alt[1:] = 2.0 * c_alt[1:] - 0.5
+
+    def run(xn, cn, train):
+        if train:
+            (mean, _), upd = module.apply(model.variables, xn, cn, True, method=V.CVAE.encode,
+                                          mutable=["batch_stats"])
+            return np.asarray(mean), upd["batch_stats"]
+        mean, _ = module.apply(model.variables, xn, cn, False, method=V.CVAE.encode)
+        return np.asarray(mean), None
+
+    eval_a, _ = run(x_n, c_n, False)
+    eval_b, _ = run(x_alt, c_alt, False)
+    np.testing.assert_allclose(eval_a[0], eval_b[0], rtol=1e-5, atol=1e-6)  # per example
+    train_a, stats_a = run(x_n, c_n, True)
+    train_b, _ = run(x_alt, c_alt, True)
+    assert np.max(np.abs(train_a[0] - train_b[0])) > 1e-3  # batch statistics in train mode
+    assert np.max(np.abs(train_a[0] - eval_a[0])) > 1e-3
+    # Running averages move by (1 - momentum) toward the batch statistics.
+    old = jax.tree.leaves(model.batch_stats)
+    new = jax.tree.leaves(stats_a)
+    assert any(np.max(np.abs(np.asarray(a) - np.asarray(b))) > 1e-4 for a, b in zip(old, new,
+                                                                                   strict=True))
+    # The first BatchNorm's batch mean is the mean of its conv output: check the update rule.
+    conv = model.params["encoder"]["_ConvStack_0"]["Conv_0"]
+    hist = np.concatenate([c_n, np.zeros((32, H, 1), np.float32)], -1)
+    fut = np.concatenate([x_n, np.zeros((32, T, 1)), np.ones((32, T, 1))], -1)
+    seq = np.concatenate([hist, fut], 1).astype(np.float64)
+    kern, bias = np.asarray(conv["kernel"], np.float64), np.asarray(conv["bias"], np.float64)
+    pad = np.pad(seq, ((0, 0), (1, 1), (0, 0)))
+    y = sum(pad[:, k:k + H + T] @ kern[k] for k in range(3)) + bias
+    old_mean = np.asarray(model.batch_stats["encoder"]["_ConvStack_0"]["BatchNorm_0"]["mean"])
+    new_mean = np.asarray(stats_a["encoder"]["_ConvStack_0"]["BatchNorm_0"]["mean"])
+    expected = cfg.bn_momentum * old_mean + (1 - cfg.bn_momentum) * y.mean((0, 1))
+    np.testing.assert_allclose(new_mean, expected, rtol=1e-4, atol=1e-5)
+    # The loss in eval mode leaves the batch statistics untouched.
+    _, (stats_eval, _) = jax.jit(
+        lambda m: V.sigma_vae_loss(m.params, m.batch_stats, norm, x, c, cfg,
+                                   key=jax.random.PRNGKey(0), train=False))(model)
+    chex.assert_trees_all_equal(stats_eval, model.batch_stats)
+
+
+def test_loss_matches_float64_reference(model, norm, data):
+    x, c = data
+    cfg = model.config
+    key = jax.random.PRNGKey(7)
+    loss, (_, met) = jax.jit(
+        lambda m: V.sigma_vae_loss(m.params, m.batch_stats, norm, x, c, cfg, key=key,
+                                   train=False))(model)
+    # Reference: same network outputs, the formula in numpy float64.
+    mean, log_std = V.encode(model, x, c)
+    eps = np.asarray(jax.random.normal(key, mean.shape), np.float64)
+    z = np.asarray(mean, np.float64) + np.exp(np.asarray(log_std, np.float64)) * eps
+    x_hat = np.asarray(V.decode(model, jnp.asarray(z, jnp.float32), c), np.float64)
+    xm, xs = np.asarray(norm.x_mean, np.float64), np.asarray(norm.x_std, np.float64)
+    xn, xhn = (x - xm) / xs, (x_hat - xm) / xs
+    mse = np.mean((xn - xhn) ** 2)
+    ls = 0.5 * np.log(mse)
+    ls = -6.0 + np.log1p(np.exp(ls + 6.0))
+    nll = np.sum(0.5 * (xn - xhn) ** 2 / np.exp(2 * ls) + ls + 0.5 * math.log(2 * math.pi),
+                 axis=(1, 2))
+    mu, lsd = np.asarray(mean, np.float64), np.asarray(log_std, np.float64)
+    kl = np.sum(0.5 * (mu**2 + np.exp(2 * lsd) - 1 - 2 * lsd), -1)
+    np.testing.assert_allclose(float(loss), np.mean(nll + kl), rtol=1e-4)
+    np.testing.assert_allclose(float(met["kl"]), np.mean(kl), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(float(met["mse"]), mse, rtol=1e-4)
+    # Summed over the T*2 dimensions, not averaged: the NLL scales with them.
+    assert float(met["nll"]) == pytest.approx(np.mean(nll), rel=1e-4)
+
+
+def test_loss_gradients_finite_for_extreme_inputs(model, norm, data):
+    x, c = data
+    cfg = model.config
+
+    def f(params, xx, cc):
+        return V.sigma_vae_loss(params, model.batch_stats, norm, xx, cc, cfg,
+                                key=jax.random.PRNGKey(0))[0]
+
+    vg = jax.jit(jax.value_and_grad(f))
+    x_big = np.clip(x * 1e3, -1e4, 1e4)  # far outside the bounds
+    for xx, cc in ((x, c), (x_big, c * 100.0), (np.zeros_like(x) + np.asarray(norm.x_mean), c)):
+        val, g = vg(model.params, jnp.asarray(xx), jnp.asarray(cc))
+        assert np.isfinite(val)
+        assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(g))
+    # Decoder gradient w.r.t. z (the flow's training signal) is finite and non-zero.
+    gz = jax.grad(lambda z: jnp.sum(V.decode(model, z, c[0])))(jnp.zeros(5))
+    assert np.all(np.isfinite(gz)) and np.any(np.abs(gz) > 0)
+
+
+def test_decode_jit_vmap_1024(model, data):
+    _, c = data
+    z = jax.random.normal(jax.random.PRNGKey(4), (1024, 5))
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def many(m, zz, ctx):
+        return jax.vmap(lambda zi: V.decode(m, zi, ctx))(zz)
+
+    out = many(model, z, c[0])
+    assert out.shape == (1024, T, 2)
+    out2 = many(model, z * 0.5, c[1])  # no retrace for new values
+    assert out2.shape == (1024, T, 2)
+    ref = np.stack([np.asarray(V.decode(model, z[i], c[0])) for i in range(0, 1024, 256)])
+    np.testing.assert_allclose(np.asarray(out)[::256], ref, rtol=1e-5, atol=1e-6)
+    # vmap over scenes as well as latents.
+    both = jax.jit(jax.vmap(lambda zi, ci: V.decode(model, zi, ci)))(z[:32], c)
+    np.testing.assert_allclose(both, V.decode(model, z[:32], c), rtol=1e-5, atol=1e-6)
+
+
+def test_save_load_round_trip(model, data, tmp_path):
+    _, c = data
+    V.save_vae(model, tmp_path / "m")
+    loaded = V.load_vae(tmp_path / "m")
+    assert loaded.config == model.config
+    chex.assert_trees_all_equal(loaded.params, model.params)
+    chex.assert_trees_all_equal(loaded.batch_stats, model.batch_stats)
+    chex.assert_trees_all_equal(loaded.norm, model.norm)
+    z = jnp.ones((3, 5))
+    np.testing.assert_array_equal(V.decode(loaded, z, c[:3]), V.decode(model, z, c[:3]))
+    with pytest.raises(ValueError, match="missing"):
+        V.load_vae(tmp_path / "nothing")
