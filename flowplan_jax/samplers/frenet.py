@@ -1,0 +1,285 @@
+"""Polynomial Frenet trajectory sampler (Werling et al. 2010), the paper's baseline.
+
+Each sample is a triple (d_target, speed_offset, duration) = (D, dV, tau):
+
+- lateral, quintic in time: d(t) from the current (d0, d'0, d''0) to (D, 0, 0) at t = tau,
+  then held at D;
+- longitudinal, quartic in time: s(t) from (s0, s'0, s''0) to speed V = max(v0 + dV, 0)
+  and zero acceleration at t = tau, then constant speed V.
+
+Both polynomials have closed-form coefficients (the 3x3 / 2x2 boundary systems are solved
+explicitly). For t > tau the held continuation matches the polynomial's value, first and
+second derivative at tau, so evaluating the polynomial at min(t, tau) (plus V (t - tau) for
+s) is exact.
+
+Frenet <-> Cartesian (reference point r(s), heading theta_r, curvature kappa_r of the
+centerline at s from `geometry.frenet_to_cartesian`; kappa_r' = 0 there (piecewise-constant
+curvature); q = 1 - kappa_r d, clamped >= 0.1 as a guard inside tight bends). The offset is
+applied along the normal n of the smoothed (interpolated) heading theta_r rather than the
+polyline segment's, so samples stay continuous across polyline vertices; the current
+position's (s, d) from `geometry.project_to_centerline` is refined by a few fixed-point steps
+to this frame. Up to the polyline's discretisation (t vs the segment direction):
+
+    p = r(s) + d n(s),           p' = s' q t + d' n
+    v = |p'| = sqrt((s' q)^2 + d'^2),   heading = theta_r + atan2(d', s' q)
+    p'' = A_t t + A_n n,   A_t = s'' q - 2 kappa_r s' d',   A_n = kappa_r s'^2 q + d''
+    acceleration = A_t cos(dth) + A_n sin(dth),   curvature = (A_n cos(dth) - A_t sin(dth)) / v^2
+
+with dth = heading - theta_r; the initial Frenet state solves the same equations for the
+current ego state (x, y, heading, v, a, kappa) of `scene.history` (its last step). Step 0 of
+every sample is therefore the current state (up to float32 round-off). Samples are taken at
+t_k = k dt, k = 0..T: acceleration and curvature are the instantaneous values at t_k (not
+clipped to the bicycle's bounds: the planner's costs judge them). A curvature is 0 where
+v < ~0.1 m/s (heading is undefined at rest: it then follows the centerline).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from flowplan_jax import geometry
+from flowplan_jax.dynamics import BicycleConfig, InverseConfig, invert_bicycle
+from flowplan_jax.types import DT, HORIZON_STEPS, Scene, Trajectory
+
+_BICYCLE = BicycleConfig()
+_FRAME_ITERATIONS = 3
+_INVERSE = InverseConfig()
+
+__all__ = [
+    "FrenetConfig",
+    "frenet_controls",
+    "frenet_grid",
+    "frenet_grid_params",
+    "frenet_random",
+    "frenet_random_params",
+    "frenet_trajectories",
+    "initial_frenet_state",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class FrenetConfig:
+    """Static sampler parameters.
+
+    Attributes:
+      lateral_offsets: grid of target lateral offsets D from the centerline (m, left > 0).
+      speed_offsets: grid of target speeds RELATIVE to the current speed v0 (m/s):
+        V = max(v0 + dV, 0).
+      durations: grid of manoeuvre durations tau (s); tau beyond the horizon is allowed
+        (the manoeuvre is then still under way at the horizon's end).
+      lateral_range, speed_offset_range, duration_range: (low, high) uniform ranges of the
+        random mode (same units).
+      horizon: T, steps after the current one; dt: step (s).
+
+    The grid has N = len(lateral_offsets) * len(speed_offsets) * len(durations) samples
+    (100 for the defaults), ordered lateral-major, duration-minor.
+    """
+
+    lateral_offsets: tuple[float, ...] = (-3.0, -1.5, 0.0, 1.5, 3.0)
+    speed_offsets: tuple[float, ...] = (-4.0, -2.0, 0.0, 2.0, 4.0)
+    durations: tuple[float, ...] = (1.0, 1.5, 2.0, 3.0)
+    lateral_range: tuple[float, float] = (-3.5, 3.5)
+    speed_offset_range: tuple[float, float] = (-6.0, 4.0)
+    duration_range: tuple[float, float] = (0.8, 3.0)
+    horizon: int = HORIZON_STEPS
+    dt: float = DT
+
+    def __post_init__(self) -> None:
+        for name in ("lateral_offsets", "speed_offsets", "durations"):
+            value = getattr(self, name)
+            if not isinstance(value, tuple) or len(value) == 0:
+                raise ValueError(f"FrenetConfig.{name}: expected a non-empty tuple, got {value}")
+        if min(self.durations) <= 0:
+            raise ValueError(f"FrenetConfig.durations: must be positive, got {self.durations}")
+        for name in ("lateral_range", "speed_offset_range", "duration_range"):
+            lo, hi = getattr(self, name)
+            if not lo <= hi:
+                raise ValueError(f"FrenetConfig.{name}: need low <= high, got {(lo, hi)}")
+        if self.duration_range[0] <= 0:
+            raise ValueError(
+                f"FrenetConfig.duration_range: must be positive, got {self.duration_range}"
+            )
+        if self.horizon < 1 or self.dt <= 0:
+            raise ValueError(
+                f"FrenetConfig: need horizon >= 1 and dt > 0, got {self.horizon}, {self.dt}"
+            )
+
+    @property
+    def grid_size(self) -> int:
+        return len(self.lateral_offsets) * len(self.speed_offsets) * len(self.durations)
+
+
+def frenet_grid_params(config: FrenetConfig = FrenetConfig()) -> jnp.ndarray:
+    """The grid's `(N, 3)` samples (D m, dV m/s, tau s), lateral-major, duration-minor."""
+    rows = itertools.product(config.lateral_offsets, config.speed_offsets, config.durations)
+    return jnp.asarray(np.array(list(rows), np.float32))
+
+
+def frenet_random_params(
+    n: int, *, key: jax.Array, config: FrenetConfig = FrenetConfig()
+) -> jnp.ndarray:
+    """`(n, 3)` samples drawn uniformly from the config's random-mode ranges."""
+    lo = jnp.array(
+        [config.lateral_range[0], config.speed_offset_range[0], config.duration_range[0]],
+        jnp.float32,
+    )
+    hi = jnp.array(
+        [config.lateral_range[1], config.speed_offset_range[1], config.duration_range[1]],
+        jnp.float32,
+    )
+    return lo + (hi - lo) * jax.random.uniform(key, (n, 3), jnp.float32)
+
+
+def _frame(s: jnp.ndarray, d: jnp.ndarray, scene: Scene):
+    """Smooth Frenet frame: position r(s) + d n(theta_r(s)), theta_r, kappa_r, q."""
+    r, theta_r, kappa_r = geometry.frenet_to_cartesian(
+        s, jnp.zeros_like(s), scene.centerline, scene.centerline_mask
+    )
+    normal = jnp.stack([-jnp.sin(theta_r), jnp.cos(theta_r)], axis=-1)
+    xy = r + d[..., None] * normal
+    q = jnp.maximum(1.0 - kappa_r * d, 0.1)
+    return xy, theta_r, kappa_r, q
+
+
+def initial_frenet_state(scene: Scene) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Frenet state of the current ego state (last step of `scene.history`).
+
+    Returns:
+      `(3,)` (s, s', s'') and `(3,)` (d, d', d'') in m, m/s, m/s^2 (time derivatives).
+    """
+    h = scene.history
+    x, y, th, v, a, k = (h.stack()[..., -1, i] for i in range(6))
+    v = jnp.maximum(v, 0.0)
+    p = jnp.stack([x, y], -1)
+    s, d = geometry.project_to_centerline(p, scene.centerline, scene.centerline_mask)
+    # Refine (s, d) in the smooth frame (its normal is the interpolated one, not the
+    # segment's), so that the sample's step 0 maps back exactly onto the current position.
+    for _ in range(_FRAME_ITERATIONS):
+        xy, theta_r, _, q = _frame(s, d, scene)
+        err = p - xy
+        tangent = jnp.stack([jnp.cos(theta_r), jnp.sin(theta_r)], -1)
+        normal = jnp.stack([-jnp.sin(theta_r), jnp.cos(theta_r)], -1)
+        s = s + jnp.sum(err * tangent, -1) / q
+        d = d + jnp.sum(err * normal, -1)
+    _, theta_r, kappa_r, q = _frame(s, d, scene)
+    dth = th - theta_r
+    c, sn = jnp.cos(dth), jnp.sin(dth)
+    s_dot = v * c / q
+    d_dot = v * sn
+    a_t = a * c - v * v * k * sn  # world acceleration on the centerline tangent / normal
+    a_n = a * sn + v * v * k * c
+    s_ddot = (a_t + 2.0 * kappa_r * s_dot * d_dot) / q
+    d_ddot = a_n - kappa_r * s_dot * s_dot * q
+    return jnp.stack([s, s_dot, s_ddot]), jnp.stack([d, d_dot, d_ddot])
+
+
+def _quintic(d0: jnp.ndarray, target: jnp.ndarray, tau: jnp.ndarray, t: jnp.ndarray):
+    """d(t), d'(t), d''(t) `(T+1,)` of the quintic (d0 (3,)) -> (target, 0, 0) at tau."""
+    p0, v0, a0 = d0[0], d0[1], d0[2]
+    c0, c1, c2 = p0, v0, 0.5 * a0
+    # Residuals the cubic-quintic part must absorb at tau (value, slope, curvature).
+    h = target - (c0 + c1 * tau + c2 * tau**2)
+    g = -(c1 + 2.0 * c2 * tau)
+    f = -2.0 * c2
+    c3 = (10.0 * h - 4.0 * g * tau + 0.5 * f * tau**2) / tau**3
+    c4 = (-15.0 * h + 7.0 * g * tau - f * tau**2) / tau**4
+    c5 = (6.0 * h - 3.0 * g * tau + 0.5 * f * tau**2) / tau**5
+    u = jnp.minimum(t, tau)
+    pos = c0 + u * (c1 + u * (c2 + u * (c3 + u * (c4 + u * c5))))
+    vel = c1 + u * (2 * c2 + u * (3 * c3 + u * (4 * c4 + u * 5 * c5)))
+    acc = 2 * c2 + u * (6 * c3 + u * (12 * c4 + u * 20 * c5))
+    return pos, vel, acc
+
+
+def _quartic(s0: jnp.ndarray, speed: jnp.ndarray, tau: jnp.ndarray, t: jnp.ndarray):
+    """s(t), s'(t), s''(t) `(T+1,)` of the quartic (s0 (3,)) -> speed, 0 accel at tau."""
+    p0, v0, a0 = s0[0], s0[1], s0[2]
+    c0, c1, c2 = p0, v0, 0.5 * a0
+    g = speed - (c1 + 2.0 * c2 * tau)
+    f = -2.0 * c2
+    # 3 c3 tau^2 + 4 c4 tau^3 = g and 6 c3 tau + 12 c4 tau^2 = f:
+    c4 = (f * tau - 2.0 * g) / (4.0 * tau**3)
+    c3 = (3.0 * g - f * tau) / (3.0 * tau**2)
+    u = jnp.minimum(t, tau)
+    pos = c0 + u * (c1 + u * (c2 + u * (c3 + u * c4))) + speed * (t - u)
+    vel = c1 + u * (2 * c2 + u * (3 * c3 + u * 4 * c4))
+    acc = 2 * c2 + u * (6 * c3 + u * 12 * c4)
+    return pos, vel, acc
+
+
+def frenet_trajectories(
+    scene: Scene, params: jnp.ndarray, config: FrenetConfig = FrenetConfig()
+) -> Trajectory:
+    """Trajectories `(N, T+1)` for samples `params (N, 3)` = (D m, dV m/s, tau s).
+
+    `scene` is one unbatched Scene (vmap over scenes). See the module docstring for the
+    polynomials and the Frenet -> Cartesian map.
+    """
+    params = jnp.asarray(params, jnp.float32)
+    if params.ndim != 2 or params.shape[-1] != 3:
+        raise ValueError(f"params: expected shape (N, 3) (D, dV, tau), got {params.shape}")
+    s_init, d_init = initial_frenet_state(scene)
+    v0 = jnp.maximum(scene.history.speed[..., -1], 0.0)
+    t = jnp.arange(config.horizon + 1, dtype=jnp.float32) * config.dt
+
+    def one(p: jnp.ndarray) -> Trajectory:
+        target_d, dv, tau = p[0], p[1], jnp.maximum(p[2], 1e-3)
+        speed = jnp.maximum(v0 + dv, 0.0)
+        s, s_dot, s_ddot = _quartic(s_init, speed, tau, t)
+        d, d_dot, d_ddot = _quintic(d_init, target_d, tau, t)
+        xy, theta_r, kappa_r, q = _frame(s, d, scene)
+        long_v = s_dot * q
+        v2 = long_v * long_v + d_dot * d_dot
+        v = jnp.sqrt(v2 + 1e-12)
+        dth = jnp.arctan2(d_dot, long_v)
+        a_t = s_ddot * q - 2.0 * kappa_r * s_dot * d_dot
+        a_n = kappa_r * s_dot * s_dot * q + d_ddot
+        c, sn = jnp.cos(dth), jnp.sin(dth)
+        moving = v2 > 1e-2
+        curvature = jnp.where(moving, (a_n * c - a_t * sn) / jnp.where(moving, v2, 1.0), 0.0)
+        return Trajectory(
+            x=xy[:, 0],
+            y=xy[:, 1],
+            heading=theta_r + dth,
+            speed=jnp.where(v2 > 1e-10, v, 0.0),
+            acceleration=a_t * c + a_n * sn,
+            curvature=curvature,
+        )
+
+    return jax.vmap(one)(params)
+
+
+def frenet_grid(scene: Scene, config: FrenetConfig = FrenetConfig()) -> Trajectory:
+    """The grid's trajectories `(N, T+1)`, N = `config.grid_size`, in `frenet_grid_params`
+    order."""
+    return frenet_trajectories(scene, frenet_grid_params(config), config)
+
+
+def frenet_random(
+    scene: Scene, n: int, *, key: jax.Array, config: FrenetConfig = FrenetConfig()
+) -> Trajectory:
+    """`n` trajectories `(n, T+1)` with (D, dV, tau) uniform in the config's ranges.
+
+    jit with `jax.jit(frenet_random, static_argnums=1, static_argnames="config")`.
+    """
+    return frenet_trajectories(scene, frenet_random_params(n, key=key, config=config), config)
+
+
+def frenet_controls(
+    traj: Trajectory,
+    bicycle: BicycleConfig = _BICYCLE,
+    inverse: InverseConfig = _INVERSE,
+) -> jnp.ndarray:
+    """Bicycle controls `(N, T, 2)` (accel m/s^2, steer rad) that re-roll the samples.
+
+    `dynamics.invert_bicycle` on x, y, heading, speed; the controls are clipped to the
+    bicycle's bounds, so a sample beyond them re-rolls only approximately.
+    `rollout_bicycle(initial_state_from(traj, 0), frenet_controls(traj))` is a dynamically
+    feasible version of the samples.
+    """
+    return invert_bicycle(traj, bicycle, inverse)

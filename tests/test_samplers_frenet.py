@@ -1,0 +1,239 @@
+"""Tests for `flowplan_jax.samplers.frenet` (polynomial Frenet baseline)."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from flowplan_jax.dynamics import initial_state_from, rollout_bicycle
+from flowplan_jax.samplers import frenet
+from flowplan_jax.samplers.frenet import (
+    FrenetConfig,
+    frenet_controls,
+    frenet_grid,
+    frenet_grid_params,
+    frenet_random,
+    frenet_random_params,
+    frenet_trajectories,
+    initial_frenet_state,
+)
+from flowplan_jax.types import DT, Scene, Trajectory
+
+T, A, K, P, H = 20, 2, 3, 64, 20
+CFG = FrenetConfig()
+
+# Compiled once per module (eager op-by-op dispatch is slow on a shared CPU).
+grid_jit = jax.jit(frenet_grid, static_argnames="config")
+trajectories_jit = jax.jit(frenet_trajectories, static_argnames="config")
+# The documented jit usage; every test calls it with n = 16, so it must trace only once.
+random_jit = jax.jit(
+    chex.assert_max_traces(frenet_random, n=1), static_argnums=1, static_argnames="config"
+)
+initial_jit = jax.jit(initial_frenet_state)
+
+
+def make_scene(current=(0, 0, 0, 10.0, 0, 0), centerline=None) -> Scene:
+    hist = np.zeros((H + 1, 6), np.float32)
+    hist[-1] = current
+    if centerline is None:
+        centerline = np.stack([np.linspace(-20, 100, P), np.zeros(P)], -1)
+    zeros_t = Trajectory.from_stacked(np.zeros((T + 1, 6), np.float32))
+    scene = Scene(
+        history=Trajectory.from_stacked(hist),
+        history_controls=np.zeros((H, 2), np.float32),
+        ego_size=np.array([4.8, 1.9], np.float32),
+        centerline=np.asarray(centerline, np.float32),
+        centerline_mask=np.ones(len(centerline), bool),
+        actor_state=np.zeros((A, 4), np.float32),
+        actor_size=np.zeros((A, 2), np.float32),
+        actor_mask=np.zeros(A, bool),
+        predictions=np.zeros((A, K, T, 3), np.float32),
+        prediction_probs=np.zeros((A, K), np.float32),
+        actor_future=np.zeros((A, T, 3), np.float32),
+        actor_future_mask=np.zeros((A, T), bool),
+        expert=zeros_t,
+        expert_controls=np.zeros((T, 2), np.float32),
+    )
+    scene.validate()
+    return scene
+
+
+def arc_centerline(radius=60.0, y0=-1.0, num_points=P):
+    """A left-turning arc starting at (-20, y0) heading +x, `num_points` over 120 m."""
+    phi = np.linspace(0, 120.0 / radius, num_points)
+    return np.stack([-20 + radius * np.sin(phi), y0 + radius * (1 - np.cos(phi))], -1)
+
+
+def _poly_reference(conditions, tau, t):
+    """float64 reference: solve the boundary rows [(order, time, value)] for the coefficients,
+    evaluate value/1st/2nd derivative at min(t, tau) and continue the held state beyond."""
+    deg = len(conditions) - 1
+    rows, rhs = [], []
+    for order, at, value in conditions:
+        row = [0.0] * (deg + 1)
+        for k in range(order, deg + 1):
+            row[k] = np.prod(range(k - order + 1, k + 1)) * at ** (k - order)
+        rows.append(row)
+        rhs.append(value)
+    c = np.polynomial.Polynomial(np.linalg.solve(np.array(rows), np.array(rhs)))
+    u = np.minimum(t, tau)
+    return c(u) + c.deriv()(tau) * (t - u), c.deriv()(u), c.deriv(2)(u)
+
+
+def test_polynomial_boundary_conditions():
+    t = np.linspace(0, 3.0, 31)
+    d0 = np.array([0.7, -0.4, 0.9])
+    for tau in (1.0, 1.7, 3.0):
+        got = frenet._quintic(jnp.asarray(d0), jnp.float32(-2.5), jnp.float32(tau), t)
+        conds = [(0, 0, d0[0]), (1, 0, d0[1]), (2, 0, d0[2]), (0, tau, -2.5), (1, tau, 0),
+                 (2, tau, 0)]
+        for g, r in zip(got, _poly_reference(conds, tau, t), strict=True):
+            np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose([got[0][0], got[1][0], got[2][0]], d0, atol=1e-6)
+        after = t >= tau - 1e-6
+        np.testing.assert_allclose(got[0][after], -2.5, atol=1e-4)
+        np.testing.assert_allclose(got[1][after], 0.0, atol=1e-4)
+        np.testing.assert_allclose(got[2][after], 0.0, atol=1e-3)
+    s0 = np.array([3.0, 8.0, -1.5])
+    for tau in (1.0, 2.5):
+        got = frenet._quartic(jnp.asarray(s0), jnp.float32(12.0), jnp.float32(tau), t)
+        conds = [(0, 0, s0[0]), (1, 0, s0[1]), (2, 0, s0[2]), (1, tau, 12.0), (2, tau, 0)]
+        for g, r in zip(got, _poly_reference(conds, tau, t), strict=True):
+            np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-4)
+        after = t >= tau - 1e-6
+        np.testing.assert_allclose(got[1][after], 12.0, atol=1e-4)
+        np.testing.assert_allclose(got[2][after], 0.0, atol=1e-3)
+        # Constant speed after tau.
+        np.testing.assert_allclose(np.diff(got[0][after]), 12.0 * 0.1, atol=1e-4)
+
+
+def test_initial_frenet_state_on_straight_road():
+    # Centerline y = -1; ego at the origin heading 0.2 rad, speed 10, accel 1, curvature 0.01.
+    cl = np.stack([np.linspace(-20, 100, P), np.full(P, -1.0)], -1)
+    scene = make_scene((0, 0, 0.2, 10.0, 1.0, 0.01), centerline=cl)
+    s, d = initial_jit(scene)
+    v, a, k, th = 10.0, 1.0, 0.01, 0.2
+    # Straight reference: s' = v cos, d' = v sin, s'' = a cos - v^2 k sin, d'' = a sin + ...
+    np.testing.assert_allclose(s, [20.0, v * np.cos(th), a * np.cos(th) - v * v * k * np.sin(th)],
+                               rtol=1e-5)
+    np.testing.assert_allclose(d, [1.0, v * np.sin(th), a * np.sin(th) + v * v * k * np.cos(th)],
+                               rtol=1e-5)
+
+
+@pytest.mark.parametrize("curved", [False, True])
+def test_step0_is_current_state(curved):
+    current = np.array([0.0, 0.0, 0.15, 9.0, -0.8, 0.004], np.float32)
+    scene = make_scene(current, centerline=arc_centerline() if curved else None)
+    traj = grid_jit(scene)
+    np.testing.assert_allclose(traj.stack()[:, 0], np.tile(current, (CFG.grid_size, 1)),
+                               atol=2e-4)
+
+
+def test_grid_and_random_shapes_and_ranges():
+    scene = make_scene()
+    traj = grid_jit(scene)
+    assert traj.x.shape == (100, T + 1) == (CFG.grid_size, CFG.horizon + 1)
+    params = frenet_grid_params(CFG)
+    assert params.shape == (100, 3)
+    np.testing.assert_allclose(params[21], [CFG.lateral_offsets[1], CFG.speed_offsets[0],
+                                            CFG.durations[1]])
+    r = random_jit(scene, 16, key=jax.random.PRNGKey(0), config=CFG)
+    assert r.x.shape == (16, T + 1)
+    assert np.all(np.isfinite(r.stack()))
+    p = np.asarray(frenet_random_params(500, key=jax.random.PRNGKey(1)))
+    for col, (lo, hi) in enumerate([CFG.lateral_range, CFG.speed_offset_range,
+                                    CFG.duration_range]):
+        assert lo <= p[:, col].min() and p[:, col].max() <= hi
+        assert p[:, col].max() - p[:, col].min() > 0.8 * (hi - lo)
+    other = frenet_random_params(500, key=jax.random.PRNGKey(2))
+    assert not np.allclose(p, other)
+
+
+def test_straight_road_grid_offsets_and_speeds():
+    scene = make_scene((0, 0, 0, 10.0, 0, 0))
+    traj = grid_jit(scene)
+    params = np.asarray(frenet_grid_params(CFG))
+    done = params[:, 2] <= T * DT + 1e-6  # manoeuvre complete within the horizon
+    np.testing.assert_allclose(traj.y[done, -1], params[done, 0], atol=1e-4)
+    np.testing.assert_allclose(traj.heading[done, -1], 0.0, atol=1e-4)
+    np.testing.assert_allclose(traj.speed[done, -1], 10.0 + params[done, 1], atol=1e-3)
+    np.testing.assert_allclose(traj.acceleration[done, -1], 0.0, atol=1e-3)
+    np.testing.assert_allclose(traj.curvature[done, -1], 0.0, atol=1e-4)
+    # Keep-lane, keep-speed samples drive straight at 10 m/s.
+    keep = (params[:, 0] == 0) & (params[:, 1] == 0)
+    np.testing.assert_allclose(traj.x[keep], np.tile(10.0 * np.arange(T + 1) * DT, (4, 1)),
+                               atol=1e-4)
+    np.testing.assert_allclose(traj.y[keep], 0.0, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("curved", "tol"),
+    [
+        (False, dict(speed=2e-3, heading=2e-4, accel=0.05, curvature=2e-3)),
+        # On a polyline the reference point moves along the segment direction while the
+        # frame's heading is interpolated: errors of about half a segment's turn (here
+        # 120 m / 255 segments on a 60 m radius: 0.008 rad) and its rate are expected.
+        (True, dict(speed=0.025, heading=5e-3, accel=0.05, curvature=6e-3)),
+    ],
+)
+def test_cartesian_fields_are_consistent(curved, tol):
+    """speed/heading match the finite-difference velocity; accel = dv/dt; kappa = dth/ds."""
+    # 256 points either way, so that both cases share one compilation.
+    cl = arc_centerline(num_points=256) if curved else np.stack(
+        [np.linspace(-20, 100, 256), np.zeros(256)], -1
+    )
+    scene = make_scene((0, 0, 0.05, 12.0, 0.5, 0.0), cl)
+    params = jnp.array([[2.0, -3.0, 1.5], [-1.5, 2.0, 2.0], [0.0, 0.0, 1.0]], jnp.float32)
+    fine = FrenetConfig(horizon=200, dt=0.01)
+    traj = trajectories_jit(scene, params, fine)
+    x, y = np.asarray(traj.x, np.float64), np.asarray(traj.y, np.float64)
+    dt = fine.dt
+    vx, vy = np.gradient(x, dt, axis=-1), np.gradient(y, dt, axis=-1)
+    sl = slice(2, -2)
+    np.testing.assert_allclose(np.hypot(vx, vy)[:, sl], traj.speed[:, sl], atol=tol["speed"])
+    np.testing.assert_allclose(np.arctan2(vy, vx)[:, sl], traj.heading[:, sl],
+                               atol=tol["heading"])
+    acc = np.gradient(np.asarray(traj.speed, np.float64), dt, axis=-1)
+    np.testing.assert_allclose(acc[:, sl], traj.acceleration[:, sl], atol=tol["accel"])
+    dth = np.gradient(np.asarray(traj.heading, np.float64), dt, axis=-1)
+    np.testing.assert_allclose((dth / traj.speed)[:, sl], traj.curvature[:, sl],
+                               atol=tol["curvature"])
+
+
+def test_jit_random_no_retrace_and_finite_at_rest():
+    scene = make_scene((0, 0, 0, 0.0, 0, 0))
+    a = random_jit(scene, 16, key=jax.random.PRNGKey(0), config=CFG)
+    b = random_jit(scene, 16, key=jax.random.PRNGKey(1), config=CFG)  # no retrace
+    assert np.all(np.isfinite(a.stack())) and np.all(np.isfinite(b.stack()))
+    assert not np.allclose(a.y, b.y)
+    # A standing car: speeds stay >= 0 (negative targets are clamped at 0) and finite.
+    grid = grid_jit(scene)
+    assert np.all(np.isfinite(grid.stack()))
+    assert np.all(np.asarray(grid.speed) >= 0.0)
+
+
+def test_controls_reroll_close_to_samples():
+    scene = make_scene((0, 0, 0, 10.0, 0, 0))
+    params = np.asarray(frenet_grid_params(CFG))
+    # Gentle samples: +-1.5 m in 2 s or 3 s, +-2 m/s.
+    pick = np.flatnonzero((np.abs(params[:, 0]) == 1.5) & (np.abs(params[:, 1]) == 2.0)
+                          & (params[:, 2] >= 2.0))
+    traj = grid_jit(scene)[pick]
+    u = jax.jit(frenet_controls)(traj)
+    assert u.shape == (len(pick), T, 2)
+    re = rollout_bicycle(initial_state_from(traj, 0), u)
+    assert np.hypot(re.x - traj.x, re.y - traj.y).max() < 0.05
+
+
+def test_bad_config_and_params_raise():
+    with pytest.raises(ValueError, match="durations"):
+        FrenetConfig(durations=(1.0, 0.0))
+    with pytest.raises(ValueError, match="lateral_offsets"):
+        FrenetConfig(lateral_offsets=())
+    with pytest.raises(ValueError, match="speed_offset_range"):
+        FrenetConfig(speed_offset_range=(2.0, -2.0))
+    with pytest.raises(ValueError, match="params"):
+        trajectories_jit(make_scene(), jnp.zeros((4, 2)))
