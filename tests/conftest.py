@@ -26,3 +26,13 @@ def data_dir() -> Path:
             "holding the USA_*.xml files (default ../shared/data/ngsim-commonroad)."
         )
     return path
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # Compiled XLA programs are cached on disk between runs (the first run compiles).
+    import jax
+
+    from flowplan_jax.paths import cache_dir
+
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir() / "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
