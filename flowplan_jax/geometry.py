@@ -238,11 +238,13 @@ def project_to_centerline(
     num_pts = seg.points.shape[0]
     bits = max(1, (num_pts - 1).bit_length())
     c = jnp.where(seg.mask[:, None], seg.points, 1e15)  # padding is never nearest
-    d2 = (p[:, :1] - c[None, :, 0]) ** 2 + (p[:, 1:] - c[None, :, 1]) ** 2  # (M, P)
+    # (P, M) layout: the min runs over the major axis, i.e. element-wise across rows,
+    # which vectorises well on CPU (a minor-axis reduction is ~2x slower).
+    d2 = (c[:, :1] - p[None, :, 0]) ** 2 + (c[:, 1:] - p[None, :, 1]) ** 2  # (P, M)
     key = (jax.lax.bitcast_convert_type(d2, jnp.int32) & ~((1 << bits) - 1)) | jnp.arange(
         num_pts, dtype=jnp.int32
-    )
-    i = jnp.min(key, axis=-1) & ((1 << bits) - 1)  # (M,)
+    )[:, None]
+    i = jnp.min(key, axis=0) & ((1 << bits) - 1)  # (M,)
     i = jax.lax.stop_gradient(i)
 
     j0 = jnp.clip(i - 1, 0, seg.last)

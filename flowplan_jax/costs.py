@@ -1,0 +1,404 @@
+"""The planner cost (paper appendix "Cost Functions"): five terms, gains, breakdown.
+
+For one trajectory `tau` with T+1 steps (step 0 = now) and one `Scene`:
+
+- path distance  `C_d = -(s_T - s_0)`, the progress along the route centerline (m);
+- centerline     `C_c = sum_{t=1..T} d_t^2` (m^2), `d` the signed lateral offset;
+- obstacle       `C_o = sum_{a valid} sum_k p_{a,k} sum_{t=1..T} relu(r - dist_{a,k,t})^2`
+  (m^2), `r = obstacle_radius` (3 m in the paper) and `dist` the footprint-aware distance
+  between the ego box at step t and actor a's box under prediction mode k at step t
+  (see `footprint_distance`);
+- jerk           `C_j = sum_{t=0..T-1} ((a_{t+1} - a_t) / dt)^2` ((m/s^3)^2); this includes
+  the step from the current (measured) acceleration to the first control;
+- twist          `C_t = sum_{t=0..T-1} ((kappa_{t+1} - kappa_t) / dt)^2` ((1/(m s))^2).
+
+`Final cost = w_progress C_d + w_centerline C_c + w_obstacle C_o + w_jerk C_j + w_twist C_t`.
+
+`planner_cost` is the readable one-trajectory reference; `batched_planner_cost` is the fast
+path for N candidates of one scene (one projection call for all N (T+1) points, one fused
+pass over all ego-circle / actor-circle pairs) and equals `jax.vmap(planner_cost)` to float
+tolerance. `best_of` picks the cheapest candidate and vmaps over scenes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from flowplan_jax.geometry import box_circles, project_to_centerline
+from flowplan_jax.types import DT, Scene, Trajectory
+
+TERMS = ("progress", "centerline", "obstacle", "jerk", "twist")
+
+
+@dataclasses.dataclass(frozen=True)
+class CostConfig:
+    """Static cost gains and parameters (hashable: usable as a jit static argument).
+
+    Gains (defaults) and how they were chosen. The unit of cost is "one metre of
+    progress" (`w_progress = 1`); every other gain says how much progress a deviation is
+    worth over the 2 s horizon (T = 20 steps of 0.1 s):
+
+    - `w_centerline = 0.1` per m^2 and step: a constant 1 m offset held over the horizon
+      costs 20 * 0.1 = 2 (2 m of progress); a typical in-lane expert (|d| ~ 0.3 m) pays
+      ~0.2, a half-lane (1.8 m) swerve held for 1 s pays ~3, an off-lane (3.6 m) excursion
+      held over the horizon ~26.
+    - `w_jerk = 0.05` per (m/s^3)^2 and step: a sustained 1 m/s^3 jerk over the horizon
+      costs 20 * 0.05 = 1 (1 m of progress); slamming the brakes (0 -> -6 m/s^2 in one
+      step, 60 m/s^3) costs 180 on its own.
+    - `w_twist = 500` per (1/(m s))^2: the lateral jerk of a curvature rate kappa' at speed
+      v is ~v^2 kappa', so `w_twist = w_jerk * v_ref^4` with v_ref = 10 m/s (the middle of
+      the NGSIM speed range) makes a lateral jerk cost like a longitudinal one there.
+    - `w_obstacle = 1` per m^2 and step: an actor at zero footprint distance (boxes
+      touching) costs r^2 = 9 (9 m of progress) per step and mode probability; the
+      penalty fades quadratically to 0 at `obstacle_radius` (3 m, the paper's value).
+
+    The defaults were checked on hand-made scenes (tests/test_costs.py) and on real
+    NGSIM snippets (see the report): the logged expert costs less than braking hard to a
+    stop, swerving off the lane, driving on into a slower lead vehicle and jittery
+    controls.
+
+    Attributes:
+      w_progress, w_centerline, w_obstacle, w_jerk, w_twist: gains (>= 0).
+      obstacle_radius: r (m), the distance below which an actor is penalised.
+      num_circles: covering circles per box (ego and actors) for the distance.
+      dt: the step (s) of the trajectories.
+    """
+
+    w_progress: float = 1.0
+    w_centerline: float = 0.1
+    w_obstacle: float = 1.0
+    w_jerk: float = 0.05
+    w_twist: float = 500.0
+    obstacle_radius: float = 3.0
+    num_circles: int = 3
+    dt: float = DT
+
+    def __post_init__(self) -> None:
+        for name in ("w_progress", "w_centerline", "w_obstacle", "w_jerk", "w_twist"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"CostConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not self.obstacle_radius > 0.0:
+            raise ValueError(f"CostConfig.obstacle_radius must be > 0, got {self.obstacle_radius}")
+        if self.num_circles < 1:
+            raise ValueError(f"CostConfig.num_circles must be >= 1, got {self.num_circles}")
+        if not self.dt > 0.0:
+            raise ValueError(f"CostConfig.dt must be > 0, got {self.dt}")
+
+    def gains(self) -> dict[str, float]:
+        """The gain of each term, keyed like the cost breakdown."""
+        return {
+            "progress": self.w_progress,
+            "centerline": self.w_centerline,
+            "obstacle": self.w_obstacle,
+            "jerk": self.w_jerk,
+            "twist": self.w_twist,
+        }
+
+
+DEFAULT_COST_CONFIG = CostConfig()
+
+
+# ------------------------------------------------------------------------------ checks
+
+
+def _check(traj: Trajectory, scene: Scene, batched: bool) -> None:
+    """Static shape checks (run at trace time); raise ValueError naming the field."""
+    shape = jnp.shape(traj.x)
+    want = 2 if batched else 1
+    what = "(N, T+1)" if batched else "(T+1,)"
+    if len(shape) != want:
+        raise ValueError(f"trajectory.x: expected shape {what}, got {shape}")
+    for f in ("y", "heading", "speed", "acceleration", "curvature"):
+        if jnp.shape(getattr(traj, f)) != shape:
+            raise ValueError(
+                f"trajectory.{f}: expected shape {shape}, got {jnp.shape(getattr(traj, f))}"
+            )
+    horizon = shape[-1] - 1
+    pred = jnp.shape(scene.predictions)
+    if len(pred) != 4 or pred[2] != horizon or pred[3] != 3:
+        raise ValueError(
+            f"Scene.predictions: expected shape (A, K, {horizon}, 3) for a trajectory of "
+            f"{horizon + 1} steps, got {pred}"
+        )
+    if jnp.shape(scene.prediction_probs) != pred[:2]:
+        raise ValueError(
+            f"Scene.prediction_probs: expected shape {pred[:2]}, "
+            f"got {jnp.shape(scene.prediction_probs)}"
+        )
+    if jnp.shape(scene.actor_size) != (pred[0], 2):
+        raise ValueError(
+            f"Scene.actor_size: expected shape ({pred[0]}, 2), got {jnp.shape(scene.actor_size)}"
+        )
+    if jnp.shape(scene.ego_size) != (2,):
+        raise ValueError(f"Scene.ego_size: expected shape (2,), got {jnp.shape(scene.ego_size)}")
+
+
+def _safe_sqrt(x: jnp.ndarray, eps: float = 1e-12) -> jnp.ndarray:
+    ok = x > eps
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
+
+
+# -------------------------------------------------------------------- one trajectory
+
+
+def footprint_distance(
+    ego_xy: jnp.ndarray,
+    ego_heading: jnp.ndarray,
+    ego_size: jnp.ndarray,
+    actor_xy: jnp.ndarray,
+    actor_heading: jnp.ndarray,
+    actor_size: jnp.ndarray,
+    num_circles: int = 3,
+) -> jnp.ndarray:
+    """Footprint-aware distance between two boxes, from covering circles (m).
+
+    Each box is covered by `num_circles` equal circles (`geometry.box_circles`); the
+    distance is `min over circle pairs |c_ego - c_actor| - r_ego - r_actor`. It is 0 or
+    negative when circles overlap (NOT clipped at 0, so the obstacle penalty keeps a
+    gradient that pushes out of a collision; at most `-(r_ego + r_actor)`). Because the
+    covering circles bulge past the box sides, the distance between boxes side by side is
+    under-estimated by `2 (r - width / 2)` (~0.6 m for 4.8 x 1.9 m cars).
+
+    Args:
+      ego_xy: `(..., 2)`; ego_heading: `(...)`; ego_size: `(2,)` length, width (m).
+      actor_xy: `(..., 2)`; actor_heading: `(...)`; actor_size: `(..., 2)`, broadcastable.
+
+    Returns:
+      `(...)` distance (m).
+    """
+    ec, er = box_circles(ego_xy, ego_heading, ego_size[0], ego_size[1], num_circles)
+    ac, ar = box_circles(
+        actor_xy, actor_heading, actor_size[..., 0], actor_size[..., 1], num_circles
+    )
+    diff = ec[..., :, None, :] - ac[..., None, :, :]  # (..., C, C, 2)
+    d2 = jnp.min(jnp.sum(diff * diff, axis=-1), axis=(-2, -1))
+    return _safe_sqrt(d2) - er - ar
+
+
+def _smoothness_terms(traj: Trajectory, dt: float) -> tuple[jnp.ndarray, jnp.ndarray]:
+    jerk = jnp.diff(traj.acceleration, axis=-1) / dt
+    twist = jnp.diff(traj.curvature, axis=-1) / dt
+    return jnp.sum(jerk * jerk, axis=-1), jnp.sum(twist * twist, axis=-1)
+
+
+def _weighted(raw: dict[str, jnp.ndarray], config: CostConfig):
+    gains = config.gains()
+    terms = {k: gains[k] * raw[k] for k in TERMS}
+    total = terms["progress"] + terms["centerline"] + terms["obstacle"]
+    total = total + terms["jerk"] + terms["twist"]
+    return total, terms
+
+
+def cost_terms_raw(
+    traj: Trajectory, scene: Scene, config: CostConfig = DEFAULT_COST_CONFIG
+) -> dict[str, jnp.ndarray]:
+    """Unweighted cost terms of one trajectory (the reference implementation).
+
+    Args:
+      traj: Trajectory with fields `(T+1,)`.
+      scene: one (unbatched) Scene with predictions `(A, K, T, 3)`.
+      config: only `obstacle_radius`, `num_circles` and `dt` are used.
+
+    Returns:
+      dict of scalars, keys `TERMS`: "progress" = C_d = -(s_T - s_0) (m), "centerline"
+      = C_c (m^2), "obstacle" = C_o (m^2), "jerk" = C_j, "twist" = C_t.
+    """
+    _check(traj, scene, batched=False)
+    s, d = project_to_centerline(traj.xy, scene.centerline, scene.centerline_mask)  # (T+1,)
+    centerline = jnp.sum(d[1:] ** 2)
+
+    pred = scene.predictions  # (A, K, T, 3)
+    dist = footprint_distance(
+        traj.xy[1:],  # (T, 2) broadcast against (A, K, T)
+        traj.heading[1:],
+        scene.ego_size,
+        pred[..., :2],
+        pred[..., 2],
+        scene.actor_size[:, None, None, :],
+        config.num_circles,
+    )  # (A, K, T)
+    penalty = jax.nn.relu(config.obstacle_radius - dist) ** 2
+    weight = scene.prediction_probs * scene.actor_mask[:, None]  # (A, K)
+    obstacle = jnp.sum(weight * jnp.sum(penalty, axis=-1))
+
+    jerk, twist = _smoothness_terms(traj, config.dt)
+    return {
+        "progress": -(s[-1] - s[0]),
+        "centerline": centerline,
+        "obstacle": obstacle,
+        "jerk": jerk,
+        "twist": twist,
+    }
+
+
+def planner_cost(
+    traj: Trajectory, scene: Scene, config: CostConfig = DEFAULT_COST_CONFIG
+) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
+    """Total planner cost of one trajectory and its weighted per-term breakdown.
+
+    Args:
+      traj: Trajectory `(T+1,)`; scene: one Scene; config: gains.
+
+    Returns:
+      total (scalar) and dict {"progress", "centerline", "obstacle", "jerk", "twist"} of
+      weighted scalars that sum to the total.
+    """
+    return _weighted(cost_terms_raw(traj, scene, config), config)
+
+
+# ------------------------------------------------------------------- batched fast path
+
+
+def _min_pair_d2(
+    dx: jnp.ndarray,
+    dy: jnp.ndarray,
+    ego_cos: jnp.ndarray,
+    ego_sin: jnp.ndarray,
+    act_cos: jnp.ndarray,
+    act_sin: jnp.ndarray,
+    ego_offsets: list[jnp.ndarray],
+    act_offsets: list[jnp.ndarray],
+    has_center: bool,
+) -> jnp.ndarray:
+    """Squared distance of the closest ego-circle / actor-circle pair, in closed form.
+
+    With centre offset `D = E - A` between the boxes, ego circles at `E + o_i u_e` and
+    actor circles at `A + q_j u_a` (offsets symmetric about 0, as in `box_circles`):
+    `|D + o u_e - q u_a|^2 = |D|^2 + q^2 - 2 q Q + (o^2 + 2 o (P - q R))`, with
+    `P = D.u_e`, `Q = D.u_a`, `R = u_e.u_a`. Pairing `+o` with `-o` gives
+    `min(o^2 + 2oX, o^2 - 2oX) = o^2 - 2o|X|`, so the minimum over the C x C pairs costs
+    about a third of the brute-force pair loop. All inputs broadcast together.
+
+    Args:
+      dx, dy: centre offsets E - A (m); ego_cos/sin, act_cos/sin: headings' cos/sin.
+      ego_offsets, act_offsets: the positive circle offsets (m) of each box.
+      has_center: whether a circle sits at offset 0 (odd C).
+    """
+    d2 = dx * dx + dy * dy
+    p = dx * ego_cos + dy * ego_sin
+    q = dx * act_cos + dy * act_sin
+    r = ego_cos * act_cos + ego_sin * act_sin
+
+    def best_ego(x: jnp.ndarray) -> jnp.ndarray:  # min_i o_i^2 + 2 o_i x over ego circles
+        ax = jnp.abs(x)
+        out = None
+        for o in ego_offsets:
+            v = o * (o - 2.0 * ax)
+            out = v if out is None else jnp.minimum(out, v)
+        if has_center or out is None:
+            out = jnp.zeros_like(ax) if out is None else jnp.minimum(out, 0.0)
+        return out
+
+    best = best_ego(p) if has_center or not act_offsets else None
+    for qj in act_offsets:
+        for sign in (1.0, -1.0):
+            v = qj * (qj - sign * 2.0 * q) + best_ego(p - sign * qj * r)
+            best = v if best is None else jnp.minimum(best, v)
+    return d2 + best
+
+
+def _compute_once(*arrays: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
+    """Return `arrays` unchanged, but computed once into memory (a fusion boundary).
+
+    XLA fuses cheap-looking producers such as cos/sin into a broadcasting consumer and
+    then re-evaluates them for every output element: for the `(T, A K, N)` obstacle loop
+    that is 4 transcendentals per pair and a ~6x slowdown on CPU. XLA:CPU strips
+    `lax.optimization_barrier` before fusion, but a reduction is always a fusion root, so
+    a sum over a stacked zero slice materialises the values (exactly: `x + 0 = x`).
+    """
+    stacked = jnp.stack(arrays, axis=0)
+    stacked = jnp.sum(jnp.stack([stacked, jnp.zeros_like(stacked)], axis=0), axis=0)
+    return tuple(stacked[i] for i in range(len(arrays)))
+
+
+def _positive_offsets(length: jnp.ndarray, num_circles: int) -> tuple[list[jnp.ndarray], bool]:
+    """Positive circle offsets (m) along a box of `length` (as `box_circles`), odd-C flag."""
+    fracs = [(i + 0.5) / num_circles - 0.5 for i in range(num_circles)]
+    return [length * f for f in fracs if f > 1e-9], num_circles % 2 == 1
+
+
+def batched_cost_terms_raw(
+    trajs: Trajectory, scene: Scene, config: CostConfig = DEFAULT_COST_CONFIG
+) -> dict[str, jnp.ndarray]:
+    """`cost_terms_raw` for N candidates of one scene at once; each value `(N,)`.
+
+    One `project_to_centerline` call on all `N (T+1)` points. The obstacle term is laid
+    out `(T, A K, N)` with the candidates on the fast (minor) axis, the circle-pair
+    minimum is taken in closed form (`_min_pair_d2`) before a single square root per
+    (step, actor, mode, candidate), in one fused vectorised loop that never materialises
+    the C x C pairs; the probability-weighted sum is a mat-vec.
+    """
+    _check(trajs, scene, batched=True)
+    xy = trajs.xy  # (N, T+1, 2)
+    s, d = project_to_centerline(xy, scene.centerline, scene.centerline_mask)
+    centerline = jnp.sum(d[:, 1:] ** 2, axis=-1)
+
+    c = config.num_circles
+    pred = scene.predictions  # (A, K, T, 3)
+    num_act, num_modes, horizon, _ = pred.shape
+    ak = num_act * num_modes
+
+    def step_major(v: jnp.ndarray) -> jnp.ndarray:  # (A, K, T) -> (T, AK, 1)
+        return jnp.moveaxis(v, 2, 0).reshape(horizon, ak, 1)
+
+    ax, ay, ah = step_major(pred[..., 0]), step_major(pred[..., 1]), step_major(pred[..., 2])
+    ex = trajs.x[:, 1:].T[:, None, :]  # (T, 1, N)
+    ey = trajs.y[:, 1:].T[:, None, :]
+    eh = trajs.heading[:, 1:].T[:, None, :]
+    ego_len, ego_wid = scene.ego_size[0], scene.ego_size[1]
+    act_len = jnp.repeat(scene.actor_size[:, 0], num_modes)[None, :, None]  # (1, AK, 1)
+    act_wid = jnp.repeat(scene.actor_size[:, 1], num_modes)[None, :, None]
+    ego_off, odd = _positive_offsets(ego_len, c)
+    act_off, _ = _positive_offsets(act_len, c)
+    radius = jnp.sqrt((0.5 * ego_len / c) ** 2 + (0.5 * ego_wid) ** 2) + jnp.sqrt(
+        (0.5 * act_len / c) ** 2 + (0.5 * act_wid) ** 2
+    )  # (1, AK, 1)
+    ecos, esin = _compute_once(jnp.cos(eh), jnp.sin(eh))  # (T, 1, N)
+    acos, asin = _compute_once(jnp.cos(ah), jnp.sin(ah))  # (T, AK, 1)
+    d2 = _min_pair_d2(ex - ax, ey - ay, ecos, esin, acos, asin, ego_off, act_off, odd)
+    dist = _safe_sqrt(d2) - radius
+    penalty = jax.nn.relu(config.obstacle_radius - dist) ** 2
+    weight = (scene.prediction_probs * scene.actor_mask[:, None]).reshape(1, ak)
+    weight = jnp.broadcast_to(weight, (horizon, ak)).reshape(-1)  # (T AK,)
+    # A mat-vec over the major axes is ~2x faster on CPU than a broadcast-multiply-reduce.
+    obstacle = weight @ penalty.reshape(horizon * ak, -1)  # (N,)
+
+    jerk, twist = _smoothness_terms(trajs, config.dt)
+    return {
+        "progress": -(s[:, -1] - s[:, 0]),
+        "centerline": centerline,
+        "obstacle": obstacle,
+        "jerk": jerk,
+        "twist": twist,
+    }
+
+
+def batched_planner_cost(
+    trajs: Trajectory, scene: Scene, config: CostConfig = DEFAULT_COST_CONFIG
+) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
+    """Planner cost of N candidates of one scene: total `(N,)` and weighted terms `(N,)`.
+
+    Equals `jax.vmap(planner_cost, in_axes=(0, None, None))` to float tolerance.
+    """
+    return _weighted(batched_cost_terms_raw(trajs, scene, config), config)
+
+
+def best_of(
+    trajs: Trajectory, scene: Scene, config: CostConfig = DEFAULT_COST_CONFIG
+) -> tuple[jnp.ndarray, jnp.ndarray, dict[str, jnp.ndarray]]:
+    """The cheapest of N candidates.
+
+    Non-finite candidate costs (e.g. a diverged sampler) are never selected unless all
+    are non-finite (then index 0). Vmaps over scenes:
+    `jax.vmap(best_of, in_axes=(0, 0, None))(trajs (B, N, T+1), scenes (B,), config)`.
+
+    Returns:
+      index (int32 scalar), its total cost (scalar) and its weighted terms (dict of
+      scalars).
+    """
+    total, terms = batched_planner_cost(trajs, scene, config)
+    index = jnp.argmin(jnp.where(jnp.isfinite(total), total, jnp.inf)).astype(jnp.int32)
+    return index, total[index], {k: v[index] for k, v in terms.items()}

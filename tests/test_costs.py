@@ -1,0 +1,369 @@
+"""Tests for flowplan_jax.costs: hand-computed terms, batched == per-trajectory reference,
+gradients against finite differences, best_of, and expert-vs-bad-plan ordering."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scene_factory import make_scene
+
+from flowplan_jax import costs
+from flowplan_jax.data.synthetic import synthetic_scenes
+from flowplan_jax.dynamics import rollout_bicycle
+from flowplan_jax.types import HORIZON_STEPS, TRAJECTORY_FIELDS, Trajectory
+
+T = HORIZON_STEPS
+CFG = costs.CostConfig()
+EGO_R = np.hypot(4.8 / 6, 1.9 / 2)  # covering-circle radius of the 4.8 x 1.9 m ego
+ACT_R = np.hypot(4.5 / 6, 1.8 / 2)  # scene_factory actors are 4.5 x 1.8 m
+
+raw_one = jax.jit(costs.cost_terms_raw, static_argnums=2)
+cost_one = jax.jit(costs.planner_cost, static_argnums=2)
+cost_many = jax.jit(costs.batched_planner_cost, static_argnums=2)
+raw_many = jax.jit(costs.batched_cost_terms_raw, static_argnums=2)
+vmap_cost = jax.jit(jax.vmap(costs.planner_cost, in_axes=(0, None, None)), static_argnums=2)
+
+
+def _traj(**fields) -> Trajectory:
+    """T+1-step trajectory; unspecified fields are zero, scalars broadcast."""
+    out = {}
+    for f in TRAJECTORY_FIELDS:
+        v = np.asarray(fields.get(f, 0.0), np.float32)
+        out[f] = np.broadcast_to(v, v.shape[:-1] + (T + 1,) if v.ndim else (T + 1,)).copy()
+    return Trajectory(**out)
+
+
+def _place_actor(scene, index: int, x: float, y: float, heading: float = 0.0,
+                 size=(4.5, 1.8)):
+    """Put a stationary actor (all modes equal) at (x, y, heading)."""
+    pred = np.array(scene.predictions)
+    pred[index] = [x, y, heading]
+    mask = np.array(scene.actor_mask)
+    mask[index] = True
+    probs = np.array(scene.prediction_probs)
+    probs[index] = 1.0 / probs.shape[1]
+    sizes = np.array(scene.actor_size)
+    sizes[index] = size
+    return scene.replace(predictions=pred, actor_mask=mask, prediction_probs=probs,
+                         actor_size=sizes)
+
+
+TIME = np.arange(T + 1, dtype=np.float32) * 0.1
+
+
+# ------------------------------------------------------------------ hand-computed terms
+
+
+def test_progress_and_centerline_hand_case():
+    scene = make_scene(num_actors=0)
+    traj = _traj(x=10.0 * TIME, y=np.full(T + 1, -0.5), speed=10.0)
+    raw = raw_one(traj, scene, CFG)
+    np.testing.assert_allclose(raw["progress"], -20.0, rtol=1e-5)
+    np.testing.assert_allclose(raw["centerline"], T * 0.25, rtol=1e-5)
+    assert float(raw["obstacle"]) == 0.0
+    # Only steps 1..T count for the centerline term.
+    y = np.zeros(T + 1, np.float32)
+    y[0] = 5.0
+    assert float(raw_one(_traj(x=10.0 * TIME, y=y), scene, CFG)["centerline"]) == 0.0
+
+
+def test_jerk_and_twist_of_known_profiles():
+    scene = make_scene(num_actors=0)
+    accel = np.zeros(T + 1, np.float32)
+    accel[3:6] = [1.0, 2.0, 1.0]  # jerks 10, 10, -10, -10 m/s^3 (dt = 0.1)
+    ramp = 0.002 * np.arange(T + 1, dtype=np.float32)  # twist 0.02 1/(m s), T steps
+    raw = raw_one(_traj(acceleration=accel, curvature=ramp), scene, CFG)
+    np.testing.assert_allclose(raw["jerk"], 4 * 100.0, rtol=1e-4)
+    np.testing.assert_allclose(raw["twist"], T * 0.02**2, rtol=1e-3)
+    # The step from the current acceleration to the first control counts.
+    first = np.zeros(T + 1, np.float32)
+    first[1:] = 2.0
+    np.testing.assert_allclose(raw_one(_traj(acceleration=first), scene, CFG)["jerk"], 400.0,
+                               rtol=1e-5)
+
+
+def test_obstacle_side_by_side_hand_case():
+    # Ego parked at x = 10; actor parallel, 3 m to the left: aligned circle pairs are
+    # 3 m apart, so dist = 3 - r_ego - r_act at every step and all K modes (probs sum to 1).
+    scene = _place_actor(make_scene(num_actors=0), 0, 10.0, 3.0)
+    raw = raw_one(_traj(x=10.0), scene, CFG)
+    dist = 3.0 - EGO_R - ACT_R
+    np.testing.assert_allclose(raw["obstacle"], T * (3.0 - dist) ** 2, rtol=1e-5)
+
+
+def test_obstacle_ahead_hand_case_and_weighting():
+    # Actor 8 m ahead, same heading: closest circles are the ego's front (+1.6 m) and the
+    # actor's rear (-1.5 m): centre gap 8 - 3.1 = 4.9 m.
+    scene = _place_actor(make_scene(num_actors=0), 0, 18.0, 0.0)
+    traj = _traj(x=10.0)
+    dist = 4.9 - EGO_R - ACT_R
+    want = T * max(3.0 - dist, 0.0) ** 2
+    np.testing.assert_allclose(raw_one(traj, scene, CFG)["obstacle"], want, rtol=1e-5)
+    # Probability weighting: only mode 0 at the actor, the others far away.
+    pred = np.array(scene.predictions)
+    pred[0, 1:] = [200.0, 200.0, 0.0]
+    probs = np.array(scene.prediction_probs)
+    probs[0] = [0.7, 0.2, 0.1]
+    scene2 = scene.replace(predictions=pred, prediction_probs=probs)
+    np.testing.assert_allclose(raw_one(traj, scene2, CFG)["obstacle"], 0.7 * want, rtol=1e-5)
+    # A padded actor (mask False) is ignored even when sitting on the ego.
+    pad = _place_actor(make_scene(num_actors=0), 1, 10.0, 0.0)
+    pad = pad.replace(actor_mask=np.zeros_like(pad.actor_mask))
+    assert float(raw_one(traj, pad, CFG)["obstacle"]) == 0.0
+
+
+def test_obstacle_monotone_in_distance_and_zero_beyond_radius():
+    gaps = np.linspace(0.0, 9.0, 46)
+    scenes = [_place_actor(make_scene(num_actors=0), 0, 10.0, float(g)) for g in gaps]
+    values = np.array([float(raw_one(_traj(x=10.0), s, CFG)["obstacle"]) for s in scenes])
+    assert np.all(np.diff(values) <= 1e-4)
+    beyond = gaps - EGO_R - ACT_R >= 3.0
+    assert beyond.any() and np.all(values[beyond] == 0.0)
+    assert np.all(values[~beyond] > 0.0)
+
+
+def test_weighted_terms_sum_to_total():
+    scene = _place_actor(make_scene(num_actors=0), 0, 14.0, 2.5, 0.3)
+    traj = _traj(x=8.0 * TIME + 5.0, y=0.3 * TIME, acceleration=np.sin(TIME * 7),
+                 curvature=0.01 * np.cos(TIME * 5))
+    cfg = costs.CostConfig(w_progress=1.5, w_centerline=0.3, w_obstacle=2.0, w_jerk=0.1,
+                           w_twist=50.0)
+    total, terms = cost_one(traj, scene, cfg)
+    raw = raw_one(traj, scene, cfg)
+    for k, gain in cfg.gains().items():
+        np.testing.assert_allclose(terms[k], gain * raw[k], rtol=1e-6)
+    np.testing.assert_allclose(total, sum(float(v) for v in terms.values()), rtol=1e-5)
+    assert set(terms) == set(costs.TERMS)
+
+
+# ------------------------------------------------------------- batched vs reference
+
+
+@pytest.fixture(scope="module")
+def synth():
+    """Two synthetic scenes and 64 perturbed candidates around each expert."""
+    batch = synthetic_scenes(2, seed=3)
+    scenes = [jax.tree_util.tree_map(jnp.asarray, batch.scene(i)) for i in range(2)]
+    rng = np.random.default_rng(0)
+    cands = []
+    for sc in scenes:
+        fields = {}
+        for f in TRAJECTORY_FIELDS:
+            base = np.asarray(getattr(sc.expert, f))[None]
+            scale = {"x": 2.0, "y": 1.5, "heading": 0.3, "curvature": 0.01}.get(f, 1.0)
+            fields[f] = (base + rng.normal(0, scale, (64, T + 1))).astype(np.float32)
+        # Put some candidates right on top of actors (collisions) for a non-trivial C_o.
+        valid = np.flatnonzero(np.asarray(sc.actor_mask))
+        for i in range(8):
+            a = valid[i % len(valid)]
+            fields["x"][i, 1:] = np.asarray(sc.predictions)[a, 0, :, 0] + 0.5 * i
+            fields["y"][i, 1:] = np.asarray(sc.predictions)[a, 0, :, 1]
+        cands.append(Trajectory(**fields))
+    return scenes, cands
+
+
+@pytest.mark.parametrize("num_circles", [3, 1, 2, 4])
+def test_batched_equals_vmap_reference(synth, num_circles):
+    scenes, cands = synth
+    cfg = dataclasses.replace(CFG, num_circles=num_circles)
+    for scene, trajs in zip(scenes, cands, strict=True):
+        total_b, terms_b = cost_many(trajs, scene, cfg)
+        total_v, terms_v = vmap_cost(trajs, scene, cfg)
+        assert total_b.shape == (64,)
+        assert float(jnp.max(terms_v["obstacle"])) > 1.0  # the test exercises C_o
+        for k in costs.TERMS:
+            np.testing.assert_allclose(terms_b[k], terms_v[k], rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(total_b, total_v, rtol=1e-4, atol=1e-3)
+
+
+def test_obstacle_matches_numpy_float64_bruteforce(synth):
+    scenes, cands = synth
+    scene, trajs = scenes[0], cands[0]
+    got = np.asarray(raw_many(trajs, scene, CFG)["obstacle"])
+    # float64 reference: explicit 3 x 3 circle pairs.
+    def circles(x, y, h, length):
+        off = length * (np.arange(3) + 0.5) / 3 - 0.5 * length
+        return x[..., None] + off * np.cos(h)[..., None], y[..., None] + off * np.sin(h)[..., None]
+
+    ego_len, ego_wid = (float(v) for v in np.asarray(scene.ego_size))
+    ex, ey = circles(np.asarray(trajs.x, np.float64)[:, 1:], np.asarray(trajs.y, np.float64)[:, 1:],
+                     np.asarray(trajs.heading, np.float64)[:, 1:], ego_len)  # (N, T, 3)
+    pred = np.asarray(scene.predictions, np.float64)
+    size = np.asarray(scene.actor_size, np.float64)
+    ax, ay = circles(pred[..., 0], pred[..., 1], pred[..., 2], size[:, 0, None, None, None])
+    dx = ex[:, None, None, :, :, None] - ax[None, :, :, :, None, :]  # (N, A, K, T, 3, 3)
+    dy = ey[:, None, None, :, :, None] - ay[None, :, :, :, None, :]
+    cdist = np.sqrt(dx**2 + dy**2).min(axis=(-1, -2))
+    r_e = np.hypot(ego_len / 6, ego_wid / 2)
+    r_a = np.hypot(size[:, 0] / 6, size[:, 1] / 2)[None, :, None, None]
+    pen = np.maximum(3.0 - (cdist - r_e - r_a), 0.0) ** 2
+    w = np.asarray(scene.prediction_probs) * np.asarray(scene.actor_mask)[:, None]
+    want = np.einsum("nakt,ak->n", pen, w)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=2e-3)
+
+
+def test_best_of_picks_argmin_and_vmaps_over_scenes(synth):
+    scenes, cands = synth
+    idx, cost, terms = jax.jit(costs.best_of, static_argnums=2)(cands[0], scenes[0], CFG)
+    total, _ = vmap_cost(cands[0], scenes[0], CFG)
+    assert idx.dtype == jnp.int32 and int(idx) == int(np.argmin(np.asarray(total)))
+    np.testing.assert_allclose(cost, np.min(np.asarray(total)), rtol=1e-4)
+    np.testing.assert_allclose(sum(float(v) for v in terms.values()), cost, rtol=1e-4)
+
+    stacked_scenes = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *scenes)
+    stacked_trajs = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *cands)
+    idxs, costs_b, terms_b = jax.vmap(costs.best_of, in_axes=(0, 0, None))(
+        stacked_trajs, stacked_scenes, CFG
+    )
+    assert idxs.shape == (2,) and terms_b["jerk"].shape == (2,)
+    for i in range(2):
+        one, c1, _ = costs.best_of(cands[i], scenes[i], CFG)
+        assert int(idxs[i]) == int(one)
+        np.testing.assert_allclose(costs_b[i], c1, rtol=1e-5)
+
+
+def test_best_of_never_picks_nonfinite(synth):
+    scenes, cands = synth
+    _, terms = cost_many(cands[0], scenes[0], CFG)
+    total, _ = cost_many(cands[0], scenes[0], CFG)
+    best = int(np.argmin(np.asarray(total)))
+    x = np.array(cands[0].x)
+    x[best, 5] = np.nan
+    idx, cost, _ = costs.best_of(cands[0].replace(x=x), scenes[0], CFG)
+    assert int(idx) != best and np.isfinite(float(cost))
+
+
+# ------------------------------------------------------------------------ gradients
+
+
+def _directional_check(fn, traj: Trajectory, seed: int, eps: float = 1e-3):
+    """grad . v against a central difference along a random direction, per field."""
+    grads = jax.grad(fn)(traj)
+    rng = np.random.default_rng(seed)
+    for f in ("x", "y", "heading", "acceleration", "curvature"):
+        v = rng.normal(size=np.shape(getattr(traj, f))).astype(np.float32)
+        if f == "curvature":
+            v *= 0.01
+        plus = traj.replace(**{f: getattr(traj, f) + eps * v})
+        minus = traj.replace(**{f: getattr(traj, f) - eps * v})
+        num = (float(fn(plus)) - float(fn(minus))) / (2 * eps)
+        ana = float(jnp.sum(getattr(grads, f) * v))
+        assert np.isfinite(ana)
+        np.testing.assert_allclose(ana, num, rtol=3e-2, atol=3e-2 * max(1.0, abs(num)))
+
+
+def test_gradients_match_finite_differences():
+    scene = _place_actor(make_scene(num_actors=0), 0, 16.0, 2.2, 0.2)
+    traj = _traj(x=8.0 * TIME + 3.0, y=0.4 + 0.5 * TIME, heading=0.1, speed=8.0,
+                 acceleration=0.5 * np.sin(6 * TIME), curvature=0.01 * np.cos(4 * TIME))
+    raw = raw_one(traj, scene, CFG)
+    assert float(raw["obstacle"]) > 1.0  # inside the radius: the obstacle term is active
+    _directional_check(lambda t: costs.planner_cost(t, scene, CFG)[0], traj, seed=0)
+    batch = jax.tree_util.tree_map(lambda a: jnp.stack([a, a + 0.1]), traj)
+    _directional_check(lambda t: jnp.sum(costs.batched_planner_cost(t, scene, CFG)[0]), batch,
+                       seed=1)
+
+
+def test_gradients_finite_at_coincident_positions():
+    # Actor exactly on the ego (same pose, every step), the ego on a centerline vertex,
+    # all-zero trajectory (standing still).
+    scene = _place_actor(make_scene(num_actors=0), 0, 0.0, 0.0)
+    traj = _traj()
+    for fn in (
+        lambda t: costs.planner_cost(t, scene, CFG)[0],
+        lambda t: jnp.sum(costs.batched_planner_cost(
+            jax.tree_util.tree_map(lambda a: a[None], t), scene, CFG)[0]),
+    ):
+        val, grad = jax.value_and_grad(fn)(traj)
+        assert np.isfinite(float(val))
+        for f in TRAJECTORY_FIELDS:
+            assert np.all(np.isfinite(np.asarray(getattr(grad, f)))), f
+    # Deep inside: the signed distance keeps pushing out (non-zero gradient in x or y).
+    traj2 = _traj(x=0.3)
+    grad = jax.grad(lambda t: costs.planner_cost(t, scene, CFG)[0])(traj2)
+    assert float(jnp.sum(jnp.abs(grad.x[1:]))) > 0.0
+
+
+# --------------------------------------------------------------- expert vs bad plans
+
+
+def _lane_scene(with_neighbours: bool):
+    """Straight lane along +x, ego at 15 m/s; lead actor 15 m ahead at 8 m/s; optional
+    neighbours alongside in the adjacent lanes (+-3.6 m) at 15 m/s."""
+    scene = make_scene(num_actors=0, speed=15.0)
+    pred = np.array(scene.predictions)
+    steps = np.arange(1, T + 1) * 0.1
+    actors = [(15.0, 0.0, 8.0)]
+    if with_neighbours:
+        actors += [(-2.0, 3.6, 15.0), (1.0, -3.6, 15.0)]
+    for i, (x0, y0, v) in enumerate(actors):
+        scene = _place_actor(scene, i, x0, y0)
+        pred = np.array(scene.predictions)
+        pred[i, :, :, 0] = x0 + v * steps
+        scene = scene.replace(predictions=pred)
+    return scene
+
+
+def _rollouts(scene):
+    state = np.array([0.0, 0.0, 0.0, 15.0, 0.0, 0.0], np.float32)
+    expert_acc = -3.5 + 0.2 * np.sin(np.arange(T) * 0.5)  # smooth braking behind the lead
+    plans = {
+        "expert": np.stack([expert_acc, np.zeros(T)], -1),
+        "hard_brake": np.stack([np.full(T, -8.0), np.zeros(T)], -1),
+        "swerve": np.stack([expert_acc, np.where(np.arange(T) < 10, 0.05, -0.05)], -1),
+        "into_lead": np.stack([np.zeros(T), np.zeros(T)], -1),
+        "jittery": np.stack([expert_acc + 1.5 * (-1.0) ** np.arange(T),
+                             0.01 * (-1.0) ** np.arange(T)], -1),
+    }
+    names = list(plans)
+    controls = np.stack([plans[n] for n in names]).astype(np.float32)
+    trajs = rollout_bicycle(np.broadcast_to(state, (len(names), 6)), controls)
+    return names, trajs
+
+
+@pytest.mark.parametrize("with_neighbours", [False, True])
+def test_expert_costs_less_than_bad_plans(with_neighbours):
+    scene = _lane_scene(with_neighbours)
+    names, trajs = _rollouts(scene)
+    total, terms = cost_many(trajs, scene, CFG)
+    total = dict(zip(names, np.asarray(total), strict=True))
+    for bad in names[1:]:
+        assert total["expert"] < total[bad], (bad, total)
+    idx, _, _ = costs.best_of(trajs, scene, CFG)
+    assert names[int(idx)] == "expert"
+
+
+# ------------------------------------------------------------------- jit and errors
+
+
+def test_batched_cost_does_not_retrace(synth):
+    scenes, cands = synth
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def f(t, s):
+        return costs.batched_planner_cost(t, s, CFG)
+
+    chex.clear_trace_counter()
+    f(cands[0], scenes[0])
+    f(cands[1], scenes[1])
+
+
+def test_bad_shapes_and_config_raise(synth):
+    scenes, cands = synth
+    with pytest.raises(ValueError, match=r"trajectory.x"):
+        costs.batched_planner_cost(cands[0][0], scenes[0], CFG)
+    with pytest.raises(ValueError, match=r"trajectory.x"):
+        costs.planner_cost(cands[0], scenes[0], CFG)
+    short = jax.tree_util.tree_map(lambda a: a[:, :10], cands[0])
+    with pytest.raises(ValueError, match="Scene.predictions"):
+        costs.batched_planner_cost(short, scenes[0], CFG)
+    with pytest.raises(ValueError, match="w_jerk"):
+        costs.CostConfig(w_jerk=-1.0)
+    with pytest.raises(ValueError, match="num_circles"):
+        costs.CostConfig(num_circles=0)
