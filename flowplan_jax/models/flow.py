@@ -49,13 +49,19 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
+from pathlib import Path
 from typing import Any
 
 import distrax
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from flowplan_jax.models.encoder import EncoderConfig, encode_scene, init_encoder
+from flowplan_jax.types import Scene
 
 Params = dict[str, Any]
 
@@ -461,3 +467,94 @@ def data_log_prob(
     flat = x.reshape(-1, config.dim)
     z, ld = jax.vmap(lambda v: forward_and_log_det(params, v, context, config))(flat)
     return (standard_normal_log_prob(z) + ld).reshape(x.shape[:-1])
+
+
+# --------------------------------------------------------------------------------------
+# A trained conditional flow: flow + scene encoder weights, for the planner
+# --------------------------------------------------------------------------------------
+
+DIRECTIONS = ("iaf", "maf")
+
+
+@flax.struct.dataclass
+class ConditionalFlowModel:
+    """A trained scene-conditioned flow as one pytree (what the planner's samplers take).
+
+    - `flow_params`: `init_flow_params` layout; `encoder_params`: `SceneEncoder` params.
+    - `flow_config`, `encoder_config`: static.
+    - `direction`: "iaf" (trained by reverse KL, sampled forward in one parallel pass:
+      "flowplan", "naf") or "maf" (trained by maximum likelihood in the data -> base
+      direction and sampled through the bisection inverse: "il").
+
+    `log_prob(z, context)` is the density the model samples from in both cases.
+    """
+
+    flow_params: Any
+    encoder_params: Any
+    flow_config: FlowConfig = flax.struct.field(pytree_node=False)
+    encoder_config: EncoderConfig = flax.struct.field(pytree_node=False)
+    direction: str = flax.struct.field(pytree_node=False, default="iaf")
+
+    def context(self, scene: Scene) -> jax.Array:
+        """Context `(C,)` of one unbatched scene."""
+        return encode_scene(self.encoder_params, scene, self.encoder_config)
+
+    def sample(self, context: jax.Array, *, key: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
+        """`n` samples `(n, D)` and their log-density `(n,)` for one context."""
+        if self.direction == "maf":
+            return inverse_sample(self.flow_params, context, self.flow_config, key=key, n=n)
+        return sample_and_log_prob(self.flow_params, context, self.flow_config, key=key, n=n)
+
+    def inverse_sample(
+        self, context: jax.Array, *, key: jax.Array, n: int
+    ) -> tuple[jax.Array, jax.Array]:
+        """Samples through the bisection inverse (the "il" model's sampler)."""
+        return inverse_sample(self.flow_params, context, self.flow_config, key=key, n=n)
+
+    def log_prob(self, z: jax.Array, context: jax.Array) -> jax.Array:
+        """log-density `(...)` of `z` `(..., D)` under the model's sampling distribution."""
+        if self.direction == "maf":
+            return data_log_prob(self.flow_params, z, context, self.flow_config)
+        return log_prob(self.flow_params, z, context, self.flow_config)
+
+
+def save_flow_model(model: ConditionalFlowModel, directory: str | Path) -> Path:
+    """Write `model` to `directory` (`flow_arrays.npz` + `flow_config.json`)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    tree = {"flow": model.flow_params, "encoder": model.encoder_params}
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    np.savez(directory / "flow_arrays.npz",
+             **{jax.tree_util.keystr(p): np.asarray(v) for p, v in flat})
+    meta = {"flow_config": dataclasses.asdict(model.flow_config),
+            "encoder_config": dataclasses.asdict(model.encoder_config),
+            "direction": model.direction}
+    (directory / "flow_config.json").write_text(json.dumps(meta, indent=1))
+    return directory
+
+
+def load_flow_model(directory: str | Path, example_scene: Scene) -> ConditionalFlowModel:
+    """Read a model written by `save_flow_model`; `example_scene` (one unbatched scene)
+    fixes the encoder's input shapes. Raises ValueError naming a missing or bad file."""
+    directory = Path(directory)
+    cfg_path, arr_path = directory / "flow_config.json", directory / "flow_arrays.npz"
+    for p in (cfg_path, arr_path):
+        if not p.is_file():
+            raise ValueError(f"load_flow_model: missing {p}")
+    meta = json.loads(cfg_path.read_text())
+    if meta.get("direction") not in DIRECTIONS:
+        raise ValueError(f"load_flow_model: {cfg_path} has direction {meta.get('direction')!r}")
+    fcfg = FlowConfig(**meta["flow_config"])
+    ecfg = EncoderConfig(**meta["encoder_config"])
+    template = {"flow": init_flow_params(fcfg, jax.random.key(0)),
+                "encoder": init_encoder(ecfg, example_scene, key=jax.random.key(0))}
+    flat, treedef = jax.tree_util.tree_flatten_with_path(template)
+    with np.load(arr_path) as data:
+        vals = []
+        for p, v in flat:
+            k = jax.tree_util.keystr(p)
+            if k not in data or data[k].shape != np.shape(v):
+                raise ValueError(f"load_flow_model: {arr_path} lacks {k} with shape {np.shape(v)}")
+            vals.append(jnp.asarray(data[k], jnp.float32))
+    tree = jax.tree_util.tree_unflatten(treedef, vals)
+    return ConditionalFlowModel(tree["flow"], tree["encoder"], fcfg, ecfg, meta["direction"])

@@ -1,0 +1,523 @@
+"""Train the scene-conditioned flow samplers (paper "Sampling Policy", "Imitation Learning
+Architecture"), and evaluate every sampler by best-of-N planner cost.
+
+    python -m flowplan_jax.train.flow --data DIR --vae-checkpoint DIR --variant flowplan --out DIR
+    python -m flowplan_jax.train.flow --data DIR --variant naf --out DIR
+    python -m flowplan_jax.train.flow --data DIR --vae-checkpoint DIR --variant il --out DIR
+    python -m flowplan_jax.train.flow --data DIR --vae-checkpoint DIR --eval \\
+        --flowplan RUN --naf RUN --il RUN [--eval-scenes 500]
+
+Variants (one code path; the sampling and decoding are `samplers.learned.latent_ops`, the
+same functions the planner calls):
+
+- "flowplan": z0 ~ N(0, I) -> flow(z0; c) = zN in the sigma-VAE latent (D = 5), decoded by
+  the FROZEN VAE decoder, rolled out from the scene's current state with the bicycle and
+  costed by the planner cost C. Reverse KL to the Boltzmann density exp(-C / temperature):
+
+      loss = mean_{scenes, L samples} [ C(decode(zN)) / temperature + log q(zN | c)
+                                        + boundary_weight * sum_d relu(|zN_d| - boundary)^2 ]
+
+  The partition function does not depend on the parameters and is dropped (paper eq.
+  "prob_density_matching_loss"); `diagnostics` estimates it. The soft boundary penalty
+  keeps zN inside the region the decoder was trained on (|z| <= 3 holds 99.7 % of the VAE
+  prior per coordinate); without it the target is improper wherever the decoder saturates.
+  `temperature` is in cost units (1 cost unit = 1 m of progress, see `costs.CostConfig`):
+  at temperature 1 a sample 1 m of progress worse is e times less likely; lower
+  temperatures concentrate on the cost minimum, higher ones keep more entropy.
+- "naf": the same with the flow directly over the 2T = 40 control dimensions, decoded by
+  the tanh squash into the control bounds (`learned.controls_from_unbounded`); the boundary
+  penalty keeps the flow off tanh saturation (where the cost is flat and the target
+  improper).
+- "il": the flow trained by maximum likelihood on the VAE encoder's mean latent of the
+  expert controls, in the data -> base ("maf") direction, one parallel pass:
+  loss = -mean log q(z_expert | c); sampled through the bisection inverse.
+- "vae": decoded N(0, I) samples; nothing to train.
+
+Logs per epoch (train_* from the steps, val_* on up to `eval_scenes` val scenes with
+`eval_samples` samples each): loss, mean sample cost, best-of-L cost, entropy estimate
+(-mean log q), boundary penalty (and nll for "il"). A step with a NaN / inf loss or gradient
+is skipped and counted; more than 1 % of steps fails the run with the step index
+(`train.common`). Orbax checkpoints every epoch, `--no-resume` to start over; the
+final model is saved to `OUT/model` (`models.flow.save_flow_model`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from flowplan_jax.costs import CostConfig, batched_planner_cost
+from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
+from flowplan_jax.metrics import best_of_n_curve
+from flowplan_jax.models import flow as flow_lib
+from flowplan_jax.models import vae as vae_lib
+from flowplan_jax.models.encoder import EncoderConfig, init_encoder
+from flowplan_jax.samplers import learned
+from flowplan_jax.train.common import (
+    LoopConfig,
+    OptimizerConfig,
+    batched_apply,
+    create_train_state,
+    fit,
+    make_mesh,
+    make_optimizer,
+    make_train_step,
+)
+from flowplan_jax.types import Scene
+
+__all__ = [
+    "BEST_OF_NS",
+    "TRAINABLE",
+    "VARIANTS",
+    "FlowTrainConfig",
+    "build_model",
+    "evaluate_best_of_n",
+    "flow_loss",
+    "init_params",
+    "load_vae_checkpoint",
+    "main",
+    "reverse_kl_objective",
+    "sample_candidates",
+    "scene_costs",
+    "train_flow",
+]
+
+VARIANTS = ("flowplan", "naf", "vae", "il")
+TRAINABLE = ("flowplan", "naf", "il")
+BEST_OF_NS = (1, 4, 16, 64, 256)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowTrainConfig:
+    """Static settings of a flow training run.
+
+    Flow (`models.flow.FlowConfig`): `num_layers`, `hidden` x `num_hidden_layers` (paper 3 x
+    256 ELU), `num_components` K, `context_dim` C. Encoder (`models.encoder.EncoderConfig`):
+    `encoder_hidden`, `actor_hidden`. Objective: `num_samples` L per scene, `temperature`
+    (cost units), `boundary` and `boundary_weight` (soft penalty, see the module docstring).
+    Optimisation: `epochs`, `batch_size` (scenes), AdamW `learning_rate`, `weight_decay`,
+    `warmup_epochs`, `end_lr_factor`, `clip_norm`. Validation: `eval_scenes`, `eval_samples`.
+    """
+
+    variant: str = "flowplan"
+    num_layers: int = 4
+    hidden: int = 256
+    num_hidden_layers: int = 3
+    num_components: int = 8
+    context_dim: int = 64
+    encoder_hidden: int = 128
+    actor_hidden: int = 64
+    num_samples: int = 16
+    temperature: float = 1.0
+    boundary: float = 3.0
+    boundary_weight: float = 10.0
+    epochs: int = 10
+    batch_size: int = 32
+    learning_rate: float = 3e-4
+    weight_decay: float = 0.0
+    warmup_epochs: float = 0.2
+    end_lr_factor: float = 0.1
+    clip_norm: float = 10.0
+    seed: int = 0
+    keep_checkpoints: int = 2
+    progress: bool = True
+    eval_scenes: int = 256
+    eval_samples: int = 64
+    bicycle: BicycleConfig = BicycleConfig()
+    cost: CostConfig = CostConfig()
+
+    def __post_init__(self) -> None:
+        if self.variant not in TRAINABLE:
+            raise ValueError(
+                f"FlowTrainConfig.variant: must be one of {TRAINABLE} (\"vae\" has nothing to "
+                f"train), got {self.variant!r}"
+            )
+        if not self.temperature > 0:
+            raise ValueError(f"FlowTrainConfig.temperature: must be > 0, got {self.temperature}")
+        if self.num_samples < 1 or self.eval_samples < 1:
+            raise ValueError("FlowTrainConfig.num_samples and eval_samples must be >= 1")
+
+    def encoder_config(self) -> EncoderConfig:
+        return EncoderConfig(context_dim=self.context_dim, hidden=self.encoder_hidden,
+                             actor_hidden=self.actor_hidden)
+
+    def flow_config(self, dim: int) -> flow_lib.FlowConfig:
+        return flow_lib.FlowConfig(dim=dim, num_layers=self.num_layers, hidden=self.hidden,
+                                   num_hidden_layers=self.num_hidden_layers,
+                                   num_components=self.num_components,
+                                   context_dim=self.context_dim)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def flow_dim(variant: str, vae: vae_lib.VAEModel | None, horizon: int) -> int:
+    """D of the flow variable: the VAE latent size, or 2T for "naf"."""
+    if variant == "naf":
+        return 2 * horizon
+    if vae is None:
+        raise ValueError(f"variant {variant!r} needs a sigma-VAE (--vae-checkpoint)")
+    return vae.config.latent_dim
+
+
+def init_params(config: FlowTrainConfig, dim: int, scene: Scene, *, key: jax.Array) -> dict:
+    """`{"flow": ..., "encoder": ...}` for one unbatched example `scene`."""
+    k1, k2 = jax.random.split(key)
+    return {"flow": flow_lib.init_flow_params(config.flow_config(dim), k1),
+            "encoder": init_encoder(config.encoder_config(), scene, key=k2)}
+
+
+def build_model(params: dict, config: FlowTrainConfig, dim: int) -> flow_lib.ConditionalFlowModel:
+    """The `ConditionalFlowModel` of `params` (direction "maf" for "il", else "iaf")."""
+    return flow_lib.ConditionalFlowModel(
+        params["flow"], params["encoder"], config.flow_config(dim), config.encoder_config(),
+        "maf" if config.variant == "il" else "iaf",
+    )
+
+
+def _sampler_params(variant: str, model: Any, vae: Any) -> learned.SamplerParams:
+    return learned.SamplerParams(vae=vae, **({variant: model} if variant != "vae" else {}))
+
+
+def sample_candidates(
+    variant: str,
+    params: learned.SamplerParams,
+    scene: Scene,
+    *,
+    key: jax.Array,
+    n: int,
+    bicycle: BicycleConfig = BicycleConfig(),
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """`n` candidates of one sampler for one scene: (controls `(n, T, 2)`, log q `(n,)`,
+    z `(n, D)`). `log q` is the density of the sampler's own variable z (the VAE latent, or
+    the unsquashed controls for "naf"). The planner's `samplers.learned.latent_ops`."""
+    if variant not in VARIANTS:
+        raise ValueError(f"sample_candidates: variant must be one of {VARIANTS}, got {variant!r}")
+    ops = learned.latent_ops(variant, params, scene, bicycle)
+    z, log_q = ops.sample(key, n)
+    return ops.decode(z), log_q, z
+
+
+def scene_costs(
+    controls: jnp.ndarray, scene: Scene, bicycle: BicycleConfig, cost: CostConfig
+) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
+    """Roll `controls` `(n, T, 2)` out from the scene's current state and cost them: `(n,)`."""
+    state0 = initial_state_from(scene.history)
+    traj = rollout_bicycle(jnp.broadcast_to(state0, (controls.shape[0], 6)), controls, bicycle)
+    return batched_planner_cost(traj, scene, cost)
+
+
+def boundary_penalty(z: jnp.ndarray, boundary: float) -> jnp.ndarray:
+    """sum_d relu(|z_d| - boundary)^2 over the last axis: `(..., D)` -> `(...)`."""
+    return jnp.sum(jax.nn.relu(jnp.abs(z) - boundary) ** 2, axis=-1)
+
+
+def reverse_kl_objective(
+    cost: jnp.ndarray, log_q: jnp.ndarray, z: jnp.ndarray, *, temperature: float,
+    boundary: float, boundary_weight: float,
+) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
+    """The per-batch reverse-KL loss from L samples `z` `(L, D)` with costs `(L,)` and
+    log-densities `(L,)`: mean(cost / temperature + log q + w * penalty); plus metrics."""
+    pen = boundary_penalty(z, boundary)
+    loss = jnp.mean(cost / temperature + log_q + boundary_weight * pen)
+    return loss, {"mean_cost": jnp.mean(cost), "best_cost": jnp.min(cost),
+                  "entropy": -jnp.mean(log_q), "boundary": jnp.mean(pen)}
+
+
+def flow_loss(
+    params: dict, scenes: Scene, key: jax.Array, *, config: FlowTrainConfig, dim: int,
+    vae: vae_lib.VAEModel | None,
+) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
+    """The training loss over a batch of scenes (leading axis B) and its metrics."""
+    model = build_model(params, config, dim)
+    sp = _sampler_params(config.variant, model, vae)
+    n_scenes = scenes.actor_mask.shape[0]
+    keys = jax.random.split(key, n_scenes)
+
+    if config.variant == "il":
+        def one_il(scene: Scene) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
+            ctx = vae_lib.vae_context(scene)
+            z_exp, _ = vae_lib.encode(vae, scene.expert_controls, ctx)
+            z_exp = jax.lax.stop_gradient(z_exp)
+            nll = -model.log_prob(z_exp, model.context(scene))
+            return nll, {"nll": nll}
+
+        losses, metrics = jax.vmap(one_il)(scenes)
+        return jnp.mean(losses), jax.tree.map(jnp.mean, metrics)
+
+    def one(scene: Scene, k: jax.Array) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
+        ops = learned.latent_ops(config.variant, sp, scene, config.bicycle)
+        z, log_q = ops.sample(k, config.num_samples)
+        cost, _ = scene_costs(ops.decode(z), scene, config.bicycle, config.cost)
+        return reverse_kl_objective(cost, log_q, z, temperature=config.temperature,
+                                    boundary=config.boundary,
+                                    boundary_weight=config.boundary_weight)
+
+    losses, metrics = jax.vmap(one)(scenes, keys)
+    return jnp.mean(losses), jax.tree.map(jnp.mean, metrics)
+
+
+def load_vae_checkpoint(path: str | Path) -> vae_lib.VAEModel:
+    """A sigma-VAE from a VAE run folder (`RUN/model`) or a model folder itself."""
+    path = Path(path)
+    if (path / "model" / "vae_config.json").is_file():
+        path = path / "model"
+    return vae_lib.load_vae(path)
+
+
+def _scenes_of(split: Any, name: str) -> Scene:
+    scenes = getattr(split, "scenes", split)  # a data.scenes.SceneBatch or a batched Scene
+    if not isinstance(scenes, Scene):
+        raise ValueError(f"{name}: expected a SceneBatch or batched Scene, got {type(split)}")
+    return jax.tree.map(np.asarray, scenes)
+
+
+def _take(scenes: Scene, n: int) -> Scene:
+    return jax.tree.map(lambda a: a[:n], scenes)
+
+
+def _first(scenes: Scene) -> Scene:
+    return jax.tree.map(lambda a: a[0], scenes)
+
+
+def train_flow(
+    dataset: Any,
+    config: FlowTrainConfig,
+    out_dir: str | Path,
+    *,
+    vae: vae_lib.VAEModel | None = None,
+    resume: bool = True,
+    mesh: Any = None,
+    stop_after_epoch: int | None = None,
+) -> tuple[flow_lib.ConditionalFlowModel, dict[str, list[Any]]]:
+    """Train `config.variant` on `dataset.train`, validate on `dataset.val` every epoch.
+
+    Returns (the model, also saved to `out_dir/model`; the per-epoch history).
+    """
+    out_dir = Path(out_dir)
+    mesh = make_mesh() if mesh is None else mesh
+    train = _scenes_of(dataset.train, "dataset.train")
+    val = _take(_scenes_of(dataset.val, "dataset.val"), config.eval_scenes)
+    horizon = train.expert_controls.shape[-2]
+    dim = flow_dim(config.variant, vae, horizon)
+    key_init, key_state = jax.random.split(jax.random.PRNGKey(config.seed))
+    params0 = init_params(config, dim, _first(train), key=key_init)
+    n = train.actor_mask.shape[0]
+    steps_per_epoch = max(1, n // config.batch_size)
+    optimizer = make_optimizer(OptimizerConfig(
+        learning_rate=config.learning_rate, weight_decay=config.weight_decay,
+        warmup_steps=int(config.warmup_epochs * steps_per_epoch),
+        total_steps=config.epochs * steps_per_epoch, end_lr_factor=config.end_lr_factor,
+        clip_norm=config.clip_norm,
+    ))
+
+    def loss_fn(params, model_state, batch, key):
+        loss, metrics = flow_loss(params, batch, key, config=config, dim=dim, vae=vae)
+        return loss, (model_state, {"loss": loss, **metrics})
+
+    step = make_train_step(loss_fn, optimizer, mesh)
+    state = create_train_state(params0, optimizer, key=key_state)
+    eval_step = jax.jit(lambda p, s, k: _eval_batch(p, s, k, config, dim, vae))
+
+    def eval_fn(st, epoch):
+        key = jax.random.fold_in(jax.random.PRNGKey(config.seed + 1), 0)
+        out = batched_apply(lambda b: eval_step(st.params, b, key), val, 64, mesh)
+        return {k: float(np.mean(v)) for k, v in out.items()}
+
+    loop = LoopConfig(epochs=config.epochs, batch_size=config.batch_size, seed=config.seed,
+                      keep_checkpoints=config.keep_checkpoints, progress=config.progress)
+    state, history = fit(
+        state, step, train, loop, out_dir, mesh=mesh, eval_fn=eval_fn, resume=resume,
+        meta={"trainer": "flow", "variant": config.variant, "dim": dim},
+        stop_after_epoch=stop_after_epoch, desc=f"flow {config.variant}",
+    )
+    model = jax.device_get(build_model(state.params, config, dim))
+    flow_lib.save_flow_model(model, out_dir / "model")
+    (out_dir / "train_config.json").write_text(json.dumps(config.to_dict(), indent=1))
+    return model, history
+
+
+def _eval_batch(params, scenes, key, config, dim, vae):
+    """Per-scene validation metrics with `eval_samples` samples: mean / best cost,
+    entropy (and nll of the expert latent for "il")."""
+    model = build_model(params, config, dim)
+    sp = _sampler_params(config.variant, model, vae)
+    keys = jax.random.split(key, scenes.actor_mask.shape[0])
+
+    def one(scene, k):
+        controls, log_q, _ = sample_candidates(config.variant, sp, scene, key=k,
+                                               n=config.eval_samples, bicycle=config.bicycle)
+        cost, _ = scene_costs(controls, scene, config.bicycle, config.cost)
+        out = {"mean_cost": jnp.mean(cost), "best_cost": jnp.min(cost),
+               "entropy": -jnp.mean(log_q)}
+        if config.variant == "il":
+            z_exp, _ = vae_lib.encode(vae, scene.expert_controls, vae_lib.vae_context(scene))
+            out["nll"] = -model.log_prob(z_exp, model.context(scene))
+        return out
+
+    return jax.vmap(one)(scenes, keys)
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def evaluate_best_of_n(
+    samplers: dict[str, learned.SamplerParams | None],
+    scenes: Scene,
+    *,
+    key: jax.Array,
+    ns: tuple[int, ...] = BEST_OF_NS,
+    bicycle: BicycleConfig = BicycleConfig(),
+    cost: CostConfig = CostConfig(),
+    chunk: int = 8,
+) -> dict[str, list[float]]:
+    """Mean over `scenes` (batched) of the best-of-n planner cost, for each n in `ns`.
+
+    `samplers` maps a name in VARIANTS (with its `SamplerParams`) or "frenet" (value None:
+    `samplers.frenet.frenet_random`, its trajectories costed as they are) to its params.
+    Every sampler draws max(ns) candidates per scene; best-of-n is the minimum over the
+    first n (`metrics.best_of_n_curve`). Returns {name: [mean best-of-n for n in ns]}.
+    """
+    from flowplan_jax.samplers.frenet import frenet_random
+
+    n_max = max(ns)
+    num = scenes.actor_mask.shape[0]
+    out: dict[str, list[float]] = {}
+    for name, sp in samplers.items():
+        if name == "frenet":
+            def one(scene, k):
+                traj = frenet_random(scene, n_max, key=k)
+                return best_of_n_curve(batched_planner_cost(traj, scene, cost)[0], ns)
+        else:
+            def one(scene, k, name=name, sp=sp):
+                controls, _, _ = sample_candidates(name, sp, scene, key=k, n=n_max,
+                                                   bicycle=bicycle)
+                return best_of_n_curve(scene_costs(controls, scene, bicycle, cost)[0], ns)
+
+        fn = jax.jit(jax.vmap(one))
+        curves = []
+        for start in range(0, num, chunk):
+            idx = np.minimum(np.arange(start, start + chunk), num - 1)
+            batch = jax.tree.map(lambda a, idx=idx: a[idx], scenes)
+            keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(idx))
+            curves.append(np.asarray(fn(batch, keys))[: min(chunk, num - start)])
+        out[name] = np.concatenate(curves).mean(0).astype(float).tolist()
+    return out
+
+
+def format_table(table: dict[str, list[float]], ns: tuple[int, ...] = BEST_OF_NS) -> str:
+    """A plain-text table: one row per sampler, one column per n."""
+    head = "sampler    " + "".join(f"{'N=' + str(n):>10}" for n in ns)
+    rows = [head] + [f"{name:<11}" + "".join(f"{v:>10.3f}" for v in vals)
+                     for name, vals in table.items()]
+    return "\n".join(rows)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _load_data(data: str | None, max_files: int | None, synthetic: int) -> Any:
+    if synthetic > 0:
+        from flowplan_jax.data.dataset import DatasetConfig, load_dataset
+
+        n_va = max(8, synthetic // 8)
+        return load_dataset(None, DatasetConfig(synthetic_sizes=(synthetic, n_va, n_va)))
+    from flowplan_jax.data.dataset import DatasetConfig, load_dataset
+    from flowplan_jax.paths import default_data_dir
+
+    kwargs = {} if max_files is None else {"max_files": max_files}
+    return load_dataset(data if data is not None else default_data_dir(),
+                        DatasetConfig(**kwargs), cache=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m flowplan_jax.train.flow", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default=None, help="NGSIM CommonRoad folder (default: paths)")
+    p.add_argument("--vae-checkpoint", default=None, help="sigma-VAE run or model folder")
+    p.add_argument("--variant", default="flowplan", choices=TRAINABLE)
+    p.add_argument("--out", default=None, help="run folder (training)")
+    p.add_argument("--epochs", type=int, default=FlowTrainConfig.epochs)
+    p.add_argument("--batch-size", type=int, default=FlowTrainConfig.batch_size)
+    p.add_argument("--num-samples", type=int, default=FlowTrainConfig.num_samples)
+    p.add_argument("--temperature", type=float, default=FlowTrainConfig.temperature)
+    p.add_argument("--lr", type=float, default=FlowTrainConfig.learning_rate)
+    p.add_argument("--hidden", type=int, default=FlowTrainConfig.hidden)
+    p.add_argument("--num-layers", type=int, default=FlowTrainConfig.num_layers)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-files", type=int, default=None)
+    p.add_argument("--synthetic", type=int, default=0, help="N synthetic train scenes instead")
+    p.add_argument("--no-resume", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--eval", action="store_true", help="best-of-N table on the val split")
+    p.add_argument("--flowplan", default=None, help="(eval) flowplan run folder")
+    p.add_argument("--naf", default=None, help="(eval) naf run folder")
+    p.add_argument("--il", default=None, help="(eval) il run folder")
+    p.add_argument("--eval-scenes", type=int, default=256, help="(eval) first N val scenes")
+    p.add_argument("--no-frenet", action="store_true", help="(eval) skip the Frenet row")
+    args = p.parse_args(argv)
+
+    dataset = _load_data(args.data, args.max_files, args.synthetic)
+    vae = None if args.vae_checkpoint is None else load_vae_checkpoint(args.vae_checkpoint)
+    if args.eval:
+        return _main_eval(args, dataset, vae)
+    if args.out is None:
+        p.error("--out is required for training")
+    cfg = FlowTrainConfig(variant=args.variant, epochs=args.epochs, batch_size=args.batch_size,
+                          num_samples=args.num_samples, temperature=args.temperature,
+                          learning_rate=args.lr, hidden=args.hidden,
+                          num_layers=args.num_layers, seed=args.seed,
+                          progress=not args.no_progress)
+    t0 = time.perf_counter()
+    _, history = train_flow(dataset, cfg, args.out, vae=vae, resume=not args.no_resume)
+    wall = time.perf_counter() - t0
+    summary = {"variant": args.variant, "wall_time_s": round(wall, 1),
+               "train_time_s_total": float(np.sum(history.get("train_time_s", [0.0]))),
+               "num_train": int(np.shape(_scenes_of(dataset.train, "train").actor_mask)[0]),
+               **{k: v[-1] for k, v in history.items() if k.startswith(("train_", "val_"))}}
+    Path(args.out, "summary.json").write_text(json.dumps(summary, indent=1))
+    print(json.dumps(summary))
+    return 0
+
+
+def _main_eval(args: argparse.Namespace, dataset: Any, vae: Any) -> int:
+    val = _take(_scenes_of(dataset.val, "dataset.val"), args.eval_scenes)
+    example = _first(val)
+    samplers: dict[str, Any] = {}
+    models = {}
+    for name in ("flowplan", "naf", "il"):
+        run = getattr(args, name)
+        if run is not None:
+            path = Path(run) / "model" if (Path(run) / "model").is_dir() else Path(run)
+            models[name] = flow_lib.load_flow_model(path, example)
+    if "flowplan" in models:
+        samplers["flowplan"] = learned.SamplerParams(vae=vae, flowplan=models["flowplan"])
+    if vae is not None:
+        samplers["vae"] = learned.SamplerParams(vae=vae)
+    if "naf" in models:
+        samplers["naf"] = learned.SamplerParams(naf=models["naf"])
+    if "il" in models:
+        samplers["il"] = learned.SamplerParams(vae=vae, il=models["il"])
+    if not args.no_frenet:
+        samplers["frenet"] = None
+    t0 = time.perf_counter()
+    table = evaluate_best_of_n(samplers, val, key=jax.random.PRNGKey(args.seed + 7))
+    print(f"mean best-of-N planner cost on {val.actor_mask.shape[0]} val scenes "
+          f"({time.perf_counter() - t0:.0f} s)")
+    print(format_table(table))
+    print(json.dumps({"ns": list(BEST_OF_NS), "num_scenes": int(val.actor_mask.shape[0]),
+                      "table": table}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
