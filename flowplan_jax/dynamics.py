@@ -107,7 +107,7 @@ class InverseConfig:
         initial guess fades its curvature to 0 (ds / (ds^2 + min_distance^2)).
     """
 
-    num_iterations: int = 10
+    num_iterations: int = 20
     damping: float = 1e-3
     position_weight: float = 1.0
     heading_weight: float = 2.0

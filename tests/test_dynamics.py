@@ -289,3 +289,32 @@ def test_inverse_noisy_track_and_stopped_car(invert_jit):
     np.testing.assert_allclose(re_clean.speed[0], 0.0, atol=1e-4)
     np.testing.assert_allclose(re_clean.x[1:], clean.x[1:], atol=2e-3)
     np.testing.assert_allclose(re_clean.y[1:], clean.y[1:], atol=2e-3)
+
+
+def test_inverse_on_real_ngsim_tracks(data_dir, invert_jit):
+    """Re-roll error on logged NGSIM windows (2 s, 1 s stride) of one US-101 and one
+    Lankershim file. Logged speeds/positions are noisy and sometimes beyond the bicycle's
+    bounds (e.g. +9 m/s^2), so the bound is on the median and the 95th percentile."""
+    from flowplan_jax.data.commonroad import read_recording
+
+    wins = []
+    for pattern in ("USA_US101-*.xml", "USA_Lanker-*.xml"):
+        rec = read_recording(sorted(data_dir.glob(pattern))[0])
+        for tr in rec.vehicles.values():
+            if not tr.is_contiguous:
+                continue
+            for s in range(0, tr.num_steps - T, 10):
+                sl = slice(s, s + T + 1)
+                wins.append(np.stack([tr.x[sl] - tr.x[s], tr.y[sl] - tr.y[s],
+                                      np.unwrap(tr.orientation[sl]), tr.velocity[sl]], -1))
+    wins = np.asarray(wins[:256], np.float32)
+    assert len(wins) >= 100
+    zeros = np.zeros(wins.shape[:2], np.float32)
+    traj = Trajectory(wins[..., 0], wins[..., 1], wins[..., 2], wins[..., 3], zeros, zeros)
+    u = invert_jit(traj, CFG, InverseConfig())
+    assert np.all(np.isfinite(u))
+    re = rollout_bicycle(initial_state_from(traj, 0), u)
+    err = np.hypot(re.x - traj.x, re.y - traj.y)
+    assert np.median(err[:, -1]) < 0.05  # m, after 2 s
+    assert np.percentile(err[:, -1], 95) < 0.4
+    assert np.sqrt(np.mean(err**2)) < 0.15
