@@ -1,0 +1,125 @@
+"""Planner latency: median wall time of one jitted `plan()` call, FlowPlan vs Frenet.
+
+    python -m benchmarks.latency --json outputs/bench/latency.json [--checkpoint RUN]
+
+For N in {64, 256, 1024, 4096} samples, one scene and a batch of 32 scenes, after warm-up:
+median milliseconds per call, the FLOPs per call from XLA's cost analysis, the achieved
+GFLOP/s and this machine's float32 matmul GFLOP/s measured in the same run (the ceiling a
+dense workload could reach here). Random weights cost the same FLOPs as trained ones, so no
+checkpoint is needed; `--checkpoint` uses trained weights and the first test scene of the
+data instead of a synthetic scene.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.common import device_info, measure_matmul_gflops, median_time, write_json
+from flowplan_jax.checkpoints import init_planner_params, load_planner_params
+from flowplan_jax.data.synthetic import synthetic_scenes
+from flowplan_jax.planner import PlannerConfig, plan, plan_batch
+
+NS = (64, 256, 1024, 4096)
+BATCHES = (1, 32)
+SAMPLERS = ("flowplan", "frenet_random")
+
+
+def xla_flops(compiled: Any) -> float:
+    """FLOPs of a compiled executable from XLA's cost analysis (nan if unavailable)."""
+    analysis = compiled.cost_analysis()
+    if isinstance(analysis, list | tuple):
+        analysis = analysis[0] if analysis else {}
+    return float((analysis or {}).get("flops", float("nan")))
+
+
+def bench_one(params: Any, scenes: Any, sampler: str, n: int, batch: int, repeats: int) -> dict:
+    """One row: median ms per call and FLOPs per call for (sampler, n, batch)."""
+    config = PlannerConfig(sampler=sampler, num_samples=n)
+    key = jax.random.key(0)
+    if batch == 1:
+        scene = jax.tree_util.tree_map(lambda x: x[0], scenes)
+        fn = jax.jit(lambda p, s, k: plan(p, s, k, config).cost)
+        args = (params, scene, key)
+    else:
+        batch_scenes = jax.tree_util.tree_map(lambda x: x[:batch], scenes)
+        fn = jax.jit(lambda p, s, k: plan_batch(p, s, k, config).cost)
+        args = (params, batch_scenes, key)
+    compiled = fn.lower(*args).compile()
+    seconds = median_time(compiled, *args, repeats=repeats)
+    flops = xla_flops(compiled)
+    return {
+        "sampler": sampler,
+        "n": n,
+        "batch": batch,
+        "median_ms": 1e3 * seconds,
+        "ms_per_scene": 1e3 * seconds / batch,
+        "gflop_per_call": flops / 1e9,
+        "achieved_gflops": flops / 1e9 / seconds,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", type=Path, default=Path("outputs/bench/latency.json"))
+    parser.add_argument("--checkpoint", type=Path, default=None)
+    parser.add_argument("--data", type=Path, default=None, help="scenes for --checkpoint")
+    parser.add_argument("--ns", type=str, default=",".join(map(str, NS)))
+    parser.add_argument("--batches", type=str, default=",".join(map(str, BATCHES)))
+    parser.add_argument("--samplers", type=str, default=",".join(SAMPLERS))
+    parser.add_argument("--repeats", type=int, default=10)
+    args = parser.parse_args(argv)
+    ns = tuple(int(v) for v in args.ns.split(","))
+    batches = tuple(int(v) for v in args.batches.split(","))
+    samplers = tuple(args.samplers.split(","))
+
+    scenes = synthetic_scenes(max(batches), seed=0)
+    scenes = getattr(scenes, "scenes", scenes)
+    example = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), scenes)
+    if args.checkpoint is not None:
+        if args.data is not None:
+            from flowplan_jax.data.dataset import DatasetConfig, load_dataset
+
+            test = load_dataset(args.data, DatasetConfig()).test
+            scenes = getattr(test, "scenes", test)
+            example = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), scenes)
+        params = load_planner_params(args.checkpoint, example)
+    else:
+        params = init_planner_params(example, key=jax.random.key(0))
+
+    matmul = measure_matmul_gflops()
+    rows = []
+    for sampler in samplers:
+        for batch in batches:
+            for n in ns:
+                # Big batched configurations are slow on a CPU: fewer repeats there.
+                reps = max(3, args.repeats // (4 if batch * n >= 32 * 1024 else 1))
+                row = bench_one(params, scenes, sampler, n, batch, reps)
+                rows.append(row)
+                print(
+                    f"{sampler:14s} n={n:5d} batch={batch:3d}  {row['median_ms']:9.2f} ms/call  "
+                    f"{row['ms_per_scene']:8.2f} ms/scene  {row['gflop_per_call']:8.3f} GFLOP  "
+                    f"{row['achieved_gflops']:7.2f} GFLOP/s",
+                    flush=True,
+                )
+    payload = {
+        "rows": rows,
+        "matmul_gflops": matmul,
+        "device": device_info(),
+        "weights": "trained" if args.checkpoint else "random",
+        "config": dataclasses.asdict(PlannerConfig()) | {"samplers": samplers},
+    }
+    print(f"matmul: {matmul:.1f} GFLOP/s")
+    write_json(args.json, payload)
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,99 @@
+"""Planner parameters on disk: the layout of a trained run and how to load or initialise it.
+
+A run folder (written by `python -m experiments.run`) holds one sub-folder per model:
+
+    RUN/vae/        sigma-VAE       (`models.vae.save_vae`)
+    RUN/flowplan/   FlowPlan flow   (`models.flow.save_flow_model`)
+    RUN/naf/        NAF flow over the controls
+    RUN/il/         imitation-learning flow
+
+`load_planner_params(RUN, example_scene)` reads whichever of them exist into a
+`samplers.learned.SamplerParams`; a sampler whose model is missing fails in `plan()` with a
+message naming the missing field.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from flowplan_jax.models import flow as flow_lib
+from flowplan_jax.models import vae as vae_lib
+from flowplan_jax.samplers.learned import SamplerParams
+from flowplan_jax.types import Scene
+
+MODEL_DIRS = {"vae": "vae", "flowplan": "flowplan", "naf": "naf", "il": "il"}
+
+
+def model_dir(run_dir: str | Path, name: str) -> Path:
+    """Where model `name` (a key of `MODEL_DIRS`) of a run lives."""
+    if name not in MODEL_DIRS:
+        raise ValueError(f"model_dir: unknown model {name!r}, expected one of {tuple(MODEL_DIRS)}")
+    return Path(run_dir) / MODEL_DIRS[name]
+
+
+def saved_models(run_dir: str | Path) -> list[str]:
+    """Names of the models present in a run folder."""
+    marker = {"vae": "vae_config.json"}
+    return [
+        n
+        for n in MODEL_DIRS
+        if (model_dir(run_dir, n) / marker.get(n, "flow_config.json")).is_file()
+    ]
+
+
+def load_planner_params(run_dir: str | Path, example_scene: Scene) -> SamplerParams:
+    """Load every model saved in `run_dir`; `example_scene` (unbatched) fixes encoder shapes.
+
+    Raises ValueError when the folder does not exist or holds no model at all.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ValueError(f"load_planner_params: checkpoint folder {run_dir} does not exist")
+    present = saved_models(run_dir)
+    if not present:
+        raise ValueError(
+            f"load_planner_params: {run_dir} holds none of {tuple(MODEL_DIRS)} "
+            "(train with `python -m experiments.run --out DIR`)"
+        )
+    kwargs = {}
+    for name in present:
+        path = model_dir(run_dir, name)
+        if name == "vae":
+            kwargs[name] = vae_lib.load_vae(path)
+        else:
+            kwargs[name] = flow_lib.load_flow_model(path, example_scene)
+    return SamplerParams(**kwargs)
+
+
+def init_planner_params(
+    example_scene: Scene,
+    *,
+    key: jax.Array,
+    latent_dim: int = 5,
+    flow_config: dict | None = None,
+) -> SamplerParams:
+    """Randomly initialised weights of every sampler (for latency benchmarks and tests).
+
+    A random network costs the same FLOPs as a trained one. The VAE gets identity
+    normalisation statistics; `flow_config` overrides `train.flow.FlowTrainConfig` fields.
+    """
+    from flowplan_jax.train.flow import FlowTrainConfig, build_model, flow_dim, init_params
+
+    k_vae, k_fp, k_naf, k_il = jax.random.split(key, 4)
+    horizon = example_scene.expert_controls.shape[-2]
+    norm = vae_lib.Normalizer(
+        x_mean=np.zeros(2, np.float32),
+        x_std=np.ones(2, np.float32),
+        c_mean=np.zeros(3, np.float32),
+        c_std=np.ones(3, np.float32),
+    )
+    vae = vae_lib.init_vae(vae_lib.VAEConfig(latent_dim=latent_dim), norm, key=k_vae)
+    models = {}
+    for variant, k in (("flowplan", k_fp), ("naf", k_naf), ("il", k_il)):
+        cfg = FlowTrainConfig(variant=variant, **(flow_config or {}))
+        dim = flow_dim(variant, vae, horizon)
+        models[variant] = build_model(init_params(cfg, dim, example_scene, key=k), cfg, dim)
+    return SamplerParams(vae=vae, **models)
