@@ -24,6 +24,7 @@ bytes (`Dataset.data_hash`), the config and `CACHE_VERSION`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import io
 import json
@@ -41,6 +42,7 @@ from flowplan_jax.data.scenes import (
     SceneBatch,
     SceneConfig,
     SceneError,
+    chunked,
     empty_scenes,
     finish_scenes,
     predict_batch,
@@ -51,7 +53,7 @@ from flowplan_jax.data.scenes import (
 from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
 from flowplan_jax.geometry import project_to_centerline
 from flowplan_jax.paths import cache_dir
-from flowplan_jax.types import Scene
+from flowplan_jax.types import TRAJECTORY_FIELDS, Scene, Trajectory
 
 __all__ = [
     "CACHE_VERSION",
@@ -66,7 +68,7 @@ __all__ = [
     "select_files",
 ]
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 SPLITS = ("train", "val", "test")
 
 
@@ -233,6 +235,22 @@ def _unflatten(arrays: dict[str, np.ndarray], config: SceneConfig) -> Scene:
     )
 
 
+def _columns(rows: list[dict]) -> dict[str, list]:
+    """List of dicts -> dict of lists (compact, fast JSON)."""
+    keys = list(rows[0]) if rows else []
+    return {k: [r[k] for r in rows] for k in keys} | {"__len__": len(rows)}
+
+
+def _rows(cols: dict[str, list]) -> list[dict]:
+    """Inverse of `_columns`."""
+    cols = dict(cols)
+    num = cols.pop("__len__")
+    if not cols:
+        return [{} for _ in range(num)]
+    keys = list(cols)
+    return [dict(zip(keys, vals, strict=True)) for vals in zip(*cols.values(), strict=True)]
+
+
 _NOT_CACHED = (".predictions", ".prediction_probs")
 
 
@@ -247,7 +265,7 @@ def _save(path: Path, dataset: Dataset, headings: dict[str, tuple[np.ndarray, np
                 arrays[f"{split}/{key}"] = arr
         arrays[f"{split}:yaw_history"], arrays[f"{split}:yaw_history_mask"] = headings[split]
     info = {
-        "meta": {s: dataset.split(s).meta for s in SPLITS},
+        "meta": {s: _columns(dataset.split(s).meta) for s in SPLITS},
         "data_hash": dataset.data_hash,
         "split_of": dataset.split_of,
         "filtered": dataset.filtered,
@@ -279,7 +297,8 @@ def _load(path: Path, config: DatasetConfig, source: Path) -> Dataset:
                 empty = empty_scenes(config.scene, 0)
                 preds, probs = empty.predictions, empty.prediction_probs
             arrays[".predictions"], arrays[".prediction_probs"] = preds, probs
-            splits[split] = SceneBatch(_unflatten(arrays, config.scene), info["meta"][split])
+            meta = _rows(info["meta"][split])
+            splits[split] = SceneBatch(_unflatten(arrays, config.scene), meta)
     return Dataset(
         **splits,
         data_hash=info["data_hash"],
@@ -415,6 +434,18 @@ def load_dataset(
     return dataset
 
 
+@functools.lru_cache(maxsize=4)
+def _jitted_metrics(bicycle: BicycleConfig):
+    def metrics(stacked, controls, centerline, mask):
+        expert = Trajectory.from_stacked(stacked)
+        roll = rollout_bicycle(initial_state_from(expert, 0), controls, bicycle)
+        err = jnp.hypot(roll.x[:, -1] - expert.x[:, -1], roll.y[:, -1] - expert.y[:, -1])
+        _, d = jax.vmap(project_to_centerline)(expert.xy, centerline, mask)
+        return err, jnp.max(jnp.abs(d), axis=-1)
+
+    return jax.jit(metrics)
+
+
 def snippet_metrics(
     batch: SceneBatch, bicycle: BicycleConfig = BicycleConfig(), *, chunk: int = 1024
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -427,26 +458,16 @@ def snippet_metrics(
       max_offset `(N,)` (m): max over the expert's T+1 logged positions of |d| to the route
         centerline (`geometry.project_to_centerline`).
     """
-
-    @jax.jit
-    def metrics(expert, controls, centerline, mask):
-        roll = rollout_bicycle(initial_state_from(expert, 0), controls, bicycle)
-        err = jnp.hypot(roll.x[:, -1] - expert.x[:, -1], roll.y[:, -1] - expert.y[:, -1])
-        _, d = jax.vmap(project_to_centerline)(expert.xy, centerline, mask)
-        return err, jnp.max(jnp.abs(d), axis=-1)
-
-    errs, offs = [], []
-    sc = batch.scenes
-    for start in range(0, len(batch), chunk):
-        sl = slice(start, start + chunk)
-        err, off = metrics(
-            sc.expert[sl], sc.expert_controls[sl], sc.centerline[sl], sc.centerline_mask[sl]
-        )
-        errs.append(np.asarray(err))
-        offs.append(np.asarray(off))
-    if not errs:
+    if len(batch) == 0:
         return np.zeros((0,), np.float32), np.zeros((0,), np.float32)
-    return np.concatenate(errs), np.concatenate(offs)
+    sc = batch.scenes
+    stacked = np.stack([getattr(sc.expert, f) for f in TRAJECTORY_FIELDS], -1)
+    err, off = chunked(
+        _jitted_metrics(bicycle),
+        [stacked, sc.expert_controls, sc.centerline, sc.centerline_mask],
+        chunk,
+    )
+    return err, off
 
 
 def dataset_stats(dataset: Dataset, bicycle: BicycleConfig = BicycleConfig()) -> dict[str, Any]:

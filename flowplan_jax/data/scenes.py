@@ -64,6 +64,7 @@ __all__ = [
     "SceneError",
     "build_scene",
     "empty_scenes",
+    "chunked",
     "finish_scenes",
     "invert_controls",
     "predict_batch",
@@ -116,7 +117,7 @@ class SceneConfig:
     heading_sigma: float = 0.3
     lane_change_cost: float = 6.0
     off_map_cost: float = 8.0
-    lane_change_time: float = 2.0
+    lane_change_time: float = 3.0
     bicycle: BicycleConfig = BicycleConfig()
 
     def __post_init__(self) -> None:
@@ -472,7 +473,7 @@ def _route_polyline(
         f_c = s_c[0] / length
         half = max(cfg.lane_change_time * max(float(speed[kb]), 2.0), 5.0) / length
         w = _smoothstep((frac - (f_c - half)) / (2.0 * half))
-        pieces[-1] = [b, (1.0 - w[:, None]) * last + w[:, None] * target]
+        pieces[-1] = [b, (1.0 - w[:, None]) * last + w[:, None] * target, pieces[-1][0]]
     # Extend ahead with the straightest successors.
     needed = max(cfg.route_ahead_min, cfg.route_ahead_time * float(speed[k0])) + 5.0
     route = _dedupe(np.concatenate([p[1] for p in pieces]))
@@ -487,8 +488,9 @@ def _route_polyline(
     route = _dedupe(np.concatenate([p[1] for p in pieces]))
     ids = []
     for p in pieces:
-        if not ids or ids[-1] != prep.ids[p[0]]:
-            ids.append(prep.ids[p[0]])
+        for idx in (p[2], p[0]) if len(p) > 2 else (p[0],):
+            if not ids or ids[-1] != prep.ids[idx]:
+                ids.append(prep.ids[idx])
     return route, ids, lane_change
 
 
@@ -666,32 +668,32 @@ def _jitted_predict(config: SceneConfig):
     return jax.jit(predict)
 
 
-def _chunked(fn, arrays: list[np.ndarray], chunk: int) -> list[np.ndarray]:
-    """Apply a jitted `fn` over the leading axis in fixed-size chunks (the last padded)."""
+def chunked(fn, arrays: list[np.ndarray], chunk: int) -> list[np.ndarray]:
+    """Apply a jitted `fn` over the leading axis in chunks of exactly `chunk` rows (the last
+    padded), so every call site shares one compiled shape."""
     num = len(arrays[0])
-    size = min(chunk, num)
-    outs: list[list[np.ndarray]] = []
-    for start in range(0, num, size):
+    outs: list[np.ndarray] = []
+    for start in range(0, num, chunk):
         part = []
         for arr in arrays:
-            arr = arr[start : start + size]
-            if len(arr) < size:
-                arr = np.concatenate([arr, np.repeat(arr[-1:], size - len(arr), axis=0)])
+            arr = arr[start : start + chunk]
+            if len(arr) < chunk:
+                arr = np.concatenate([arr, np.repeat(arr[-1:], chunk - len(arr), axis=0)])
             part.append(arr.astype(bool if arr.dtype == bool else np.float32))
         res = fn(*part)
         res = res if isinstance(res, tuple) else (res,)
-        take = min(size, num - start)
+        take = min(chunk, num - start)
         if not outs:
-            outs = [[] for _ in res]
-        for i, r in enumerate(res):
-            outs[i].append(np.asarray(r)[:take])
-    return [np.concatenate(o) for o in outs]
+            outs = [np.empty((num, *r.shape[1:]), r.dtype) for r in res]
+        for out, r in zip(outs, res, strict=True):
+            out[start : start + take] = np.asarray(r)[:take]
+    return outs
 
 
-def invert_controls(states: np.ndarray, config: SceneConfig, *, chunk: int = 256) -> np.ndarray:
+def invert_controls(states: np.ndarray, config: SceneConfig, *, chunk: int = 64) -> np.ndarray:
     """`dynamics.invert_bicycle` of logged states `(N, S+1, 4)` (x, y, heading, speed) ->
     controls `(N, S, 2)` float32, jitted in chunks."""
-    return _chunked(_jitted_inverse(config), [states], chunk)[0]
+    return chunked(_jitted_inverse(config), [states], chunk)[0]
 
 
 def predict_batch(
@@ -705,7 +707,7 @@ def predict_batch(
 ) -> tuple[np.ndarray, np.ndarray]:
     """`predict_actors` over scenes: `(N, A, 4)`, `(N, A)`, actor headings `(N, A, M)` (last
     at t0) and their mask -> predictions `(N, A, 3, T, 3)`, probs `(N, A, 3)` (float32)."""
-    preds, probs = _chunked(
+    preds, probs = chunked(
         _jitted_predict(config), [actor_state, actor_mask, yaw_history, yaw_history_mask], chunk
     )
     return preds, probs
@@ -729,7 +731,7 @@ def _controls_to_fields(
     )
 
 
-def finish_scenes(raws: list[dict], config: SceneConfig, *, chunk: int = 256) -> Scene:
+def finish_scenes(raws: list[dict], config: SceneConfig, *, chunk: int = 64) -> Scene:
     """Batch the jitted parts (control inverse, predictions) of `raw_scene` outputs.
 
     Returns a `Scene` whose numpy arrays have a leading batch axis `(N, ...)` (float32/bool
@@ -804,7 +806,7 @@ def build_scene(
         rec = recording.recording if isinstance(recording, PreparedRecording) else recording
         prep = prepare_recording(rec, config)
     raw, meta = raw_scene(prep, vehicle_id, t0)
-    batch = finish_scenes([raw], config, chunk=1)
+    batch = finish_scenes([raw], config)
     return jax.tree_util.tree_map(lambda a: a[0], batch), meta
 
 

@@ -14,10 +14,10 @@ the reference line, d to its left):
 Cartesian position at (s, d) is ref(s) + d n(s); speed and heading follow from
 (s' (1 - kappa d), d'). The ego (vehicle 0) is simulated for H + T steps around t0 and
 becomes the expert; the others are the actors. The route centerline follows the ego's
-lane, blending into its target lane over +-2 s of travel around the lane change (the same
-rule as the real-data route), from 10 m behind to max(60, 3 v0) m ahead. Controls and
-predictions come from `scenes.finish_scenes` (dynamics inverse, `predict_actors`), exactly
-as for real data. Deterministic by seed (numpy Generator).
+lane, blending into its target lane over +-`lane_change_time` (3 s) of travel around the
+lane change (the same rule as the real-data route), from 10 m behind to max(60, 3 v0) m
+ahead. Controls and predictions come from `scenes.finish_scenes` (dynamics inverse,
+`predict_actors`), exactly as for real data. Deterministic by seed (numpy Generator).
 """
 
 from __future__ import annotations
@@ -63,14 +63,17 @@ def _simulate(rng: np.random.Generator, num: int, config: SceneConfig):
     n_act = rng.integers(2, max_veh, size=num)
     exists[:, 1:] = np.arange(1, max_veh)[None] <= n_act[:, None]
     lane = np.floor(rng.random((num, max_veh)) * lanes[:, None]).astype(np.int64)
-    s = rng.uniform(-40.0, 70.0, size=(num, max_veh))
+    # Offsets from the ego at t0 (nearby, within the actor radius); the start positions are
+    # shifted back by the speed difference over the history so that they hold at t0.
+    s = rng.uniform(-35.0, 45.0, size=(num, max_veh))
     s[:, 0] = 0.0
-    # Keep actors in the ego's lane clear of it at the start.
+    # Keep actors in the ego's lane clear of it.
     same = (lane == lane[:, :1]) & (np.abs(s) < 12.0)
     same[:, 0] = False
     s = np.where(same, np.sign(s + 1e-3) * 12.0 + s, s)
     v_des = rng.uniform(8.0, 30.0, size=(num, max_veh))
     v = np.clip(v_des * rng.uniform(0.7, 1.0, size=(num, max_veh)), 1.0, None)
+    s = s - (v - v[:, :1]) * config.history_steps * dt
     d = (lane + 0.5) * LANE_WIDTH + rng.normal(0.0, 0.15, size=(num, max_veh))
     target = lane.copy()
     change_step = np.where(

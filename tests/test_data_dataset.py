@@ -1,0 +1,172 @@
+"""Dataset: split by map id, file slices, cache round trip, stats figures, CLI."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from flowplan_jax.data.__main__ import main
+from flowplan_jax.data.commonroad import location_of, map_id_of
+from flowplan_jax.data.dataset import (
+    SPLITS,
+    DatasetConfig,
+    assign_splits,
+    data_hash,
+    dataset_stats,
+    load_dataset,
+    select_files,
+    snippet_metrics,
+)
+
+SLICE = DatasetConfig(max_files=5)
+
+
+@pytest.fixture(scope="module")
+def cache_env(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    mp.setenv("FLOWPLAN_CACHE", str(tmp_path_factory.mktemp("cache")))
+    yield
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def sliced(cache_env, data_dir):
+    return load_dataset(data_dir, SLICE, progress=False)
+
+
+def _names(data_dir: Path) -> list[str]:
+    return sorted(p.name for p in data_dir.glob("*.xml"))
+
+
+def test_split_by_map_id_deterministic(data_dir):
+    names = _names(data_dir)
+    split = assign_splits(names)
+    assert split == assign_splits(list(reversed(names)))  # order-independent
+    assert set(split) == set(names)
+    sides: dict[str, set[str]] = {}
+    for name, s in split.items():
+        sides.setdefault(map_id_of(name), set()).add(s)
+    assert all(len(v) == 1 for v in sides.values())  # a map id never straddles splits
+    by_loc = {(location_of(n), s) for n, s in split.items()}
+    # US101 (22 map ids) reaches every split; Lankershim (2 map ids) train and test.
+    assert {("US101", s) for s in SPLITS} <= by_loc
+    assert {("Lanker", "train"), ("Lanker", "test")} <= by_loc
+    train_frac = sum(s == "train" for s in split.values()) / len(names)
+    assert 0.6 <= train_frac <= 0.8
+    other = assign_splits(names, seed=3)
+    assert all(len({other[n] for n in names if map_id_of(n) == g}) == 1 for g in sides)
+
+
+def test_assign_splits_hand_example():
+    names = [f"USA_A-{g}_{k}_T-1.xml" for g in range(1, 5) for k in range(1, 1 + g)]
+    split = assign_splits(names, (0.5, 0.25, 0.25))
+    # Largest groups first: A-4 (4 files) train, A-3 test, A-2 val, then A-1 (1 file) to
+    # the split furthest below target: targets 5 / 2.5 / 2.5 files -> train (5 - 4 = 1
+    # beats val 2.5 - 2 = 0.5 and test 2.5 - 3 < 0).
+    assert {split[n] for n in names if "A-4_" in n} == {"train"}
+    assert {split[n] for n in names if "A-3_" in n} == {"test"}
+    assert {split[n] for n in names if "A-2_" in n} == {"val"}
+    assert {split[n] for n in names if "A-1_" in n} == {"train"}
+
+
+def test_select_files_interleaves_splits(data_dir):
+    split = assign_splits(_names(data_dir))
+    picked = select_files(split, SLICE)
+    assert len(picked) == 5 and {split[n] for n in picked} == set(SPLITS)
+    assert select_files(split, DatasetConfig(files=(picked[0],))) == [picked[0]]
+    with pytest.raises(ValueError, match="not in the data folder"):
+        select_files(split, DatasetConfig(files=("nope.xml",)))
+
+
+def test_slice_counts_and_no_file_on_two_sides(sliced):
+    counts = {s: len(sliced.split(s)) for s in SPLITS}
+    assert all(n > 0 for n in counts.values()), counts
+    files = {s: {m["file"] for m in sliced.split(s).meta} for s in SPLITS}
+    maps = {s: {m["map_id"] for m in sliced.split(s).meta} for s in SPLITS}
+    for a in SPLITS:
+        for b in SPLITS:
+            if a < b:
+                assert not files[a] & files[b] and not maps[a] & maps[b]
+    for s in SPLITS:
+        assert all(sliced.split_of[f] == s for f in files[s])
+    assert len(sliced.data_hash) == 16 and not sliced.from_cache
+
+
+def test_slice_scenes_valid_and_ego_frame(sliced):
+    for s in SPLITS:
+        batch = sliced.split(s)
+        sc = batch.scenes
+        assert sc.predictions.dtype == np.float32 and sc.actor_mask.dtype == bool
+        for i in range(len(batch)):
+            batch.scene(i).validate()
+        np.testing.assert_array_equal(sc.history.x[:, -1], 0)
+        np.testing.assert_array_equal(sc.history.y[:, -1], 0)
+        np.testing.assert_array_equal(sc.history.heading[:, -1], 0)
+        np.testing.assert_array_equal(sc.expert.x[:, 0], 0)
+        np.testing.assert_array_equal(sc.expert.heading[:, 0], 0)
+        for m in batch.meta:
+            assert m["route_offset_m"] <= SLICE.max_route_offset
+            assert m["route_ahead_m"] >= SLICE.min_route_ahead
+
+
+def test_quality_figures_on_slice(sliced):
+    stats = dataset_stats(sliced)
+    assert stats["centerline_within_1m"] >= 0.9
+    assert stats["reconstruction_error_m"]["median"] < 0.05
+    assert stats["reconstruction_error_m"]["p95"] < 0.5
+    # The figures are what snippet_metrics measures, split by split.
+    err, off = snippet_metrics(sliced.train)
+    assert err.shape == (len(sliced.train),) and np.all(np.isfinite(off))
+    assert stats["snippets"] == {s: len(sliced.split(s)) for s in SPLITS}
+
+
+def test_cache_round_trip_is_exact_and_fast(sliced, data_dir):
+    start = time.perf_counter()
+    again = load_dataset(data_dir, SLICE, progress=False)
+    elapsed = time.perf_counter() - start
+    assert again.from_cache and again.data_hash == sliced.data_hash
+    assert elapsed < 2.0
+    for s in SPLITS:
+        assert again.split(s).meta == sliced.split(s).meta
+        for a, b in zip(jax.tree_util.tree_leaves(again.split(s).scenes),
+                        jax.tree_util.tree_leaves(sliced.split(s).scenes), strict=True):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+
+
+def test_cli_stats_writes_json(sliced, data_dir, tmp_path, capsys):
+    out = tmp_path / "stats.json"
+    assert main(["stats", "--data", str(data_dir), "--max-files", "5", "--json", str(out)]) == 0
+    written = json.loads(out.read_text())
+    assert written == json.loads(capsys.readouterr().out)
+    assert written["files"] == 5 and written["snippets"]["train"] == len(sliced.train)
+    assert set(written) >= {"files", "snippets", "by_location", "reconstruction_error_m",
+                            "centerline_within_1m"}
+
+
+def test_data_hash_tracks_bytes(cache_env, data_dir, tmp_path):
+    src = data_dir / "USA_US101-1_1_T-1.xml"
+    copy = tmp_path / src.name
+    copy.write_bytes(src.read_bytes())
+    first = data_hash([copy])
+    assert data_hash([copy]) == first
+    text = copy.read_text().replace("<x>", "<x>1", 1)
+    copy.write_text(text)
+    assert data_hash([copy]) != first
+
+
+def test_bad_folders_and_synthetic_default(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        load_dataset(tmp_path / "missing", progress=False)
+    with pytest.raises(ValueError, match=r"no \*\.xml"):
+        load_dataset(tmp_path, progress=False)
+    ds = load_dataset(None, DatasetConfig(synthetic_sizes=(6, 3, 3)))
+    assert [len(ds.split(s)) for s in SPLITS] == [6, 3, 3]
+    assert ds.data_hash == "synthetic-0" and ds.source is None
+    with pytest.raises(ValueError, match="split_fractions"):
+        DatasetConfig(split_fractions=(0.5, 0.5, 0.5))

@@ -1,0 +1,73 @@
+"""Synthetic scenes: valid Scene format, deterministic by seed, plausible expert."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from flowplan_jax.data.dataset import snippet_metrics
+from flowplan_jax.data.synthetic import LANE_WIDTH, _cartesian, synthetic_scenes
+
+N = 24
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return synthetic_scenes(N, seed=7)
+
+
+def test_every_scene_validates(batch):
+    assert len(batch) == N and len(batch.meta) == N
+    for i in range(N):
+        batch.scene(i).validate()
+    sc = batch.scenes
+    np.testing.assert_array_equal(sc.history.x[:, -1], 0)
+    np.testing.assert_array_equal(sc.history.heading[:, -1], 0)
+    np.testing.assert_array_equal(sc.expert.y[:, 0], 0)
+    assert np.all(sc.actor_mask.sum(1) >= 1)
+
+
+def test_deterministic_by_seed(batch):
+    same = synthetic_scenes(N, seed=7)
+    for a, b in zip(jax.tree_util.tree_leaves(batch.scenes), jax.tree_util.tree_leaves(same.scenes),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+    other = synthetic_scenes(N, seed=8)
+    assert not np.array_equal(other.scenes.centerline, batch.scenes.centerline)
+
+
+def test_mix_of_roads_and_manoeuvres(batch):
+    curv = np.array([m["curvature"] for m in batch.meta])
+    assert np.any(curv == 0) and np.any(curv != 0)
+    assert np.all(np.abs(curv[curv != 0]) <= 1 / 80 + 1e-9)
+    assert {m["num_lanes"] for m in batch.meta} <= {2, 3, 4}
+    big = synthetic_scenes(96, seed=1)
+    assert any(m["lane_change"] for m in big.meta)
+
+
+def test_expert_follows_route_and_reconstructs(batch):
+    err, off = snippet_metrics(batch)
+    assert np.median(err) < 0.02 and np.max(err) < 0.2
+    keep = np.array([not m["lane_change"] for m in batch.meta])
+    # Lane keeping: the expert stays within 0.5 m of its lane centre line.
+    assert np.all(off[keep] < 0.5)
+    # Speeds are positive and below the 30 m/s ceiling of the desired speeds (+ slack).
+    assert np.all(batch.scenes.expert.speed > 0) and np.all(batch.scenes.expert.speed < 32)
+
+
+def test_reference_arc_geometry():
+    # A point on the reference arc of radius R keeps distance R - d from the centre.
+    s = np.linspace(0, 100, 11)
+    kappa = 1 / 120.0
+    x, y, theta = _cartesian(s, LANE_WIDTH, kappa)
+    np.testing.assert_allclose(np.hypot(x, y - 120.0), 120.0 - LANE_WIDTH, rtol=1e-9)
+    np.testing.assert_allclose(theta, kappa * s)
+    xs, ys, _ = _cartesian(s, 1.0, 0.0)  # straight: x = s, y = d
+    np.testing.assert_allclose(xs, s)
+    np.testing.assert_allclose(ys, 1.0)
+
+
+def test_bad_count_raises():
+    with pytest.raises(ValueError, match="num_scenes"):
+        synthetic_scenes(0, seed=0)
