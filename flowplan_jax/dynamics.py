@@ -135,7 +135,8 @@ def clip_controls(controls: jnp.ndarray, config: BicycleConfig = BicycleConfig()
     _check_controls(controls)
     lo = jnp.array([config.min_accel, -config.max_steer], dtype=jnp.float32)
     hi = jnp.array([config.max_accel, config.max_steer], dtype=jnp.float32)
-    return jnp.clip(controls, lo, hi)
+    shape = jnp.shape(controls)
+    return jnp.clip(controls, jnp.broadcast_to(lo, shape), jnp.broadcast_to(hi, shape))
 
 
 def initial_state_from(traj: Trajectory, step: int = -1) -> jnp.ndarray:
@@ -263,9 +264,9 @@ def _invert_one(
     w = jnp.array(
         [inv.position_weight, inv.position_weight, inv.heading_weight, inv.speed_weight],
         dtype=jnp.float32,
-    )
-    scale = jnp.array([bic.max_accel, bic.max_steer], dtype=jnp.float32)
-    lo = jnp.array([bic.min_accel, -bic.max_steer], dtype=jnp.float32)
+    )[None]  # (1, 4)
+    scale = jnp.array([bic.max_accel, bic.max_steer], dtype=jnp.float32)[None]  # (1, 2)
+    lo = jnp.array([bic.min_accel, -bic.max_steer], dtype=jnp.float32)[None]
     hi = scale
 
     # Prior weights (T, 2): control_weight on both, plus standstill_weight on the steering

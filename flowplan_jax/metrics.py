@@ -133,19 +133,22 @@ def collision_at(
             f"collision_at: traj has {traj.num_steps} steps, the scene needs {horizon + 1}"
         )
     steps = _time_steps(times, horizon, dt)
+    heading = traj.heading[..., 1 : horizon + 1]
     ego = geometry.box_corners(
         traj.xy[..., 1 : horizon + 1, :],
-        traj.heading[..., 1 : horizon + 1],
-        scene.ego_size[0],
-        scene.ego_size[1],
+        heading,
+        jnp.broadcast_to(scene.ego_size[0], heading.shape),
+        jnp.broadcast_to(scene.ego_size[1], heading.shape),
     )  # (..., T, 4, 2)
     fut = scene.actor_future  # (A, T, 3)
-    actors = geometry.box_corners(
-        fut[..., :2], fut[..., 2], scene.actor_size[:, None, 0], scene.actor_size[:, None, 1]
-    )  # (A, T, 4, 2)
+    size = jnp.broadcast_to(scene.actor_size[:, None, :], fut.shape[:-1] + (2,))
+    actors = geometry.box_corners(fut[..., :2], fut[..., 2], size[..., 0], size[..., 1])
+    # (A, T, 4, 2)
+    batch = ego.shape[:-3]
+    actors = jnp.broadcast_to(actors, batch + actors.shape)
     overlap = geometry.boxes_overlap(ego[..., None, :, :, :], actors)  # (..., A, T)
     valid = scene.actor_mask[:, None] & scene.actor_future_mask  # (A, T)
-    hit = jnp.any(overlap & valid, axis=-2)  # (..., T)
+    hit = jnp.any(overlap & jnp.broadcast_to(valid, overlap.shape), axis=-2)  # (..., T)
     hit_by = jax.lax.cummax(hit.astype(jnp.int32), axis=hit.ndim - 1) > 0
     return hit_by[..., jnp.asarray([k - 1 for k in steps])]
 

@@ -132,7 +132,7 @@ def frenet_random_params(
         [config.lateral_range[1], config.speed_offset_range[1], config.duration_range[1]],
         jnp.float32,
     )
-    return lo + (hi - lo) * jax.random.uniform(key, (n, 3), jnp.float32)
+    return lo[None] + (hi - lo)[None] * jax.random.uniform(key, (n, 3), jnp.float32)
 
 
 def _frame(s: jnp.ndarray, d: jnp.ndarray, scene: Scene):
