@@ -255,47 +255,47 @@ def planner_cost(
 def _min_pair_d2(
     dx: jnp.ndarray,
     dy: jnp.ndarray,
-    ego_cos: jnp.ndarray,
-    ego_sin: jnp.ndarray,
-    act_cos: jnp.ndarray,
-    act_sin: jnp.ndarray,
+    ego_u: tuple[jnp.ndarray, jnp.ndarray],
     ego_offsets: list[jnp.ndarray],
-    act_offsets: list[jnp.ndarray],
+    act_terms: list[tuple[jnp.ndarray, ...]],
     has_center: bool,
 ) -> jnp.ndarray:
     """Squared distance of the closest ego-circle / actor-circle pair, in closed form.
 
-    With centre offset `D = E - A` between the boxes, ego circles at `E + o_i u_e` and
-    actor circles at `A + q_j u_a` (offsets symmetric about 0, as in `box_circles`):
-    `|D + o u_e - q u_a|^2 = |D|^2 + q^2 - 2 q Q + (o^2 + 2 o (P - q R))`, with
-    `P = D.u_e`, `Q = D.u_a`, `R = u_e.u_a`. Pairing `+o` with `-o` gives
-    `min(o^2 + 2oX, o^2 - 2oX) = o^2 - 2o|X|`, so the minimum over the C x C pairs costs
-    about a third of the brute-force pair loop. All inputs broadcast together.
+    With centre offset `D = E - A` between the boxes, ego circles at `E + o u_e` and
+    actor circles at `A + q u_a` (offsets symmetric about 0, as in `box_circles`):
+    `|D + o u_e - q u_a|^2 = |D|^2 + (q^2 - 2 q D.u_a) + (o^2 + 2 o (D.u_e - q u_e.u_a))`.
+    Pairing `+o` with `-o` gives `min(o^2 + 2oX, o^2 - 2oX) = o^2 - 2o|X|` (and 0 for a
+    centre circle), so the minimum over the C x C pairs is a handful of fused
+    multiply-adds and `abs`/`min` per element, instead of C^2 distance evaluations.
 
     Args:
-      dx, dy: centre offsets E - A (m); ego_cos/sin, act_cos/sin: headings' cos/sin.
-      ego_offsets, act_offsets: the positive circle offsets (m) of each box.
+      dx, dy: centre offsets `E - A` (m), broadcast `(T, AK, N)`.
+      ego_u: (cos, sin) of the ego heading, `(T, 1, N)`.
+      ego_offsets: positive ego circle offsets o (m), scalars.
+      act_terms: per positive actor offset q, the row factors `(q^2, 2q u_a.x, 2q u_a.y,
+        q u_a.x, q u_a.y)`, each `(T, AK, 1)`.
       has_center: whether a circle sits at offset 0 (odd C).
     """
+    ecos, esin = ego_u
     d2 = dx * dx + dy * dy
-    p = dx * ego_cos + dy * ego_sin
-    q = dx * act_cos + dy * act_sin
-    r = ego_cos * act_cos + ego_sin * act_sin
+    p = dx * ecos + dy * esin  # D . u_e
 
     def best_ego(x: jnp.ndarray) -> jnp.ndarray:  # min_i o_i^2 + 2 o_i x over ego circles
         ax = jnp.abs(x)
         out = None
         for o in ego_offsets:
-            v = o * (o - 2.0 * ax)
+            v = o * o - (2.0 * o) * ax
             out = v if out is None else jnp.minimum(out, v)
-        if has_center or out is None:
-            out = jnp.zeros_like(ax) if out is None else jnp.minimum(out, 0.0)
-        return out
+        if out is None:
+            return jnp.zeros_like(ax)
+        return jnp.minimum(out, 0.0) if has_center else out
 
-    best = best_ego(p) if has_center or not act_offsets else None
-    for qj in act_offsets:
-        for sign in (1.0, -1.0):
-            v = qj * (qj - sign * 2.0 * q) + best_ego(p - sign * qj * r)
+    best = best_ego(p) if (has_center or not act_terms) else None
+    for q2, tqx, tqy, qx, qy in act_terms:
+        two_q_dot = dx * tqx + dy * tqy  # 2 q D . u_a
+        q_r = ecos * qx + esin * qy  # q u_e . u_a
+        for v in (q2 - two_q_dot + best_ego(p - q_r), q2 + two_q_dot + best_ego(p + q_r)):
             best = v if best is None else jnp.minimum(best, v)
     return d2 + best
 
@@ -356,11 +356,21 @@ def batched_cost_terms_raw(
     radius = jnp.sqrt((0.5 * ego_len / c) ** 2 + (0.5 * ego_wid) ** 2) + jnp.sqrt(
         (0.5 * act_len / c) ** 2 + (0.5 * act_wid) ** 2
     )  # (1, AK, 1)
-    ecos, esin = _compute_once(jnp.cos(eh), jnp.sin(eh))  # (T, 1, N)
-    acos, asin = _compute_once(jnp.cos(ah), jnp.sin(ah))  # (T, AK, 1)
-    d2 = _min_pair_d2(ex - ax, ey - ay, ecos, esin, acos, asin, ego_off, act_off, odd)
-    dist = _safe_sqrt(d2) - radius
-    penalty = jax.nn.relu(config.obstacle_radius - dist) ** 2
+    # Candidate-major -> step-major transposes, transcendentals and every per-row factor
+    # are computed once here (see `_compute_once`); the (T, AK, N) loop below then
+    # streams contiguous rows and does ~35 flops per element.
+    ex, ey, ecos, esin = _compute_once(ex, ey, jnp.cos(eh), jnp.sin(eh))  # (T, 1, N)
+    acos, asin = jnp.cos(ah), jnp.sin(ah)
+    row = lambda v: jnp.broadcast_to(v, ax.shape)  # noqa: E731
+    rows = [ax, ay, row(config.obstacle_radius + radius)]
+    for q in act_off:
+        rows += [row(q * q), 2.0 * q * acos, 2.0 * q * asin, q * acos, q * asin]
+    ax, ay, reach, *flat = _compute_once(*rows)  # each (T, AK, 1)
+    act_terms = [tuple(flat[5 * i : 5 * i + 5]) for i in range(len(act_off))]
+    d2 = _min_pair_d2(ex - ax, ey - ay, (ecos, esin), ego_off, act_terms, odd)
+    # penalty = relu(r - (|.| - radii))^2; sqrt(max(., eps)) has a zero gradient at the
+    # clamp, so coincident centres stay finite.
+    penalty = jax.nn.relu(reach - jnp.sqrt(jnp.maximum(d2, 1e-12))) ** 2  # (T, AK, N)
     weight = (scene.prediction_probs * scene.actor_mask[:, None]).reshape(1, ak)
     weight = jnp.broadcast_to(weight, (horizon, ak)).reshape(-1)  # (T AK,)
     # A mat-vec over the major axes is ~2x faster on CPU than a broadcast-multiply-reduce.

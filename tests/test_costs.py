@@ -24,6 +24,7 @@ ACT_R = np.hypot(4.5 / 6, 1.8 / 2)  # scene_factory actors are 4.5 x 1.8 m
 
 raw_one = jax.jit(costs.cost_terms_raw, static_argnums=2)
 cost_one = jax.jit(costs.planner_cost, static_argnums=2)
+best_of = jax.jit(costs.best_of, static_argnums=2)
 cost_many = jax.jit(costs.batched_planner_cost, static_argnums=2)
 raw_many = jax.jit(costs.batched_cost_terms_raw, static_argnums=2)
 vmap_cost = jax.jit(jax.vmap(costs.planner_cost, in_axes=(0, None, None)), static_argnums=2)
@@ -209,7 +210,7 @@ def test_obstacle_matches_numpy_float64_bruteforce(synth):
 
 def test_best_of_picks_argmin_and_vmaps_over_scenes(synth):
     scenes, cands = synth
-    idx, cost, terms = jax.jit(costs.best_of, static_argnums=2)(cands[0], scenes[0], CFG)
+    idx, cost, terms = best_of(cands[0], scenes[0], CFG)
     total, _ = vmap_cost(cands[0], scenes[0], CFG)
     assert idx.dtype == jnp.int32 and int(idx) == int(np.argmin(np.asarray(total)))
     np.testing.assert_allclose(cost, np.min(np.asarray(total)), rtol=1e-4)
@@ -217,24 +218,22 @@ def test_best_of_picks_argmin_and_vmaps_over_scenes(synth):
 
     stacked_scenes = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *scenes)
     stacked_trajs = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *cands)
-    idxs, costs_b, terms_b = jax.vmap(costs.best_of, in_axes=(0, 0, None))(
-        stacked_trajs, stacked_scenes, CFG
-    )
+    idxs, costs_b, terms_b = jax.jit(jax.vmap(costs.best_of, in_axes=(0, 0, None)),
+                                     static_argnums=2)(stacked_trajs, stacked_scenes, CFG)
     assert idxs.shape == (2,) and terms_b["jerk"].shape == (2,)
     for i in range(2):
-        one, c1, _ = costs.best_of(cands[i], scenes[i], CFG)
+        one, c1, _ = best_of(cands[i], scenes[i], CFG)
         assert int(idxs[i]) == int(one)
         np.testing.assert_allclose(costs_b[i], c1, rtol=1e-5)
 
 
 def test_best_of_never_picks_nonfinite(synth):
     scenes, cands = synth
-    _, terms = cost_many(cands[0], scenes[0], CFG)
     total, _ = cost_many(cands[0], scenes[0], CFG)
     best = int(np.argmin(np.asarray(total)))
     x = np.array(cands[0].x)
     x[best, 5] = np.nan
-    idx, cost, _ = costs.best_of(cands[0].replace(x=x), scenes[0], CFG)
+    idx, cost, _ = best_of(cands[0].replace(x=x), scenes[0], CFG)
     assert int(idx) != best and np.isfinite(float(cost))
 
 
@@ -243,7 +242,8 @@ def test_best_of_never_picks_nonfinite(synth):
 
 def _directional_check(fn, traj: Trajectory, seed: int, eps: float = 1e-3):
     """grad . v against a central difference along a random direction, per field."""
-    grads = jax.grad(fn)(traj)
+    fn = jax.jit(fn)
+    grads = jax.jit(jax.grad(fn))(traj)
     rng = np.random.default_rng(seed)
     for f in ("x", "y", "heading", "acceleration", "curvature"):
         v = rng.normal(size=np.shape(getattr(traj, f))).astype(np.float32)
@@ -279,13 +279,13 @@ def test_gradients_finite_at_coincident_positions():
         lambda t: jnp.sum(costs.batched_planner_cost(
             jax.tree_util.tree_map(lambda a: a[None], t), scene, CFG)[0]),
     ):
-        val, grad = jax.value_and_grad(fn)(traj)
+        val, grad = jax.jit(jax.value_and_grad(fn))(traj)
         assert np.isfinite(float(val))
         for f in TRAJECTORY_FIELDS:
             assert np.all(np.isfinite(np.asarray(getattr(grad, f)))), f
     # Deep inside: the signed distance keeps pushing out (non-zero gradient in x or y).
     traj2 = _traj(x=0.3)
-    grad = jax.grad(lambda t: costs.planner_cost(t, scene, CFG)[0])(traj2)
+    grad = jax.jit(jax.grad(lambda t: costs.planner_cost(t, scene, CFG)[0]))(traj2)
     assert float(jnp.sum(jnp.abs(grad.x[1:]))) > 0.0
 
 
@@ -322,7 +322,7 @@ def _rollouts(scene):
     }
     names = list(plans)
     controls = np.stack([plans[n] for n in names]).astype(np.float32)
-    trajs = rollout_bicycle(np.broadcast_to(state, (len(names), 6)), controls)
+    trajs = jax.jit(rollout_bicycle)(np.broadcast_to(state, (len(names), 6)), controls)
     return names, trajs
 
 
@@ -334,8 +334,7 @@ def test_expert_costs_less_than_bad_plans(with_neighbours):
     total = dict(zip(names, np.asarray(total), strict=True))
     for bad in names[1:]:
         assert total["expert"] < total[bad], (bad, total)
-    idx, _, _ = costs.best_of(trajs, scene, CFG)
-    assert names[int(idx)] == "expert"
+    assert names[int(np.argmin(list(total.values())))] == "expert"
 
 
 # ------------------------------------------------------------------- jit and errors

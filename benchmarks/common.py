@@ -1,0 +1,64 @@
+"""Shared benchmark helpers: wall-clock medians and this machine's float32 matmul rate.
+
+Every benchmark reports its timings next to `measure_matmul_gflops()` measured in the same
+run, so numbers from different (or differently loaded) machines can be compared.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+
+def median_time(fn: Callable[..., Any], *args: Any, repeats: int = 20, warmup: int = 2) -> float:
+    """Median wall-clock seconds of `fn(*args)` (outputs blocked on), after `warmup` calls.
+
+    `fn` should already be jitted; the warm-up calls absorb compilation.
+    """
+    if repeats < 1:
+        raise ValueError(f"median_time: repeats must be >= 1, got {repeats}")
+    for _ in range(max(warmup, 1)):
+        jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def measure_matmul_gflops(size: int = 1024, repeats: int = 10) -> float:
+    """float32 `(size, size) @ (size, size)` rate of the default device, GFLOP/s (median)."""
+    key_a, key_b = jax.random.split(jax.random.key(0))
+    a = jax.random.normal(key_a, (size, size), jnp.float32)
+    b = jax.random.normal(key_b, (size, size), jnp.float32)
+    matmul = jax.jit(jnp.matmul)
+    seconds = median_time(matmul, a, b, repeats=repeats)
+    return 2.0 * size**3 / seconds / 1e9
+
+
+def device_info() -> dict[str, Any]:
+    """A short description of where the benchmark ran."""
+    dev = jax.devices()[0]
+    return {
+        "platform": dev.platform,
+        "device": str(getattr(dev, "device_kind", dev)),
+        "num_devices": jax.device_count(),
+        "machine": platform.machine(),
+        "jax": jax.__version__,
+    }
+
+
+def write_json(path: str | Path, payload: dict[str, Any]) -> None:
+    """Write `payload` as indented JSON, creating the parent folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2) + "\n")

@@ -1,0 +1,135 @@
+"""Planner-cost throughput: `python -m benchmarks.costs --json OUT.json`.
+
+Full cost evaluation (`costs.batched_planner_cost`, jitted) of N candidates on one scene
+with 16 actors x 3 prediction modes and a 64-point centerline, for N in {64, 256, 1024,
+4096}: median wall time over repeats after warm-up, reported per candidate. Also times the
+projection of 1024 x 20 points onto the centerline and the straightforward
+`jax.vmap(planner_cost)` reference at N = 1024, and measures this machine's float32 matmul
+rate in the same run. Writes
+`{"n": [...], "us_per_candidate": [...], "matmul_gflops": ..., ...}`.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks.common import device_info, measure_matmul_gflops, median_time, write_json
+from flowplan_jax import costs
+from flowplan_jax.dynamics import rollout_bicycle
+from flowplan_jax.geometry import project_to_centerline, resample_polyline
+from flowplan_jax.types import (
+    EGO_LENGTH,
+    EGO_WIDTH,
+    HISTORY_STEPS,
+    HORIZON_STEPS,
+    MAX_ACTORS,
+    NUM_CENTERLINE_POINTS,
+    NUM_MODES,
+    Scene,
+    Trajectory,
+)
+
+SIZES = (64, 256, 1024, 4096)
+
+
+def benchmark_scene(seed: int = 0) -> Scene:
+    """A gently curving 3-lane road (3.6 m lanes), ego in the middle lane at 12 m/s, all 16
+    actors valid in the three lanes from -30 m to +70 m, K = 3 modes each (keep lane,
+    drift left, drift right) with probabilities (0.6, 0.2, 0.2)."""
+    rng = np.random.default_rng(seed)
+    t, a, k, h = HORIZON_STEPS, MAX_ACTORS, NUM_MODES, HISTORY_STEPS
+    radius = 300.0
+    s = np.linspace(-10.0, 90.0, 200)
+    raw = np.stack([radius * np.sin(s / radius), radius * (1 - np.cos(s / radius))], -1)
+    centerline, cmask = resample_polyline(raw, NUM_CENTERLINE_POINTS)
+    steps = np.arange(1, t + 1) * 0.1
+    preds = np.zeros((a, k, t, 3), np.float32)
+    state = np.zeros((a, 4), np.float32)
+    for i in range(a):
+        lane = (i % 3 - 1) * 3.6
+        s0 = -30.0 + 100.0 * i / a + rng.uniform(-2, 2)
+        v = rng.uniform(8, 16)
+        for m, drift in enumerate((0.0, 1.0, -1.0)):
+            ss = s0 + v * steps
+            dd = lane + drift * steps
+            r = radius - dd
+            preds[i, m, :, 0] = r * np.sin(ss / radius)
+            preds[i, m, :, 1] = radius - r * np.cos(ss / radius)
+            preds[i, m, :, 2] = ss / radius
+        state[i] = [preds[i, 0, 0, 0], preds[i, 0, 0, 1], preds[i, 0, 0, 2], v]
+    probs = np.tile(np.array([0.6, 0.2, 0.2], np.float32), (a, 1))
+    zeros = lambda n: np.zeros(n, np.float32)  # noqa: E731
+    hist = Trajectory(x=np.linspace(-24, 0, h + 1).astype(np.float32), y=zeros(h + 1),
+                      heading=zeros(h + 1), speed=np.full(h + 1, 12.0, np.float32),
+                      acceleration=zeros(h + 1), curvature=zeros(h + 1))
+    expert = Trajectory(x=(12.0 * np.arange(t + 1) * 0.1).astype(np.float32), y=zeros(t + 1),
+                        heading=zeros(t + 1), speed=np.full(t + 1, 12.0, np.float32),
+                        acceleration=zeros(t + 1), curvature=zeros(t + 1))
+    scene = Scene(
+        history=hist, history_controls=np.zeros((h, 2), np.float32),
+        ego_size=np.array([EGO_LENGTH, EGO_WIDTH], np.float32),
+        centerline=centerline, centerline_mask=cmask,
+        actor_state=state, actor_size=np.tile(np.array([4.5, 1.8], np.float32), (a, 1)),
+        actor_mask=np.ones(a, bool), predictions=preds, prediction_probs=probs,
+        actor_future=preds[:, 0], actor_future_mask=np.ones((a, t), bool),
+        expert=expert, expert_controls=np.zeros((t, 2), np.float32),
+    )
+    scene.validate()
+    return jax.tree_util.tree_map(jnp.asarray, scene)
+
+
+def candidates(num: int, seed: int = 0) -> Trajectory:
+    """`num` bicycle rollouts from the ego state under random controls."""
+    key_a, key_s = jax.random.split(jax.random.key(seed))
+    acc = jax.random.uniform(key_a, (num, HORIZON_STEPS), minval=-4.0, maxval=2.0)
+    steer = jax.random.uniform(key_s, (num, 1), minval=-0.05, maxval=0.05)
+    controls = jnp.stack([acc, jnp.broadcast_to(steer, acc.shape)], -1)
+    state = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 12.0, 0.0, 0.0]), (num, 6))
+    return jax.block_until_ready(rollout_bicycle(state, controls))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", required=True, help="output JSON path")
+    parser.add_argument("--repeats", type=int, default=30)
+    args = parser.parse_args()
+
+    scene = benchmark_scene()
+    config = costs.CostConfig()
+    fast = jax.jit(costs.batched_planner_cost, static_argnums=2)
+    us = []
+    for n in SIZES:
+        trajs = candidates(n)
+        sec = median_time(fast, trajs, scene, config, repeats=args.repeats)
+        us.append(sec / n * 1e6)
+        print(f"batched_planner_cost  N={n:5d}: {sec * 1e3:8.3f} ms  {us[-1]:7.3f} us/candidate")
+
+    trajs = candidates(1024)
+    ref = jax.jit(jax.vmap(costs.planner_cost, in_axes=(0, None, None)), static_argnums=2)
+    ref_us = median_time(ref, trajs, scene, config, repeats=max(args.repeats // 3, 3)) / 1024
+    print(f"vmap(planner_cost)    N= 1024: {ref_us * 1e6:7.3f} us/candidate (reference)")
+
+    points = jax.random.uniform(jax.random.key(1), (1024, 20, 2), minval=-10.0, maxval=80.0)
+    proj = jax.jit(project_to_centerline)
+    proj_ms = median_time(proj, points, scene.centerline, scene.centerline_mask,
+                          repeats=args.repeats) * 1e3
+    print(f"project_to_centerline 1024 x 20 points onto 64: {proj_ms:.3f} ms")
+
+    gflops = measure_matmul_gflops()
+    print(f"float32 matmul (1024^3): {gflops:.1f} GFLOP/s")
+    write_json(args.json, {
+        "n": list(SIZES),
+        "us_per_candidate": us,
+        "matmul_gflops": gflops,
+        "reference_vmap_us_per_candidate_n1024": ref_us * 1e6,
+        "projection_ms_1024x20": proj_ms,
+        "device": device_info(),
+    })
+
+
+if __name__ == "__main__":
+    main()
