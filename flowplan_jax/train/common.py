@@ -403,7 +403,7 @@ def fit(
       (final state, history): history maps each logged key (epoch, step, train_*, val_*,
       time_s, ...) to its per-epoch list, resumed epochs included.
     """
-    out_dir = Path(out_dir)
+    out_dir = Path(out_dir).resolve()  # orbax wants absolute paths
     out_dir.mkdir(parents=True, exist_ok=True)
     n = _num_examples(train_data)
     n_dev = mesh.devices.size

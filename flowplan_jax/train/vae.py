@@ -100,9 +100,14 @@ class VAETrainConfig:
         return d
 
 
-def scene_arrays(scenes: Scene, name: str = "scenes") -> dict[str, np.ndarray]:
-    """Host arrays of a batched Scene for the VAE: x `(N, T, 2)`, c `(N, H, 3)`, state0
-    `(N, 6)` (expert step 0), expert_xy `(N, T+1, 2)`. Raises ValueError on bad input."""
+def scene_arrays(scenes: Any, name: str = "scenes") -> dict[str, np.ndarray]:
+    """Host arrays of a batched Scene (or a `data.scenes.SceneBatch`) for the VAE: x
+    `(N, T, 2)`, c `(N, H, 3)`, state0 `(N, 6)` (expert step 0), expert_xy `(N, T+1, 2)`.
+    Raises ValueError on bad input."""
+    scenes = getattr(scenes, "scenes", scenes)
+    if not isinstance(scenes, Scene):
+        raise ValueError(f"{name}: expected a batched Scene or SceneBatch, got "
+                         f"{type(scenes).__name__}")
     x = np.asarray(scenes.expert_controls, dtype=np.float32)
     if x.ndim != 3 or x.shape[-1] != 2:
         raise ValueError(f"{name}.expert_controls: expected (N, T, 2), got {x.shape}")
@@ -267,21 +272,14 @@ SUMMARY_KEYS = (
 )
 
 
-def load_data(data: str | None, max_files: int | None = None, synthetic: int = 0) -> Any:
-    """The dataset for the CLI: real files via `data.dataset.load_dataset` or, with
-    `synthetic > 0`, that many synthetic scenes split 80/10/10."""
-    if synthetic > 0:
-        from flowplan_jax.data.synthetic import synthetic_scenes
+def load_data(data: str | None, max_files: int | None = None, synthetic: bool = False) -> Any:
+    """The dataset for the CLI: `data.dataset.load_dataset` on the folder `data` (default
+    `paths.default_data_dir()`), or its built-in synthetic scenes with `synthetic=True`."""
+    from flowplan_jax.data.dataset import DatasetConfig, load_dataset
+    from flowplan_jax.paths import default_data_dir
 
-        scenes = synthetic_scenes(synthetic, seed=0)
-        n_tr, n_va = int(0.8 * synthetic), int(0.1 * synthetic)
-        part = lambda a, b: jax.tree.map(lambda x: np.asarray(x)[a:b], scenes)  # noqa: E731
-        return argparse.Namespace(train=part(0, n_tr), val=part(n_tr, n_tr + n_va),
-                                  test=part(n_tr + n_va, synthetic))
-    from flowplan_jax.data import dataset as ds_mod
-
-    kwargs = {} if max_files is None else {"max_files": max_files}
-    return ds_mod.load_dataset(data, ds_mod.DatasetConfig(**kwargs), cache=True)
+    folder = None if synthetic else (data or default_data_dir())
+    return load_dataset(folder, DatasetConfig(max_files=max_files), cache=True)
 
 
 def _summary(history: dict[str, list[Any]], wall: float, latent_dim: int,
@@ -308,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=VAETrainConfig.learning_rate)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-files", type=int, default=None, help="use only the first N files")
-    p.add_argument("--synthetic", type=int, default=0, help="N synthetic scenes instead")
+    p.add_argument("--synthetic", action="store_true", help="built-in synthetic scenes")
     p.add_argument("--no-resume", action="store_true", help="start over in --out")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -325,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         _, history = train_vae(dataset, cfg, run_dir, resume=not args.no_resume)
         wall = time.perf_counter() - t0
-        summary = _summary(history, wall, d, int(np.shape(dataset.train.expert_controls)[0]))
+        summary = _summary(history, wall, d, len(scene_arrays(dataset.train)["x"]))
         results.append(summary)
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
         print(json.dumps(summary))

@@ -1,0 +1,140 @@
+"""Tests of the sigma-VAE trainer (flowplan_jax.train.vae) on a small real NGSIM subset."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import chex
+import jax
+import numpy as np
+import pytest
+
+from flowplan_jax.data.dataset import DatasetConfig, load_dataset
+from flowplan_jax.dynamics import BicycleConfig, rollout_bicycle
+from flowplan_jax.models.vae import decode, encode, load_vae
+from flowplan_jax.train import vae as TV
+from flowplan_jax.train.common import CHECKPOINT_DIR, make_mesh
+
+MAX_FILES = 4
+TINY = {"conv_channels": (8, 8, 8), "hidden": 32, "batch_size": 64, "progress": False,
+        "learning_rate": 3e-3, "warmup_epochs": 0.5}
+
+
+@pytest.fixture(scope="module")
+def dataset(data_dir):
+    ds = load_dataset(data_dir, DatasetConfig(max_files=MAX_FILES), cache=True, progress=False)
+    assert len(ds.train) >= 128 and len(ds.val) >= 8, (len(ds.train), len(ds.val))
+    return ds
+
+
+@pytest.fixture(scope="module")
+def full_run(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("vae_full")
+    cfg = TV.VAETrainConfig(epochs=3, seed=1, latent_dim=5, **TINY)
+    model, hist = TV.train_vae(dataset, cfg, out, resume=False)
+    return cfg, model, hist, out
+
+
+def test_loss_decreases_on_real_subset(full_run):
+    cfg, model, hist, out = full_run
+    assert hist["epoch"] == [1, 2, 3]
+    assert hist["train_loss"][-1] < hist["train_loss"][0]
+    assert hist["val_mse"][-1] < hist["val_mse"][0]
+    for k in ("val_pos_err_1s_median", "val_pos_err_2s_median", "val_pos_err_2s_p95",
+              "val_kl", "val_sigma"):
+        assert all(np.isfinite(v) and v >= 0 for v in hist[k]), k
+    assert len(hist["val_kl_per_dim"][-1]) == cfg.latent_dim
+    assert hist["val_pos_err_2s_p95"][-1] >= hist["val_pos_err_2s_median"][-1]
+    assert all(n == 0 for n in hist["num_skipped"])
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(ln)["epoch"] for ln in lines] == [1, 2, 3]
+    loaded = load_vae(out / "model")
+    chex.assert_trees_all_equal(loaded.params, jax.device_get(model.params))
+
+
+def test_resume_after_interrupt_matches_uninterrupted(full_run, dataset, tmp_path):
+    cfg, model, hist, _ = full_run
+    _, h1 = TV.train_vae(dataset, cfg, tmp_path, stop_after_epoch=1)
+    assert h1["epoch"] == [1]
+    assert (tmp_path / CHECKPOINT_DIR / "1").is_dir()
+    resumed, h2 = TV.train_vae(dataset, cfg, tmp_path, resume=True)
+    chex.assert_trees_all_equal(jax.device_get(resumed.params), jax.device_get(model.params))
+    chex.assert_trees_all_equal(jax.device_get(resumed.batch_stats),
+                                jax.device_get(model.batch_stats))
+    assert h2["epoch"] == [1, 2, 3]
+    assert h2["train_loss"] == hist["train_loss"]
+    assert h2["val_pos_err_2s_median"] == hist["val_pos_err_2s_median"]
+
+
+def test_evaluate_matches_per_example_loop(full_run, dataset):
+    _, model, _, _ = full_run
+    data = TV.scene_arrays(dataset.val)
+    sub = {k: v[:9] for k, v in data.items()}
+    res = TV.evaluate_vae(model, sub, mesh=make_mesh(), batch_size=4)
+    bic = BicycleConfig()
+
+    @jax.jit
+    def one(x, c, s0):  # unbatched: (T, 2), (H, 3), (6,)
+        mean, log_std = encode(model, x, c)
+        traj = rollout_bicycle(s0, decode(model, mean, c), bic)
+        ref = rollout_bicycle(s0, x, bic)
+        return traj.x - ref.x, traj.y - ref.y, mean, log_std
+
+    e1, e2, kl = [], [], []
+    for i in range(9):
+        dx, dy, mean, log_std = one(sub["x"][i], sub["c"][i], sub["state0"][i])
+        d = np.hypot(np.asarray(dx, np.float64), np.asarray(dy, np.float64))
+        e1.append(d[10])
+        e2.append(d[20])
+        m, s = np.asarray(mean, np.float64), np.asarray(log_std, np.float64)
+        kl.append(np.sum(0.5 * (m**2 + np.exp(2 * s) - 1 - 2 * s)))
+    assert res["pos_err_1s_median"] == pytest.approx(np.median(e1), rel=1e-4, abs=1e-5)
+    assert res["pos_err_2s_median"] == pytest.approx(np.median(e2), rel=1e-4, abs=1e-5)
+    assert res["pos_err_2s_p95"] == pytest.approx(np.percentile(e2, 95), rel=1e-4, abs=1e-5)
+    assert res["kl"] == pytest.approx(np.mean(kl), rel=1e-4, abs=1e-5)
+
+
+def test_bad_dataset_raises(dataset):
+    with pytest.raises(ValueError, match="expected a batched Scene"):
+        TV.scene_arrays(np.zeros(3), "dataset.train")
+
+
+TWO_DEVICE_SCRIPT = textwrap.dedent(
+    """
+    import json
+    import jax
+    from flowplan_jax.data.dataset import DatasetConfig, load_dataset
+    from flowplan_jax.train import vae as TV
+    from flowplan_jax.train.common import make_mesh
+    assert len(jax.devices()) == 2, jax.devices()
+    ds = load_dataset({data!r}, DatasetConfig(max_files={mf}), cache=True, progress=False)
+    ds.train, ds.val = ds.train.subset(slice(0, 512)), ds.val.subset(slice(0, 64))
+    cfg = TV.VAETrainConfig(epochs=2, seed=1, latent_dim=5, **{tiny!r})
+    out = {{}}
+    for n in (1, 2):
+        _, h = TV.train_vae(ds, cfg, {tmp!r} + f"/d{{n}}", resume=False,
+                            mesh=make_mesh(jax.devices()[:n]))
+        out[n] = {{"loss": h["train_loss"], "mse": h["val_mse"]}}
+    print("RESULT" + json.dumps(out))
+    """
+)
+
+
+def test_two_devices_match_one_device(data_dir, dataset, tmp_path):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env["JAX_PLATFORMS"] = "cpu"
+    script = TWO_DEVICE_SCRIPT.format(data=str(data_dir), mf=MAX_FILES, tiny=TINY,
+                                      tmp=str(tmp_path))
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")][0]
+    res = json.loads(line[len("RESULT"):])
+    # Same global batch, batch-norm statistics and sigma over all devices: same curve.
+    np.testing.assert_allclose(res["2"]["loss"], res["1"]["loss"], rtol=2e-4)
+    np.testing.assert_allclose(res["2"]["mse"], res["1"]["mse"], rtol=1e-3)
