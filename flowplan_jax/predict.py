@@ -111,6 +111,15 @@ def predict_actors(
         )
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
+    if history is not None:
+        hshape = jnp.shape(history)
+        if len(hshape) != 3 or hshape[0] != actor_state.shape[0] or hshape[2] != 3:
+            num = actor_state.shape[0]
+            raise ValueError(f"history: expected shape ({num}, M, 3), got {hshape}")
+        if history_mask is not None and jnp.shape(history_mask) != hshape[:2]:
+            raise ValueError(
+                f"history_mask: expected shape {hshape[:2]}, got {jnp.shape(history_mask)}"
+            )
     x0, y0, th0 = actor_state[:, 0:1], actor_state[:, 1:2], actor_state[:, 2:3]
     v0 = jnp.maximum(actor_state[:, 3:4], 0.0)  # (A, 1)
     t = jnp.arange(1, horizon + 1, dtype=jnp.float32)[None, :] * dt  # (1, T)
@@ -131,14 +140,6 @@ def predict_actors(
         omega = jnp.zeros_like(v0)
     else:
         history = jnp.asarray(history, jnp.float32)
-        if history.ndim != 3 or history.shape[0] != actor_state.shape[0] or history.shape[2] != 3:
-            raise ValueError(
-                f"history: expected shape ({actor_state.shape[0]}, M, 3), got {history.shape}"
-            )
-        if history_mask is not None and jnp.shape(history_mask) != history.shape[:2]:
-            raise ValueError(
-                f"history_mask: expected shape {history.shape[:2]}, got {jnp.shape(history_mask)}"
-            )
         omega = estimate_yaw_rate(history[..., 2], history_mask, dt=dt, yaw_window=yaw_window)
         omega = omega[:, None]
     limit = jnp.minimum(MAX_YAW_RATE, MAX_LATERAL_ACCEL / jnp.maximum(v0, 1e-3))

@@ -53,8 +53,7 @@ def _smoothstep(u):
     return u * u * (3 - 2 * u)
 
 
-@pytest.fixture(scope="module")
-def two_lane() -> Recording:
+def two_lane_recording() -> Recording:
     """Lanes A1 -> A2 (y = 0) and B1 -> B2 (y = 3.5, left of A); ego 1 changes A -> B."""
     lanelets = {
         1: _lanelet(1, 0, 150, 0.0, succ=(2,), left=3),
@@ -64,7 +63,7 @@ def two_lane() -> Recording:
     }
     steps = np.arange(100)
     x = 10.0 + 1.0 * steps  # 10 m/s
-    y = 3.5 * _smoothstep((steps - 40) / 30.0)
+    y = 3.5 * _smoothstep((steps - 40.3) / 30.0)  # crosses y = 1.75 between steps 55, 56
     heading = np.arctan2(np.gradient(y), np.gradient(x))
     speed = np.hypot(np.gradient(x), np.gradient(y)) / 0.1
     vehicles = {
@@ -81,6 +80,11 @@ def two_lane() -> Recording:
     return Recording(path=Path("ZAM_Test-1_1_T-1.xml"), benchmark_id="ZAM_Test-1_1_T-1",
                      map_id="Test-1", location="Test", dt=0.1, lanelets=lanelets,
                      vehicles=vehicles)
+
+
+@pytest.fixture(scope="module")
+def two_lane() -> Recording:
+    return two_lane_recording()
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +143,7 @@ def test_ego_frame_and_actors_hand_derived(lane_change_scene, two_lane):
     np.testing.assert_allclose(scene.prediction_probs[:2].sum(-1), 1.0, rtol=1e-6)
 
 
-def test_route_centerline_blends_lane_change(lane_change_scene):
+def test_route_centerline_blends_lane_change(lane_change_scene, two_lane):
     _, batch, meta = lane_change_scene
     scene = batch.scene(0)
     n = int(scene.centerline_mask.sum())
@@ -151,7 +155,16 @@ def test_route_centerline_blends_lane_change(lane_change_scene):
     # Starts 10 m behind the ego (along the route), and the logged future stays close.
     assert np.hypot(*pts[0]) == pytest.approx(CFG.route_behind, abs=0.3)
     _, d = project_to_centerline(scene.expert.xy, scene.centerline, scene.centerline_mask)
-    assert np.max(np.abs(np.asarray(d))) < 0.5  # hand estimate of the blend mismatch: 0.3 m
+    # Hand-derived: the route's y(x) is 3.5 smoothstep((x - x_c + w) / 2w) around the
+    # crossing x_c of the shared bound y = 1.75 (between steps 55 and 56 here), with
+    # w = lane_change_time * v; the ego's is 3.5 smoothstep((x - 50.3) / 30).
+    ego = two_lane.vehicles[1]
+    kb = int(np.argmax(ego.y > 1.75))
+    x_c = 0.5 * (ego.x[kb - 1] + ego.x[kb])
+    w = CFG.lane_change_time * ego.velocity[kb]
+    xs = ego.x[50:71]
+    expected = ego.y[50:71] - 3.5 * _smoothstep((xs - x_c + w) / (2 * w))
+    np.testing.assert_allclose(np.asarray(d), expected, atol=0.05, rtol=0.03)
     # Far ahead the route is lane B's centerline, 3.5 m left of lane A.
     assert meta["route_offset_m"] < 0.6
 

@@ -12,8 +12,11 @@ from flowplan_jax.predict import (
     MAX_YAW_RATE,
     MODE_PROBS,
     estimate_yaw_rate,
-    predict_actors,
 )
+from flowplan_jax.predict import predict_actors as _predict_eager
+
+# Jitted once per input structure (eager op-by-op dispatch is slow on a loaded CPU).
+predict_actors = jax.jit(_predict_eager, static_argnames=("horizon", "dt", "yaw_window"))
 
 DT = 0.1
 T = 20
@@ -77,11 +80,11 @@ def test_yaw_rate_estimate_masks_and_clip():
     heading = np.tile(0.05 * np.arange(11, dtype=np.float32), (2, 1))
     mask = np.ones((2, 11), bool)
     mask[1, :8] = False  # only the last 3 samples recorded: lag 2 steps
-    omega = np.asarray(estimate_yaw_rate(heading, mask, dt=DT))
+    omega = np.asarray(jax.jit(estimate_yaw_rate)(heading, mask))
     np.testing.assert_allclose(omega, [0.5, 0.5], rtol=1e-5)
     # Wrap-around: +pi - 0.05 -> -pi + 0.05 is a +0.1 rad change.
     wrap = np.array([[np.pi - 0.05, -np.pi + 0.05]], np.float32)
-    np.testing.assert_allclose(np.asarray(estimate_yaw_rate(wrap, dt=DT)), [1.0], rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(jax.jit(estimate_yaw_rate)(wrap)), [1.0], rtol=1e-4)
     # A huge yaw rate is clipped to MAX_YAW_RATE at low speed-independent limit.
     state = np.array([[0.0, 0.0, 0.0, 1.0]], np.float32)
     hist = np.zeros((1, 11, 3), np.float32)
@@ -94,7 +97,7 @@ def test_jit_vmap_match_and_finite_gradients():
     state, mask = _state()
     batch = np.stack([state, state + 1.0])
     masks = np.stack([mask, mask])
-    fn = jax.jit(jax.vmap(lambda s, m: predict_actors(s, m)))
+    fn = jax.jit(jax.vmap(lambda s, m: _predict_eager(s, m)))
     preds, _ = fn(batch, masks)
     for i in range(2):
         ref, _ = predict_actors(batch[i], masks[i])
@@ -102,18 +105,18 @@ def test_jit_vmap_match_and_finite_gradients():
     hist = np.zeros((3, 11, 3), np.float32)
 
     def loss(s):
-        p, _ = predict_actors(s, mask, history=hist)
+        p, _ = _predict_eager(s, mask, history=hist)
         return jnp.sum(p**2)
 
-    g = jax.grad(loss)(jnp.asarray(state))
+    g = jax.jit(jax.grad(loss))(jnp.asarray(state))
     assert np.all(np.isfinite(np.asarray(g)))
 
 
 def test_bad_shapes_raise():
     with pytest.raises(ValueError, match="actor_state"):
-        predict_actors(np.zeros((3, 3), np.float32), np.ones(3, bool))
+        _predict_eager(np.zeros((3, 3), np.float32), np.ones(3, bool))
     with pytest.raises(ValueError, match="actor_mask"):
-        predict_actors(np.zeros((3, 4), np.float32), np.ones(2, bool))
+        _predict_eager(np.zeros((3, 4), np.float32), np.ones(2, bool))
     with pytest.raises(ValueError, match="history"):
-        predict_actors(np.zeros((3, 4), np.float32), np.ones(3, bool),
+        _predict_eager(np.zeros((3, 4), np.float32), np.ones(3, bool),
                        history=np.zeros((2, 5, 3), np.float32))

@@ -68,7 +68,7 @@ __all__ = [
     "select_files",
 ]
 
-CACHE_VERSION = 3
+CACHE_VERSION = 4
 SPLITS = ("train", "val", "test")
 
 

@@ -465,6 +465,9 @@ def _route_polyline(
             break  # disconnected (map gap): the route ends at the last connected lanelet
         lane_change = True
         last = pieces[-1][1]
+        # Blend on a dense (<= 0.5 m) grid so that the smoothstep is resolved.
+        num = max(len(last), int(math.ceil(_arc(last)[-1] / 0.5)) + 1)
+        last = _at_fractions(last, np.linspace(0.0, 1.0, num))
         frac = _arc(last) / max(_arc(last)[-1], 1e-9)
         target = _at_fractions(prep.lines[b], frac)
         crossing = xy[max(kb - 1, 0) : kb + 1].mean(0, keepdims=True)
