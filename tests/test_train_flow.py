@@ -1,0 +1,193 @@
+"""Tests for the flow trainer (flowplan_jax/train/flow.py)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from flowplan_jax import diagnostics as dg
+from flowplan_jax.data.dataset import DatasetConfig, load_dataset
+from flowplan_jax.data.synthetic import synthetic_scenes
+from flowplan_jax.models import flow as F
+from flowplan_jax.models import vae as V
+from flowplan_jax.samplers.learned import SamplerParams
+from flowplan_jax.train import flow as TF
+from flowplan_jax.train.common import (  # noqa: I001
+    OptimizerConfig,
+    create_train_state,
+    make_mesh,
+    make_optimizer,
+    make_train_step,
+)
+from flowplan_jax.train.vae import scene_arrays
+
+SMALL = dict(num_layers=1, hidden=16, num_hidden_layers=2, num_components=4, context_dim=8,
+             encoder_hidden=16, actor_hidden=8, num_samples=4, eval_samples=4, progress=False)
+
+
+# ----------------------------------------------------------------------------- toy target
+
+MODES = np.array([[-1.5, 0.0], [1.5, 0.0]], np.float32)
+MODE_STD = 0.5
+
+
+def _toy_energy(z: jnp.ndarray) -> jnp.ndarray:
+    """-log of the normalised mixture 0.5 N(m1, s^2 I) + 0.5 N(m2, s^2 I), `(..., 2)`."""
+    d2 = jnp.sum((z[..., None, :] - MODES) ** 2, -1) / MODE_STD**2  # (..., 2)
+    log_comp = -0.5 * d2 - 2 * math.log(MODE_STD) - math.log(2 * math.pi) + math.log(0.5)
+    return -jax.nn.logsumexp(log_comp, axis=-1)
+
+
+def test_reverse_kl_recovers_both_modes_of_a_toy_boltzmann_target():
+    cfg = F.FlowConfig(dim=2, num_layers=3, hidden=32, num_hidden_layers=2, num_components=8,
+                       context_dim=0)
+    params = F.init_flow_params(cfg, jax.random.key(0))
+    opt = optax.adam(3e-3)
+    ctx = jnp.zeros((0,))
+
+    def loss(p, key):
+        z, log_q = F.sample_and_log_prob(p, ctx, cfg, key=key, n=256)
+        return TF.reverse_kl_objective(_toy_energy(z), log_q, z, temperature=1.0,
+                                       boundary=10.0, boundary_weight=0.0)[0]
+
+    @jax.jit
+    def train(p, key):
+        def step(carry, k):
+            p, s = carry
+            val, g = jax.value_and_grad(loss)(p, k)
+            u, s = opt.update(g, s, p)
+            return (optax.apply_updates(p, u), s), val
+
+        (p, _), losses = jax.lax.scan(step, (p, opt.init(p)), jax.random.split(key, 600))
+        return p, losses
+
+    params, losses = train(params, jax.random.key(1))
+    assert float(jnp.mean(losses[-50:])) < float(jnp.mean(losses[:10]))
+    z, log_q = jax.jit(lambda p: F.sample_and_log_prob(p, ctx, cfg, key=jax.random.key(2),
+                                                       n=8000))(params)
+    z = np.asarray(z)
+    left = np.mean(z[:, 0] < 0)
+    assert 0.35 < left < 0.65  # the target puts mass 1/2 on each mode
+    for side, m in ((z[:, 0] < 0, MODES[0]), (z[:, 0] >= 0, MODES[1])):
+        np.testing.assert_allclose(z[side].mean(0), m, atol=0.15)
+        np.testing.assert_allclose(z[side].std(0), MODE_STD, atol=0.12)
+    # the target is normalised (log Z = 0), and the fit is close in reverse KL
+    energy = _toy_energy(jnp.asarray(z))
+    assert abs(float(dg.log_partition(energy, log_q))) < 0.1
+    assert float(dg.reverse_kl(energy, log_q)) < 0.1
+
+
+# ----------------------------------------------------------------------------- real subset
+
+
+@pytest.fixture(scope="module")
+def real(data_dir):
+    ds = load_dataset(data_dir, DatasetConfig(max_files=1), progress=False)
+    scenes = jax.tree.map(lambda a: np.asarray(a)[:8], ds.train.scenes)
+    arr = scene_arrays(jax.tree.map(lambda a: np.asarray(a)[:64], ds.train.scenes))
+    vae = V.init_vae(V.VAEConfig(), V.compute_normalizer(arr["x"], arr["c"]),
+                     key=jax.random.PRNGKey(0))  # a frozen (untrained) decoder
+    return scenes, vae
+
+
+@pytest.fixture(scope="module")
+def trainer(real):
+    scenes, vae = real
+    cfg = TF.FlowTrainConfig(variant="flowplan", learning_rate=3e-3, **SMALL)
+    dim = vae.config.latent_dim
+    params = TF.init_params(cfg, dim, jax.tree.map(lambda a: a[0], scenes),
+                            key=jax.random.PRNGKey(1))
+    mesh = make_mesh()
+    opt = make_optimizer(OptimizerConfig(learning_rate=3e-3, warmup_steps=0, total_steps=100))
+
+    def loss_fn(p, ms, batch, key):
+        loss, metrics = TF.flow_loss(p, batch, key, config=cfg, dim=dim, vae=vae)
+        return loss, (ms, {"loss": loss, **metrics})
+
+    step = make_train_step(loss_fn, opt, mesh)
+    # the step donates its state argument: every test starts from a fresh copy
+    def fresh_state():
+        return create_train_state(jax.tree.map(jnp.copy, params), opt, key=jax.random.PRNGKey(2))
+
+    return step, fresh_state, scenes
+
+
+def test_flowplan_loss_decreases_on_a_real_subset(trainer):
+    step, fresh_state, scenes = trainer
+    state = fresh_state()
+    losses, entropies = [], []
+    for _ in range(30):
+        state, m = step(state, scenes)
+        losses.append(float(m["loss"]))
+        entropies.append(float(m["entropy"]))
+        assert bool(m["finite"])
+    assert np.all(np.isfinite(losses))
+    assert np.mean(losses[-5:]) < np.mean(losses[:5]) - 0.05 * abs(np.mean(losses[:5]))
+    assert int(state.num_skipped) == 0
+
+
+def test_nan_guard_skips_and_counts_a_step(trainer):
+    step, fresh_state, scenes = trainer
+    state = fresh_state()
+    bad = scenes.replace(history=scenes.history.replace(
+        speed=np.full_like(np.asarray(scenes.history.speed), np.nan)))
+    before = jax.tree.map(np.array, jax.device_get(state.params))
+    state, m = step(state, bad)
+    assert not bool(m["finite"])
+    assert int(state.num_skipped) == 1 and int(state.last_skipped) == 0
+    after = jax.device_get(state.params)
+    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+# ----------------------------------------------------------------------------- variants
+
+
+@pytest.fixture(scope="module")
+def synth():
+    sb = synthetic_scenes(2, seed=5)
+    scenes = jax.tree.map(np.asarray, sb.scenes)
+    arr = scene_arrays(scenes)
+    vae = V.init_vae(V.VAEConfig(latent_dim=3), V.compute_normalizer(arr["x"], arr["c"]),
+                     key=jax.random.PRNGKey(3))
+    return jax.tree.map(lambda a: a[0], scenes), vae
+
+
+@pytest.mark.parametrize("variant", ["flowplan", "naf", "il", "vae"])
+def test_variants_construct_and_sample_with_correct_shapes(synth, variant):
+    scene, vae = synth
+    n = 6
+    horizon = scene.expert_controls.shape[0]
+    if variant == "vae":
+        sp, dim = SamplerParams(vae=vae), 3
+    else:
+        cfg = TF.FlowTrainConfig(variant=variant, **SMALL)
+        dim = TF.flow_dim(variant, vae, horizon)
+        model = TF.build_model(TF.init_params(cfg, dim, scene, key=jax.random.PRNGKey(4)),
+                               cfg, dim)
+        assert model.direction == ("maf" if variant == "il" else "iaf")
+        sp = TF._sampler_params(variant, model, vae)
+    fn = jax.jit(lambda s, k: TF.sample_candidates(variant, sp, s, key=k, n=n))
+    controls, log_q, z = fn(scene, jax.random.PRNGKey(5))
+    assert controls.shape == (n, horizon, 2) and log_q.shape == (n,) and z.shape == (n, dim)
+    assert np.all(np.isfinite(controls)) and np.all(np.isfinite(log_q))
+    assert dim == (2 * horizon if variant == "naf" else 3)
+
+
+def test_config_rejects_vae_variant_and_bad_temperature():
+    with pytest.raises(ValueError, match="nothing to"):
+        TF.FlowTrainConfig(variant="vae")
+    with pytest.raises(ValueError, match="temperature"):
+        TF.FlowTrainConfig(temperature=0.0)
+    with pytest.raises(ValueError, match="needs a sigma-VAE"):
+        TF.flow_dim("flowplan", None, 20)
+
+
+def test_boundary_penalty_hand_values():
+    z = jnp.array([[0.0, 3.5, -4.0], [2.9, -2.9, 3.0]])
+    np.testing.assert_allclose(TF.boundary_penalty(z, 3.0), [0.25 + 1.0, 0.0])
