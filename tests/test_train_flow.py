@@ -179,6 +179,19 @@ def test_variants_construct_and_sample_with_correct_shapes(synth, variant):
     assert dim == (2 * horizon if variant == "naf" else 3)
 
 
+def test_flow_model_save_load_round_trip(synth, tmp_path):
+    scene, vae = synth
+    cfg = TF.FlowTrainConfig(variant="il", **SMALL)
+    model = TF.build_model(TF.init_params(cfg, 3, scene, key=jax.random.PRNGKey(6)), cfg, 3)
+    F.save_flow_model(model, tmp_path / "m")
+    loaded = F.load_flow_model(tmp_path / "m", scene)
+    assert loaded.direction == "maf" and loaded.flow_config == model.flow_config
+    for a, b in zip(jax.tree.leaves(model), jax.tree.leaves(loaded), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="missing"):
+        F.load_flow_model(tmp_path / "nothing", scene)
+
+
 def test_config_rejects_vae_variant_and_bad_temperature():
     with pytest.raises(ValueError, match="nothing to"):
         TF.FlowTrainConfig(variant="vae")
