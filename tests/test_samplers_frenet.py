@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from flowplan_jax import geometry
 from flowplan_jax.dynamics import initial_state_from, rollout_bicycle
 from flowplan_jax.samplers import frenet
 from flowplan_jax.samplers.frenet import (
@@ -213,6 +214,28 @@ def test_jit_random_no_retrace_and_finite_at_rest():
     grid = grid_jit(scene)
     assert np.all(np.isfinite(grid.stack()))
     assert np.all(np.asarray(grid.speed) >= 0.0)
+
+
+def test_vmap_over_scenes_matches_per_scene_and_stopping_is_sane():
+    moving = make_scene((0, 0, 0.1, 8.0, 0.5, 0.01))
+    slow = make_scene((0, 0, -0.1, 3.0, -1.0, 0.0), arc_centerline())  # dV = -4: stops
+    scenes = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), moving, slow)
+    both = jax.jit(jax.vmap(frenet_grid))(scenes)
+    for i, scene in enumerate((moving, slow)):
+        one = grid_jit(scene)
+        np.testing.assert_allclose(both[i].stack(), one.stack(), rtol=1e-3, atol=1e-3)
+    # Stopping samples never reverse: heading within pi/2 of the centerline's, speed >= 0,
+    # and a standing step keeps its heading (no flips).
+    traj = grid_jit(slow)
+    s_of, _ = geometry.project_to_centerline(traj.xy, slow.centerline, slow.centerline_mask)
+    _, theta_r, _ = geometry.frenet_to_cartesian(
+        s_of, jnp.zeros_like(s_of), slow.centerline, slow.centerline_mask
+    )
+    assert np.all(np.abs(np.asarray(traj.heading - theta_r)) <= np.pi / 2 + 0.05)
+    assert np.all(np.asarray(traj.speed) >= 0)
+    rest = np.asarray(traj.speed) < 0.1
+    held = np.diff(np.asarray(traj.heading), axis=-1)[rest[:, 1:] & rest[:, :-1]]
+    assert rest.sum() > 0 and np.all(held == 0.0)
 
 
 def test_controls_reroll_close_to_samples():

@@ -29,8 +29,12 @@ with dth = heading - theta_r; the initial Frenet state solves the same equations
 current ego state (x, y, heading, v, a, kappa) of `scene.history` (its last step). Step 0 of
 every sample is therefore the current state (up to float32 round-off). Samples are taken at
 t_k = k dt, k = 0..T: acceleration and curvature are the instantaneous values at t_k (not
-clipped to the bicycle's bounds: the planner's costs judge them). A curvature is 0 where
-v < ~0.1 m/s (heading is undefined at rest: it then follows the centerline).
+clipped to the bicycle's bounds: the planner's costs judge them). Below 0.1 m/s heading is
+undefined: it holds the last moving step's (or the current) heading, and curvature is 0.
+Known limitation (as in Werling's time-based lateral mode): a sample that brakes to a stop
+while its lateral manoeuvre is still under way moves sideways at the end (large curvature,
+which the planner's costs penalise); the sampler never reverses (s' is clamped at 0 for the
+velocity-derived fields).
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ from flowplan_jax.types import DT, HORIZON_STEPS, Scene, Trajectory
 
 _BICYCLE = BicycleConfig()
 _FRAME_ITERATIONS = 3
+_MOVING_SPEED = 0.1  # m/s, below which heading and curvature are held / zero
 _INVERSE = InverseConfig()
 
 __all__ = [
@@ -225,6 +230,7 @@ def frenet_trajectories(
         raise ValueError(f"params: expected shape (N, 3) (D, dV, tau), got {params.shape}")
     s_init, d_init = initial_frenet_state(scene)
     v0 = jnp.maximum(scene.history.speed[..., -1], 0.0)
+    current_heading = scene.history.heading[..., -1]
     t = jnp.arange(config.horizon + 1, dtype=jnp.float32) * config.dt
 
     def one(p: jnp.ndarray) -> Trajectory:
@@ -233,20 +239,28 @@ def frenet_trajectories(
         s, s_dot, s_ddot = _quartic(s_init, speed, tau, t)
         d, d_dot, d_ddot = _quintic(d_init, target_d, tau, t)
         xy, theta_r, kappa_r, q = _frame(s, d, scene)
-        long_v = s_dot * q
+        # A quartic that brakes to V = 0 may undershoot to s' < 0 by round-off or a
+        # strong initial deceleration: the sampler never reverses (headings stay within
+        # +-pi/2 of the centerline's).
+        long_v = jnp.maximum(s_dot * q, 0.0)
         v2 = long_v * long_v + d_dot * d_dot
-        v = jnp.sqrt(v2 + 1e-12)
+        moving = v2 > _MOVING_SPEED**2
         dth = jnp.arctan2(d_dot, long_v)
         a_t = s_ddot * q - 2.0 * kappa_r * s_dot * d_dot
         a_n = kappa_r * s_dot * s_dot * q + d_ddot
         c, sn = jnp.cos(dth), jnp.sin(dth)
-        moving = v2 > 1e-2
         curvature = jnp.where(moving, (a_n * c - a_t * sn) / jnp.where(moving, v2, 1.0), 0.0)
+        # Heading is undefined at rest: step 0 keeps the current heading, a standing step
+        # the heading of the last moving (or the current) step.
+        heading = (theta_r + dth).at[0].set(current_heading)
+        last = jax.lax.cummax(jnp.where(moving, jnp.arange(t.shape[0]), 0), axis=0)
+        heading = jnp.where(moving, heading, heading[last])
+        v = jnp.sqrt(jnp.where(v2 > 1e-12, v2, 1.0))
         return Trajectory(
             x=xy[:, 0],
             y=xy[:, 1],
-            heading=theta_r + dth,
-            speed=jnp.where(v2 > 1e-10, v, 0.0),
+            heading=heading,
+            speed=jnp.where(v2 > 1e-12, v, 0.0),
             acceleration=a_t * c + a_n * sn,
             curvature=curvature,
         )
