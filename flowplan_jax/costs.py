@@ -169,6 +169,15 @@ def footprint_distance(
     Returns:
       `(...)` distance (m).
     """
+    batch = jnp.broadcast_shapes(
+        jnp.shape(ego_xy)[:-1], jnp.shape(ego_heading), jnp.shape(actor_xy)[:-1],
+        jnp.shape(actor_heading), jnp.shape(actor_size)[:-1],
+    )
+    ego_xy = jnp.broadcast_to(ego_xy, batch + (2,))
+    ego_heading = jnp.broadcast_to(ego_heading, batch)
+    actor_xy = jnp.broadcast_to(actor_xy, batch + (2,))
+    actor_heading = jnp.broadcast_to(actor_heading, batch)
+    actor_size = jnp.broadcast_to(actor_size, batch + (2,))
     ec, er = box_circles(ego_xy, ego_heading, ego_size[0], ego_size[1], num_circles)
     ac, ar = box_circles(
         actor_xy, actor_heading, actor_size[..., 0], actor_size[..., 1], num_circles

@@ -348,6 +348,23 @@ def frenet_to_cartesian(
 # ---------------------------------------------------------------------- oriented boxes
 
 
+def _broadcast_boxes(
+    center: jnp.ndarray, heading: jnp.ndarray, length: jnp.ndarray, width: jnp.ndarray
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Explicitly broadcast box parameters to one batch shape (rank-promotion safe)."""
+    center = jnp.asarray(center, jnp.float32)
+    heading, length, width = (jnp.asarray(v, jnp.float32) for v in (heading, length, width))
+    if center.shape[-1:] != (2,):
+        raise ValueError(f"center: expected shape (..., 2), got {center.shape}")
+    batch = jnp.broadcast_shapes(center.shape[:-1], heading.shape, length.shape, width.shape)
+    return (
+        jnp.broadcast_to(center, batch + (2,)),
+        jnp.broadcast_to(heading, batch),
+        jnp.broadcast_to(length, batch),
+        jnp.broadcast_to(width, batch),
+    )
+
+
 def box_corners(
     center: jnp.ndarray, heading: jnp.ndarray, length: jnp.ndarray, width: jnp.ndarray
 ) -> jnp.ndarray:
@@ -360,10 +377,10 @@ def box_corners(
     Returns:
       `(..., 4, 2)`: front-left, rear-left, rear-right, front-right.
     """
+    center, heading, length, width = _broadcast_boxes(center, heading, length, width)
     c, s = jnp.cos(heading), jnp.sin(heading)
-    fwd = jnp.stack([c, s], axis=-1) * (0.5 * jnp.asarray(length))[..., None]
-    left = jnp.stack([-s, c], axis=-1) * (0.5 * jnp.asarray(width))[..., None]
-    center = jnp.asarray(center)
+    fwd = jnp.stack([c, s], axis=-1) * (0.5 * length)[..., None]
+    left = jnp.stack([-s, c], axis=-1) * (0.5 * width)[..., None]
     return jnp.stack(
         [center + fwd + left, center - fwd + left, center - fwd - left, center + fwd - left],
         axis=-2,
@@ -425,13 +442,11 @@ def box_circles(
     """
     if num_circles < 1:
         raise ValueError(f"box_circles: num_circles must be >= 1, got {num_circles}")
-    length = jnp.asarray(length, jnp.float32)
-    width = jnp.asarray(width, jnp.float32)
-    heading = jnp.asarray(heading, jnp.float32)
+    center, heading, length, width = _broadcast_boxes(center, heading, length, width)
     frac = (jnp.arange(num_circles, dtype=jnp.float32) + 0.5) / num_circles - 0.5  # (C,)
-    offset = length[..., None] * frac  # (..., C)
+    offset = length[..., None] * jnp.broadcast_to(frac, length.shape + frac.shape)  # (..., C)
     fwd = jnp.stack([jnp.cos(heading), jnp.sin(heading)], axis=-1)  # (..., 2)
-    centers = jnp.asarray(center)[..., None, :] + offset[..., None] * fwd[..., None, :]
+    centers = center[..., None, :] + offset[..., None] * fwd[..., None, :]
     radius = jnp.sqrt((0.5 * length / num_circles) ** 2 + (0.5 * width) ** 2)
     return centers, radius
 
