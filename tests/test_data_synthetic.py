@@ -8,6 +8,7 @@ import pytest
 
 from flowplan_jax.data.dataset import snippet_metrics
 from flowplan_jax.data.synthetic import LANE_WIDTH, _cartesian, synthetic_scenes
+from flowplan_jax.geometry import box_corners, boxes_overlap
 
 N = 24
 
@@ -42,8 +43,6 @@ def test_mix_of_roads_and_manoeuvres(batch):
     assert np.any(curv == 0) and np.any(curv != 0)
     assert np.all(np.abs(curv[curv != 0]) <= 1 / 80 + 1e-9)
     assert {m["num_lanes"] for m in batch.meta} <= {2, 3, 4}
-    big = synthetic_scenes(96, seed=1)
-    assert any(m["lane_change"] for m in big.meta)
 
 
 def test_expert_follows_route_and_reconstructs(batch):
@@ -54,6 +53,26 @@ def test_expert_follows_route_and_reconstructs(batch):
     assert np.all(off[keep] < 0.5)
     # Speeds are positive and below the 30 m/s ceiling of the desired speeds (+ slack).
     assert np.all(batch.scenes.expert.speed > 0) and np.all(batch.scenes.expert.speed < 32)
+
+
+def test_expert_never_touches_an_actor(batch):
+    sc = batch.scenes
+    ego = box_corners(sc.expert.xy[:, None], sc.expert.heading[:, None],
+                      sc.ego_size[:, None, None, 0], sc.ego_size[:, None, None, 1])
+    states = np.concatenate([sc.actor_state[:, :, None, :3], sc.actor_future], axis=2)
+    mask = np.concatenate([sc.actor_mask[..., None], sc.actor_future_mask], axis=2)
+    actors = box_corners(states[..., :2], states[..., 2], sc.actor_size[..., None, 0],
+                         sc.actor_size[..., None, 1])
+    assert not np.any(np.asarray(boxes_overlap(ego, actors)) & mask)
+
+
+def test_lane_change_route_blends_at_the_crossing():
+    big = synthetic_scenes(96, seed=1)
+    changes = [i for i, m in enumerate(big.meta) if m["lane_change"]]
+    assert changes
+    _, off = snippet_metrics(big)
+    # The route follows the ego's lane change (blend centred where it crosses the boundary).
+    assert np.all(off <= 1.0)
 
 
 def test_reference_arc_geometry():

@@ -9,13 +9,19 @@ the reference line, d to its left):
   a_max 1.5 m/s^2, b 2 m/s^2) behind the nearest vehicle ahead in the same lane;
 - lateral: first-order tracking of the target lane centre, d' = clip(k (d* - d), +-1 m/s)
   with k = 0.8 1/s; a vehicle changes lane (target d* moves to a neighbour lane) at a
-  random step with probability `LANE_CHANGE_PROB`.
+  random step with probability `LANE_CHANGE_PROB`, only into a free gap (nobody within
+  15 m along s); vehicles merging into a lane count as leaders there.
+
+Actors start at least 10 m (along s) from earlier vehicles of their lane, and actors that
+come within a margin of touching the ego anywhere in the window are removed, so the expert
+is a collision-free demonstration.
 
 Cartesian position at (s, d) is ref(s) + d n(s); speed and heading follow from
 (s' (1 - kappa d), d'). The ego (vehicle 0) is simulated for H + T steps around t0 and
 becomes the expert; the others are the actors. The route centerline follows the ego's
 lane, blending into its target lane over +-`lane_change_time` (3 s) of travel around the
-lane change (the same rule as the real-data route), from 10 m behind to max(60, 3 v0) m
+lane change (the same rule as the real-data route; the blend is centred where the ego
+crosses the lane boundary), from 10 m behind to max(60, 3 v0) m
 ahead. Controls and predictions come from `scenes.finish_scenes` (dynamics inverse,
 `predict_actors`), exactly as for real data. Deterministic by seed (numpy Generator).
 """
@@ -74,6 +80,11 @@ def _simulate(rng: np.random.Generator, num: int, config: SceneConfig):
     v_des = rng.uniform(8.0, 30.0, size=(num, max_veh))
     v = np.clip(v_des * rng.uniform(0.7, 1.0, size=(num, max_veh)), 1.0, None)
     s = s - (v - v[:, :1]) * config.history_steps * dt
+    # Drop an actor placed within 10 m (along s) of an earlier vehicle of its lane.
+    same_lane = lane[:, :, None] == lane[:, None, :]
+    close = np.abs(s[:, :, None] - s[:, None, :]) < 10.0
+    earlier = np.tri(max_veh, k=-1, dtype=bool)[None]  # [i, j] = j < i
+    exists &= ~np.any(same_lane & close & earlier & exists[:, None, :], axis=2)
     d = (lane + 0.5) * LANE_WIDTH + rng.normal(0.0, 0.15, size=(num, max_veh))
     target = lane.copy()
     change_step = np.where(
@@ -86,18 +97,28 @@ def _simulate(rng: np.random.Generator, num: int, config: SceneConfig):
 
     out_s, out_d, out_sd, out_dd = (np.zeros((num, max_veh, steps)) for _ in range(4))
     out_lane_from = lane.copy()
-    change_s = np.full((num, max_veh), np.nan)
+    change_s = np.full((num, max_veh), np.nan)  # s where the lane boundary is crossed
     for t in range(steps):  # time recurrence of a host-side generator
         new_target = np.clip(target + change_dir, 0, lanes[:, None] - 1)
-        start = (change_step == t) & (new_target != target)
-        change_s = np.where(start & np.isnan(change_s), s, change_s)
+        # A lane change starts only into a free gap (nobody within 15 m along s).
+        cur = np.floor(d / LANE_WIDTH)
+        occupied = (
+            (cur[:, None, :] == new_target[:, :, None])
+            & (np.abs(s[:, None, :] - s[:, :, None]) < 15.0)
+            & exists[:, None, :]
+        )
+        start = (change_step == t) & (new_target != target) & ~np.any(occupied, axis=2)
         target = np.where(start, new_target, target)
         # IDM leader in the same (current) lane.
         cur_lane = np.floor(d / LANE_WIDTH)
         gap = s[:, None, :] - s[:, :, None] - 0.5 * (lengths[:, None, :] + lengths[:, :, None])
+        # Leaders: vehicles ahead in my lane or merging into it (their target lane).
         ahead = (
             (s[:, None, :] > s[:, :, None])
-            & (cur_lane[:, None, :] == cur_lane[:, :, None])
+            & (
+                (cur_lane[:, None, :] == cur_lane[:, :, None])
+                | (target[:, None, :] == cur_lane[:, :, None])
+            )
             & exists[:, None, :]
         )
         gap = np.where(ahead, gap, np.inf)
@@ -114,7 +135,22 @@ def _simulate(rng: np.random.Generator, num: int, config: SceneConfig):
         out_s[..., t], out_d[..., t], out_sd[..., t], out_dd[..., t] = s, d, v, d_dot
         s = s + v * dt + 0.5 * np.maximum(acc, -v / dt) * dt * dt
         v = np.maximum(v + acc * dt, 0.0)
-        d = d + d_dot * dt
+        d_next = d + d_dot * dt
+        boundary = (np.maximum(lane, target)) * LANE_WIDTH  # between start and target lane
+        crossed = (target != lane) & ((d - boundary) * (d_next - boundary) <= 0)
+        change_s = np.where(crossed & np.isnan(change_s), s, change_s)
+        d = d_next
+    # The expert is a collision-free demonstration: drop actors that come within a margin
+    # of touching the ego anywhere in the window (Frenet box test, 0.5 m / 0.3 m margins).
+    near_s = np.abs(out_s - out_s[:, :1]) < 0.5 * (lengths[..., None] + lengths[:, :1, None]) + 0.5
+    near_d = np.abs(out_d - out_d[:, :1]) < 0.5 * (widths[..., None] + widths[:, :1, None]) + 0.3
+    touching = np.any(near_s & near_d, axis=-1)
+    touching[:, 0] = False
+    exists &= ~touching
+    # A change that has not reached the boundary by the end: extrapolate at 1 m/s lateral.
+    pending = (target != lane) & np.isnan(change_s)
+    remaining = np.abs((np.maximum(lane, target)) * LANE_WIDTH - d)
+    change_s = np.where(pending, s + v * remaining / 1.0, change_s)
     return {
         "kappa": kappa,
         "lanes": lanes,
@@ -166,7 +202,7 @@ def synthetic_scenes(
         s_grid = np.linspace(s0 - config.route_behind, s0 + ahead, p)
         d_from = (sim["lane_from"][i, 0] + 0.5) * LANE_WIDTH
         d_to = (sim["target"][i, 0] + 0.5) * LANE_WIDTH
-        if np.isnan(sim["change_s"][i, 0]) or d_from == d_to:
+        if d_from == d_to:
             d_route = np.full(p, d_from)
         else:
             half = max(config.lane_change_time * v0, 5.0)
@@ -227,7 +263,7 @@ def synthetic_scenes(
                 "ego_speed": v0,
                 "curvature": float(sim["kappa"][i]),
                 "num_lanes": int(sim["lanes"][i]),
-                "lane_change": bool(d_from != d_to and not np.isnan(sim["change_s"][i, 0])),
+                "lane_change": bool(d_from != d_to),
                 "num_actors": int(n),
             }
         )
