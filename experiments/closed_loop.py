@@ -1,0 +1,260 @@
+"""Closed-loop log-replay evaluation on the NGSIM test split (`flowplan_jax.sim`).
+
+    python -m experiments.closed_loop --out DIR [--checkpoint RUN] [--data DIR]
+        [--max-episodes N] [--num-samples N] [--split test]
+
+Episodes: every test-split vehicle with 2 s of history and >= 2 s of log after t0 (t0 = its
+first step + H; episodes up to 6 s), taken round-robin over the files up to
+`--max-episodes`. Planners at the same sample budget: FlowPlan and sigma-VAE (when
+`--checkpoint` holds them), random polynomial Frenet, and fallback-only; every planner
+keeps the safety fallbacks in its candidate set. Writes `closed_loop.json` (config, the
+aggregate per planner and per-episode metrics), `report.md` (the table) and
+`closed_loop.png` (a strip of episodes: driven paths vs the logged path, with the actors).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from flowplan_jax.data.commonroad import read_recording
+from flowplan_jax.data.dataset import SPLITS, assign_splits
+from flowplan_jax.data.scenes import prepare_recording
+from flowplan_jax.paths import default_data_dir
+from flowplan_jax.planner import PlannerConfig
+from flowplan_jax.sim import metrics as sim_metrics
+from flowplan_jax.sim import replay
+
+TABLE_COLUMNS = (
+    ("collision_rate", "collision", "{:.3f}"),
+    ("expert_collision_rate", "log collision", "{:.3f}"),
+    ("off_route_rate", "off-route", "{:.3f}"),
+    ("progress_ratio_mean", "progress / expert", "{:.3f}"),
+    ("progress_mean", "progress (m)", "{:.1f}"),
+    ("jerk_mean", "jerk (m/s^3)", "{:.2f}"),
+    ("lateral_acceleration_mean", "lat. acc. (m/s^2)", "{:.2f}"),
+    ("fallback_fraction_mean", "fallback replans", "{:.3f}"),
+    ("mean_speed_mean", "speed (m/s)", "{:.1f}"),
+)
+
+
+def select_episodes(
+    data_dir: Path, split: str, max_episodes: int | None, config: replay.SimConfig
+) -> tuple[replay.Episode, list[dict]]:
+    """Episodes of one split, round-robin over its files (sorted), at most `max_episodes`."""
+    paths = sorted(data_dir.glob("*.xml"))
+    if not paths:
+        raise ValueError(f"data folder {data_dir} holds no *.xml CommonRoad files")
+    split_of = assign_splits([p.name for p in paths])
+    files = [p for p in paths if split_of[p.name] == split]
+    if not files:
+        raise ValueError(f"split {split!r} has no files in {data_dir}")
+    preps, cands = [], []
+    for p in files:
+        prep = prepare_recording(read_recording(p), config.scene)
+        preps.append(prep)
+        cands.append(replay.episode_candidates(prep, config))
+    picked: list[list[tuple[int, int]]] = [[] for _ in files]
+    total, depth = 0, 0
+    limit = max_episodes if max_episodes else sum(len(c) for c in cands)
+    while total < limit and any(depth < len(c) for c in cands):
+        for i, c in enumerate(cands):
+            if depth < len(c) and total < limit:
+                picked[i].append(c[depth])
+                total += 1
+        depth += 1
+    batches, metas = [], []
+    for prep, pairs in zip(preps, picked, strict=True):
+        if not pairs:
+            continue
+        eps, m = replay.build_episodes(prep, pairs, config)
+        if eps is not None:
+            batches.append(eps)
+            metas.extend(m)
+    if not batches:
+        raise ValueError(f"no episode could be built from split {split!r} of {data_dir}")
+    return replay.stack_episodes(batches), metas
+
+
+def run_planner(
+    plan_fn: replay.PlanFn,
+    episodes: replay.Episode,
+    config: replay.SimConfig,
+    batch: int,
+    seed: int,
+) -> tuple[replay.Rollout, dict[str, np.ndarray], float]:
+    """Simulate every episode in fixed-size batches (last one padded: one compile)."""
+    sim = replay.make_simulator(plan_fn, config)
+    num = int(episodes.step_valid.shape[0])
+    size = min(batch, num)
+    outs = []
+    start_t = time.perf_counter()
+    for start in range(0, num, size):
+        idx = np.arange(start, start + size).clip(max=num - 1)
+        part = jax.tree_util.tree_map(lambda a, idx=idx: a[idx], episodes)
+        roll = sim(part, jax.random.fold_in(jax.random.PRNGKey(seed), start))
+        take = min(size, num - start)
+        outs.append(jax.tree_util.tree_map(lambda a, t=take: np.asarray(a)[:t], roll))
+    rollouts = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
+    seconds = time.perf_counter() - start_t
+    return rollouts, sim_metrics.batch_metrics(rollouts, episodes), seconds
+
+
+def _planners(args: argparse.Namespace, episodes: replay.Episode, config: replay.SimConfig):
+    """(name, plan_fn, planner config description) for every available planner."""
+    n = args.num_samples
+    out = []
+    params = None
+    if args.checkpoint:
+        from flowplan_jax import checkpoints
+
+        ep0 = jax.tree_util.tree_map(lambda a: a[0], episodes)
+        scene0 = jax.tree_util.tree_map(
+            np.asarray, replay.scene_at(ep0, *replay.initial_buffers(ep0, config), 0, config)
+        )
+        params = checkpoints.load_planner_params(args.checkpoint, scene0)
+        for name, sampler in (("FlowPlan", "flowplan"), ("sigma-VAE", "vae")):
+            needed = ("flowplan", "vae") if sampler == "flowplan" else ("vae",)
+            if all(getattr(params, f) is not None for f in needed):
+                cfg = PlannerConfig(sampler=sampler, num_samples=n)
+                out.append((name, replay.planner_fn(params, cfg), f"{sampler}, N={n}"))
+    cfg = PlannerConfig(sampler="frenet_random", num_samples=n)
+    out.append(("Frenet (polynomial)", replay.planner_fn(None, cfg), f"frenet_random, N={n}"))
+    cfg = PlannerConfig(sampler="fallback", num_samples=1)
+    out.append(("fallback only", replay.planner_fn(None, cfg), "fallback"))
+    return out
+
+
+def _figure(path: Path, episodes: replay.Episode, metas: list[dict], rollouts: dict,
+            num: int = 4) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    # Long episodes where the logged ego moved, spread over the files.
+    moved = [i for i in range(len(metas))
+             if np.hypot(*episodes.expert_states[i][metas[i]["num_steps"], :2]) > 10.0]
+    order = sorted(moved or range(len(metas)), key=lambda i: (-metas[i]["num_steps"], i))
+    picks, seen = [], set()
+    for i in order:
+        if metas[i]["file"] not in seen and len(picks) < num:
+            picks.append(i)
+            seen.add(metas[i]["file"])
+    for i in order:
+        if i not in picks and len(picks) < num:
+            picks.append(i)
+    fig, axes = plt.subplots(len(picks), 1, figsize=(12, 2.8 * len(picks)), squeeze=False)
+    colors = ["tab:red", "tab:blue", "tab:orange", "tab:purple"]
+    for ax, i in zip(axes[:, 0], picks, strict=True):
+        n = metas[i]["num_steps"]
+        route = episodes.route[i][episodes.route_mask[i]]
+        ax.plot(route[:, 0], route[:, 1], color="0.7", lw=6, alpha=0.4, label="route")
+        cols = slice(replay.YAW_STEPS - 1, replay.YAW_STEPS + n)
+        xyh = episodes.actor_xyh[i][:, cols]
+        pres = episodes.actor_present[i][:, cols]
+        for j in range(xyh.shape[0]):
+            if pres[j].any():
+                tr = xyh[j][pres[j]]
+                ax.plot(tr[:, 0], tr[:, 1], color="0.5", lw=0.8)
+                ax.plot(tr[-1, 0], tr[-1, 1], "s", color="0.5", ms=3)
+        exp = episodes.expert_states[i][: n + 1]
+        ax.plot(exp[:, 0], exp[:, 1], "k--", lw=2, label="logged ego")
+        for c, (name, roll) in zip(colors, rollouts.items(), strict=False):
+            st = roll.states[i][: n + 1]
+            ax.plot(st[:, 0], st[:, 1], color=c, lw=1.5, label=name)
+            ax.plot(st[-1, 0], st[-1, 1], "o", color=c, ms=4)
+        xs = np.concatenate([exp[:, 0]] + [r.states[i][: n + 1, 0] for r in rollouts.values()])
+        ys = np.concatenate([exp[:, 1]] + [r.states[i][: n + 1, 1] for r in rollouts.values()])
+        cx, cy = 0.5 * (xs.min() + xs.max()), 0.5 * (ys.min() + ys.max())
+        half = 0.5 * max(xs.max() - xs.min() + 20.0, 4.0 * (ys.max() - ys.min() + 16.0))
+        ax.set_xlim(cx - half, cx + half)
+        ax.set_ylim(cy - half / 4.0, cy + half / 4.0)
+        ax.set_aspect("equal", adjustable="box")
+        m = metas[i]
+        ax.set_title(f"{m['file']} vehicle {m['vehicle_id']} t0={m['t0']} ({n * 0.1:.1f} s)",
+                     fontsize=9)
+        ax.set_xlabel("x (m, ego frame at t0)")
+    axes[0, 0].legend(fontsize=7, loc="upper left", ncol=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", type=Path, default=None, help="trained run folder")
+    ap.add_argument("--data", type=Path, default=None, help="folder of CommonRoad XML files")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--split", default="test", choices=SPLITS)
+    ap.add_argument("--max-episodes", type=int, default=128, help="0: every episode")
+    ap.add_argument("--num-samples", type=int, default=128)
+    ap.add_argument("--max-steps", type=int, default=60)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    data_dir = args.data or default_data_dir()
+    config = replay.SimConfig(max_steps=args.max_steps)
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    t0 = time.perf_counter()
+    episodes, metas = select_episodes(data_dir, args.split, args.max_episodes, config)
+    prep_s = time.perf_counter() - t0
+    print(f"{len(metas)} episodes from {len({m['file'] for m in metas})} files "
+          f"({prep_s:.0f} s)", flush=True)
+    results, rollouts = {}, {}
+    for name, fn, desc in _planners(args, episodes, config):
+        roll, m, secs = run_planner(fn, episodes, config, args.batch, args.seed)
+        agg = sim_metrics.aggregate(m)
+        agg["seconds"] = round(secs, 1)
+        results[name] = {"planner": desc, "aggregate": agg,
+                         "episodes": {k: v.tolist() for k, v in m.items()}}
+        rollouts[name] = roll
+        print(f"{name}: " + ", ".join(f"{k}={agg[k]:.3f}" for k, _, _ in TABLE_COLUMNS)
+              + f" ({secs:.0f} s)", flush=True)
+
+    record = {
+        "command": " ".join(["python -m experiments.closed_loop", *(argv or sys.argv[1:])]),
+        "data": str(data_dir),
+        "split": args.split,
+        "num_episodes": len(metas),
+        "files": sorted({m["file"] for m in metas}),
+        "sim_config": {"max_steps": config.max_steps, "dt": config.scene.dt,
+                       "lane_half_width_m": sim_metrics.MetricsConfig().lane_half_width},
+        "num_samples": args.num_samples,
+        "episodes": [{k: m[k] for k in ("file", "vehicle_id", "t0", "num_steps")}
+                     for m in metas],
+        "results": results,
+    }
+    (args.out / "closed_loop.json").write_text(json.dumps(record, indent=1))
+    lines = [
+        "# Closed-loop log replay",
+        "",
+        f"{len(metas)} episodes ({args.split} split of {data_dir.name}, up to "
+        f"{config.max_steps * config.scene.dt:.0f} s each, mean "
+        f"{np.mean([m['num_steps'] for m in metas]) * 0.1:.2f} s); other vehicles replay "
+        f"the log. Off-route: |d| > {sim_metrics.MetricsConfig().lane_half_width} m from the "
+        "route centerline. 'log collision' is the logged ego's own overlap rate (noise floor).",
+        "",
+        "| planner | " + " | ".join(c[1] for c in TABLE_COLUMNS) + " | time (s) |",
+        "|---|" + "---|" * (len(TABLE_COLUMNS) + 1),
+    ]
+    for name, r in results.items():
+        a = r["aggregate"]
+        cells = [fmt.format(a[k]) for k, _, fmt in TABLE_COLUMNS]
+        lines.append(f"| {name} ({r['planner']}) | " + " | ".join(cells) + f" | {a['seconds']} |")
+    lines += ["", "![episodes](closed_loop.png)", ""]
+    (args.out / "report.md").write_text("\n".join(lines))
+    _figure(args.out / "closed_loop.png", episodes, metas, rollouts)
+    print(f"wrote {args.out / 'closed_loop.json'}, report.md, closed_loop.png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

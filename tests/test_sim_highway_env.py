@@ -1,0 +1,118 @@
+"""highway-env adapter: action mapping against the env's own dynamics, clock, scenes, episodes."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+pytest.importorskip(
+    "highway_env", reason="highway-env not installed (optional extra: pip install '.[sim]')"
+)
+
+from flowplan_jax.sim import highway_env as HW  # noqa: E402
+from flowplan_jax.sim.replay import Decision  # noqa: E402
+
+
+def test_acceleration_maps_linearly_and_clips():
+    cfg = HW.HighwayConfig()
+    np.testing.assert_allclose(HW.controls_to_action(np.array([2.5, 0.0]), cfg), [0.5, 0.0])
+    np.testing.assert_allclose(HW.controls_to_action(np.array([-5.0, 0.0]), cfg), [-1.0, 0.0])
+    np.testing.assert_allclose(HW.controls_to_action(np.array([-8.0, 0.0]), cfg), [-1.0, 0.0])
+
+
+def test_steering_conversion_reproduces_our_path_curvature():
+    """Drive highway-env's own Vehicle.step with the converted steering: its centre must
+    trace a circle of our model's curvature tan(delta) / wheelbase."""
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.kinematics import Vehicle
+
+    cfg = HW.HighwayConfig()
+    delta = 0.08
+    kappa = math.tan(delta) / cfg.bicycle.wheelbase
+    act = HW.controls_to_action(np.array([0.0, delta]), cfg)
+    steer_env = act[1] * math.pi / 4  # lmap([-1, 1] -> [-pi/4, pi/4])
+    road = Road(RoadNetwork.straight_road_network(1))
+    veh = Vehicle(road, np.array([0.0, 0.0]), heading=0.0, speed=10.0)
+    veh.act({"acceleration": 0.0, "steering": float(steer_env)})
+    pts = []
+    for _ in range(40):  # 2 s at 20 Hz
+        veh.step(0.05)
+        pts.append(np.array(veh.position, float))
+    pts = np.array(pts)
+    # Circumscribed circle of three points of the path: radius 1 / kappa.
+    a, b, c = pts[0], pts[19], pts[39]
+    area2 = abs((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+    radius = np.linalg.norm(b - a) * np.linalg.norm(c - b) * np.linalg.norm(c - a) / (2 * area2)
+    np.testing.assert_allclose(1.0 / radius, kappa, rtol=2e-3)
+
+
+@pytest.fixture(scope="module")
+def highway():
+    cfg = HW.HighwayConfig(env_id="highway-v0", env_overrides=(("vehicles_count", 15),))
+    env = HW.make_env(cfg)
+    env.reset(seed=3)
+    return cfg, env
+
+
+def test_clock_runs_at_policy_rate(highway):
+    cfg, env = highway
+    base = env.unwrapped
+    assert base.config["simulation_frequency"] == 20 and base.config["policy_frequency"] == 10
+    x0, v0 = float(base.vehicle.position[0]), float(base.vehicle.speed)
+    env.step(HW.controls_to_action(np.zeros(2), cfg))
+    # Zero action: constant speed, 0.1 s of travel (a 15 Hz world would give 2/3 of it).
+    np.testing.assert_allclose(float(base.vehicle.position[0]) - x0, 0.1 * v0, rtol=1e-6)
+    with pytest.raises(ValueError, match="multiple of policy_frequency"):
+        HW.HighwayConfig(simulation_frequency=15)
+
+
+def test_scene_from_env_is_valid(highway):
+    cfg, env = highway
+    base = env.unwrapped
+    ego = base.vehicle
+    h = cfg.history_steps
+    states = np.zeros((h + 1, 6))
+    states[:, 0] = ego.position[0] - ego.speed * 0.1 * np.arange(h, -1, -1)
+    states[:, 1] = ego.position[1]
+    states[:, 2] = ego.heading
+    states[:, 3] = ego.speed
+    scene = HW.scene_from_env(env, states, np.zeros((h, 2)), cfg)
+    scene.validate()
+    assert scene.history.x[-1] == 0.0 and scene.history.x[0] < 0.0
+    # Straight lanes along +x: the centerline is the lane centre, behind and ahead.
+    lane = base.road.network.get_lane(ego.lane_index)
+    _, d = lane.local_coordinates(ego.position)
+    np.testing.assert_allclose(scene.centerline[:, 1], -d, atol=1e-4)
+    np.testing.assert_allclose(scene.centerline[0, 0], -cfg.route_behind, atol=1e-4)
+    # Actors: the nearest vehicles within the radius, nearest first, in the ego frame.
+    others = [v for v in base.road.vehicles if v is not ego]
+    dist = sorted(np.hypot(*(np.asarray(v.position) - ego.position)) for v in others)
+    dist = [x for x in dist if x <= cfg.actor_radius][: cfg.max_actors]
+    n = int(scene.actor_mask.sum())
+    assert n == len(dist) > 0
+    np.testing.assert_allclose(np.hypot(*scene.actor_state[:n, :2].T), dist, rtol=1e-5)
+    with pytest.raises(ValueError, match="history"):
+        HW.scene_from_env(env, states[1:], np.zeros((h, 2)), cfg)
+
+
+def test_short_episodes_run_on_highway_and_merge():
+    def keep_speed(scene, key):
+        del key
+        return Decision(jnp.zeros((scene.expert_controls.shape[0], 2)), jnp.asarray(False),
+                        jnp.float32(0.0))
+
+    for env_id in HW.ENV_IDS:
+        cfg = HW.HighwayConfig(env_id=env_id, env_overrides=(("vehicles_count", 5),))
+        out = HW.evaluate(keep_speed, cfg, seeds=[0, 1], key=jax.random.PRNGKey(0),
+                          max_steps=5)
+        agg = out["aggregate"]
+        assert agg["episodes"] == 2
+        for r in out["runs"]:
+            assert 1 <= r["steps"] <= 5
+            # Zero action keeps the initial speed: progress = speed * time.
+            np.testing.assert_allclose(r["progress"], r["mean_speed"] * r["duration"], rtol=1e-6)
+        assert 0.0 <= agg["collision_rate"] <= 1.0
