@@ -154,7 +154,7 @@ def test_route_centerline_blends_lane_change(lane_change_scene, two_lane):
     np.testing.assert_allclose(spacing, expected, rtol=2e-3)
     # Starts 10 m behind the ego (along the route), and the logged future stays close.
     assert np.hypot(*pts[0]) == pytest.approx(CFG.route_behind, abs=0.3)
-    _, d = project_to_centerline(scene.expert.xy, scene.centerline, scene.centerline_mask)
+    _, d = jax.jit(project_to_centerline)(scene.expert.xy, scene.centerline, scene.centerline_mask)
     # Hand-derived: the route's y(x) is 3.5 smoothstep((x - x_c + w) / 2w) around the
     # crossing x_c of the shared bound y = 1.75 (between steps 55 and 56 here), with
     # w = lane_change_time * v; the ego's is 3.5 smoothstep((x - 50.3) / 30).
