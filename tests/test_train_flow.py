@@ -192,6 +192,26 @@ def test_flow_model_save_load_round_trip(synth, tmp_path):
         F.load_flow_model(tmp_path / "nothing", scene)
 
 
+def test_evaluate_best_of_n_is_monotone_and_matches_a_direct_minimum(synth):
+    scene, vae = synth
+    scenes = jax.tree.map(lambda a: np.stack([a, a]), scene)
+    sp = SamplerParams(vae=vae)
+    table, diag = TF.evaluate_best_of_n({"vae": sp}, scenes, key=jax.random.PRNGKey(7),
+                                        ns=(1, 2, 8), chunk=2)
+    vals = table["vae"]
+    assert len(vals) == 3 and vals[0] >= vals[1] >= vals[2]
+    # scene 1 is scene 0 again; recompute scene 0's best-of-8 by hand
+    controls, _, _ = TF.sample_candidates("vae", sp, scene, key=jax.random.fold_in(
+        jax.random.PRNGKey(7), 0), n=8)
+    c0 = np.asarray(TF.scene_costs(controls, scene, TF.BicycleConfig(), TF.CostConfig())[0])
+    controls, _, _ = TF.sample_candidates("vae", sp, scene, key=jax.random.fold_in(
+        jax.random.PRNGKey(7), 1), n=8)
+    c1 = np.asarray(TF.scene_costs(controls, scene, TF.BicycleConfig(), TF.CostConfig())[0])
+    np.testing.assert_allclose(vals[2], 0.5 * (c0.min() + c1.min()), rtol=1e-4)
+    np.testing.assert_allclose(vals[0], 0.5 * (c0[0] + c1[0]), rtol=1e-4)
+    assert set(diag["vae"]) == {"mean_log_z", "mean_reverse_kl", "mean_ess"}
+
+
 def test_config_rejects_vae_variant_and_bad_temperature():
     with pytest.raises(ValueError, match="nothing to"):
         TF.FlowTrainConfig(variant="vae")

@@ -378,40 +378,57 @@ def evaluate_best_of_n(
     ns: tuple[int, ...] = BEST_OF_NS,
     bicycle: BicycleConfig = BicycleConfig(),
     cost: CostConfig = CostConfig(),
+    temperature: float = 1.0,
     chunk: int = 8,
-) -> dict[str, list[float]]:
+) -> tuple[dict[str, list[float]], dict[str, dict[str, float]]]:
     """Mean over `scenes` (batched) of the best-of-n planner cost, for each n in `ns`.
 
     `samplers` maps a name in VARIANTS (with its `SamplerParams`) or "frenet" (value None:
     `samplers.frenet.frenet_random`, its trajectories costed as they are) to its params.
     Every sampler draws max(ns) candidates per scene; best-of-n is the minimum over the
-    first n (`metrics.best_of_n_curve`). Returns {name: [mean best-of-n for n in ns]}.
+    first n (`metrics.best_of_n_curve`).
+
+    Returns ({name: [mean best-of-n for n in ns]}, {name: mean log Z_hat, reverse-KL and
+    ESS of `diagnostics` at `temperature`, from the same samples; not for "frenet", which
+    has no density}).
     """
+    from flowplan_jax.diagnostics import partition_diagnostics
     from flowplan_jax.samplers.frenet import frenet_random
 
     n_max = max(ns)
     num = scenes.actor_mask.shape[0]
-    out: dict[str, list[float]] = {}
+    table: dict[str, list[float]] = {}
+    diag: dict[str, dict[str, float]] = {}
     for name, sp in samplers.items():
         if name == "frenet":
             def one(scene, k):
                 traj = frenet_random(scene, n_max, key=k)
-                return best_of_n_curve(batched_planner_cost(traj, scene, cost)[0], ns)
+                c = batched_planner_cost(traj, scene, cost)[0]
+                return best_of_n_curve(c, ns), c, jnp.zeros_like(c)
         else:
             def one(scene, k, name=name, sp=sp):
-                controls, _, _ = sample_candidates(name, sp, scene, key=k, n=n_max,
-                                                   bicycle=bicycle)
-                return best_of_n_curve(scene_costs(controls, scene, bicycle, cost)[0], ns)
+                controls, log_q, _ = sample_candidates(name, sp, scene, key=k, n=n_max,
+                                                       bicycle=bicycle)
+                c = scene_costs(controls, scene, bicycle, cost)[0]
+                return best_of_n_curve(c, ns), c, log_q
 
         fn = jax.jit(jax.vmap(one))
-        curves = []
+        curves, costs, log_qs = [], [], []
         for start in range(0, num, chunk):
             idx = np.minimum(np.arange(start, start + chunk), num - 1)
             batch = jax.tree.map(lambda a, idx=idx: a[idx], scenes)
             keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(idx))
-            curves.append(np.asarray(fn(batch, keys))[: min(chunk, num - start)])
-        out[name] = np.concatenate(curves).mean(0).astype(float).tolist()
-    return out
+            keep = min(chunk, num - start)
+            cv, c, lq = (np.asarray(x)[:keep] for x in fn(batch, keys))
+            curves.append(cv)
+            costs.append(c)
+            log_qs.append(lq)
+        table[name] = np.concatenate(curves).mean(0).astype(float).tolist()
+        if name != "frenet":
+            d = partition_diagnostics(jnp.asarray(np.concatenate(costs)),
+                                      jnp.asarray(np.concatenate(log_qs)), temperature)
+            diag[name] = {k: v for k, v in d.items() if k.startswith("mean_")}
+    return table, diag
 
 
 def format_table(table: dict[str, list[float]], ns: tuple[int, ...] = BEST_OF_NS) -> str:
@@ -510,12 +527,15 @@ def _main_eval(args: argparse.Namespace, dataset: Any, vae: Any) -> int:
     if not args.no_frenet:
         samplers["frenet"] = None
     t0 = time.perf_counter()
-    table = evaluate_best_of_n(samplers, val, key=jax.random.PRNGKey(args.seed + 7))
+    table, diag = evaluate_best_of_n(samplers, val, key=jax.random.PRNGKey(args.seed + 7),
+                                     temperature=args.temperature)
     print(f"mean best-of-N planner cost on {val.actor_mask.shape[0]} val scenes "
           f"({time.perf_counter() - t0:.0f} s)")
     print(format_table(table))
+    print(f"partition-function diagnostics (temperature {args.temperature}, n = "
+          f"{max(BEST_OF_NS)}): " + json.dumps(diag))
     print(json.dumps({"ns": list(BEST_OF_NS), "num_scenes": int(val.actor_mask.shape[0]),
-                      "table": table}))
+                      "table": table, "diagnostics": diag}))
     return 0
 
 
