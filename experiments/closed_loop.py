@@ -10,6 +10,11 @@ first step + H; episodes up to 6 s), taken round-robin over the files up to
 keeps the safety fallbacks in its candidate set. Writes `closed_loop.json` (config, the
 aggregate per planner and per-episode metrics), `report.md` (the table) and
 `closed_loop.png` (a strip of episodes: driven paths vs the logged path, with the actors).
+
+With `--highway-seeds K` (needs the `[sim]` extra) the same planners (except fallback-only)
+also drive highway-v0 and merge-v0 for seeds 0..K-1 (`--highway-steps` policy steps each,
+reactive IDM/MOBIL traffic): `highway_env.json` and a second table in `report.md`.
+`--no-replay` skips the NGSIM part.
 """
 
 from __future__ import annotations
@@ -128,7 +133,7 @@ def _planners(args: argparse.Namespace, episodes: replay.Episode, config: replay
     out.append(("Frenet (polynomial)", replay.planner_fn(None, cfg), f"frenet_random, N={n}"))
     cfg = PlannerConfig(sampler="fallback", num_samples=1)
     out.append(("fallback only", replay.planner_fn(None, cfg), "fallback"))
-    return out
+    return out, params
 
 
 def _figure(path: Path, episodes: replay.Episode, metas: list[dict], rollouts: dict,
@@ -187,6 +192,36 @@ def _figure(path: Path, episodes: replay.Episode, metas: list[dict], rollouts: d
     plt.close(fig)
 
 
+def run_highway(args: argparse.Namespace, params, n: int) -> dict:
+    """highway-env evaluation of Frenet (and FlowPlan / sigma-VAE with params)."""
+    from flowplan_jax.sim import highway_env as hw
+
+    planners = [("Frenet (polynomial)", None, PlannerConfig(sampler="frenet_random",
+                                                            num_samples=n))]
+    if params is not None:
+        for name, sampler in (("FlowPlan", "flowplan"), ("sigma-VAE", "vae")):
+            needed = ("flowplan", "vae") if sampler == "flowplan" else ("vae",)
+            if all(getattr(params, f) is not None for f in needed):
+                planners.insert(0, (name, params, PlannerConfig(sampler=sampler, num_samples=n)))
+    seeds = list(range(args.highway_seeds))
+    out: dict = {"seeds": seeds, "steps": args.highway_steps, "results": {}}
+    steps = {name: hw.jitted_plan_step(p, pcfg) for name, p, pcfg in planners}  # one compile
+    for env_id in hw.ENV_IDS:
+        cfg = hw.HighwayConfig(env_id=env_id, duration=args.highway_steps * 0.1)
+        for name, _, pcfg in planners:
+            t = time.perf_counter()
+            res = hw.evaluate(steps[name], cfg, seeds,
+                              key=jax.random.PRNGKey(args.seed), max_steps=args.highway_steps)
+            res["seconds"] = round(time.perf_counter() - t, 1)
+            res["planner"] = f"{pcfg.sampler}, N={n}"
+            out["results"].setdefault(env_id, {})[name] = res
+            a = res["aggregate"]
+            print(f"{env_id} {name}: collision={a['collision_rate']:.2f} "
+                  f"speed={a['mean_speed']:.1f} progress={a['progress_mean']:.0f} "
+                  f"min_gap={a['min_time_gap_min']:.2f}", flush=True)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", type=Path, default=None, help="trained run folder")
@@ -198,18 +233,67 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=60)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--highway-seeds", type=int, default=0, help="highway-env seeds (0: skip)")
+    ap.add_argument("--highway-steps", type=int, default=200, help="0.1 s policy steps")
+    ap.add_argument("--no-replay", action="store_true", help="skip the NGSIM log replay")
     args = ap.parse_args(argv)
+    args.argv = list(argv) if argv is not None else sys.argv[1:]
     data_dir = args.data or default_data_dir()
     config = replay.SimConfig(max_steps=args.max_steps)
     args.out.mkdir(parents=True, exist_ok=True)
 
+    lines = ["# Closed-loop evaluation", ""]
+    params = None
+    if not args.no_replay:
+        params = _replay(args, data_dir, config, lines)
+    elif args.checkpoint:
+        from flowplan_jax import checkpoints
+        from flowplan_jax.data.synthetic import synthetic_scenes
+
+        batch = synthetic_scenes(1, seed=0).scenes
+        example = jax.tree_util.tree_map(lambda a: np.asarray(a)[0], batch)
+        params = checkpoints.load_planner_params(args.checkpoint, example)
+    if args.highway_seeds:
+        hw_out = run_highway(args, params, args.num_samples)
+        (args.out / "highway_env.json").write_text(json.dumps(hw_out, indent=1))
+        lines += [
+            "## highway-env (reactive IDM/MOBIL traffic)",
+            "",
+            f"Seeds {hw_out['seeds']}, up to {args.highway_steps} steps of 0.1 s "
+            "(simulation 20 Hz, policy 10 Hz, ContinuousAction). Min time gap: bumper gap to "
+            "the leader in the ego's lane / ego speed, the minimum over all episodes "
+            "(median of the per-episode minima).",
+            "",
+            "| env | planner | collision rate | mean speed (m/s) | progress (m) | "
+            "min time gap (s) | fallback replans | time (s) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for env_id, per in hw_out["results"].items():
+            for name, r in per.items():
+                a = r["aggregate"]
+                lines.append(
+                    f"| {env_id} | {name} ({r['planner']}) | {a['collision_rate']:.2f} | "
+                    f"{a['mean_speed']:.1f} | {a['progress_mean']:.0f} | "
+                    f"{a['min_time_gap_min']:.2f} ({a['min_time_gap_median']:.2f}) | "
+                    f"{a['fallback_fraction_mean']:.2f} | {r['seconds']} |"
+                )
+        lines.append("")
+    (args.out / "report.md").write_text("\n".join(lines))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _replay(args: argparse.Namespace, data_dir: Path, config: replay.SimConfig,
+            lines: list[str]):
+    """The NGSIM log-replay part; appends its table to `lines`, returns the params."""
     t0 = time.perf_counter()
     episodes, metas = select_episodes(data_dir, args.split, args.max_episodes, config)
     prep_s = time.perf_counter() - t0
     print(f"{len(metas)} episodes from {len({m['file'] for m in metas})} files "
           f"({prep_s:.0f} s)", flush=True)
     results, rollouts = {}, {}
-    for name, fn, desc in _planners(args, episodes, config):
+    planners, params = _planners(args, episodes, config)
+    for name, fn, desc in planners:
         roll, m, secs = run_planner(fn, episodes, config, args.batch, args.seed)
         agg = sim_metrics.aggregate(m)
         agg["seconds"] = round(secs, 1)
@@ -220,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
               + f" ({secs:.0f} s)", flush=True)
 
     record = {
-        "command": " ".join(["python -m experiments.closed_loop", *(argv or sys.argv[1:])]),
+        "command": " ".join(["python -m experiments.closed_loop", *args.argv]),
         "data": str(data_dir),
         "split": args.split,
         "num_episodes": len(metas),
@@ -233,8 +317,8 @@ def main(argv: list[str] | None = None) -> int:
         "results": results,
     }
     (args.out / "closed_loop.json").write_text(json.dumps(record, indent=1))
-    lines = [
-        "# Closed-loop log replay",
+    lines += [
+        "## NGSIM log replay",
         "",
         f"{len(metas)} episodes ({args.split} split of {data_dir.name}, up to "
         f"{config.max_steps * config.scene.dt:.0f} s each, mean "
@@ -250,10 +334,8 @@ def main(argv: list[str] | None = None) -> int:
         cells = [fmt.format(a[k]) for k, _, fmt in TABLE_COLUMNS]
         lines.append(f"| {name} ({r['planner']}) | " + " | ".join(cells) + f" | {a['seconds']} |")
     lines += ["", "![episodes](closed_loop.png)", ""]
-    (args.out / "report.md").write_text("\n".join(lines))
     _figure(args.out / "closed_loop.png", episodes, metas, rollouts)
-    print(f"wrote {args.out / 'closed_loop.json'}, report.md, closed_loop.png")
-    return 0
+    return params
 
 
 if __name__ == "__main__":
