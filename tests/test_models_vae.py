@@ -27,6 +27,17 @@ def _arrays(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return x, c
 
 
+def _smooth64(a: np.ndarray, sigma: float) -> np.ndarray:
+    """Loop reference of the Gaussian smoothing along axis -2 (float64)."""
+    a = np.asarray(a, np.float64)
+    out = np.zeros_like(a)
+    n = a.shape[-2]
+    for t in range(n):
+        w = np.array([math.exp(-0.5 * ((t - s) / sigma) ** 2) for s in range(n)])
+        out[..., t, :] = np.tensordot(w / w.sum(), a, axes=([0], [a.ndim - 2]))
+    return out
+
+
 @pytest.fixture(scope="module")
 def data():
     return _arrays(32)
@@ -147,6 +158,20 @@ def test_decoder_stays_inside_bounds(model, data):
     assert out[..., 0].min() < bic.min_accel + 0.5 and out[..., 0].max() > bic.max_accel - 0.5
 
 
+def test_smoothing_matrix():
+    np.testing.assert_array_equal(V.smoothing_matrix(5, 0.0), np.eye(5))
+    w = V.smoothing_matrix(7, 1.5)
+    np.testing.assert_allclose(w.sum(1), 1.0, rtol=1e-6)
+    assert w[3, 2] == pytest.approx(w[3, 4]) and w[3, 3] > w[3, 2] > w[3, 1]
+    assert w[3, 2] / w[3, 3] == pytest.approx(math.exp(-0.5 / 1.5**2), rel=1e-5)
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(4, 20, 2))
+    np.testing.assert_allclose(V.smooth_controls(jnp.asarray(a, jnp.float32), 1.5),
+                               _smooth64(a, 1.5), rtol=1e-5, atol=1e-5)
+    const = np.full((20, 2), 0.7, np.float32)  # constants pass through unchanged
+    np.testing.assert_allclose(V.smooth_controls(const, 2.0), const, rtol=1e-6)
+
+
 def test_squash_maps_zero_to_training_mean(norm):
     cfg = V.VAEConfig(**SMALL)
     out = np.asarray(V.squash(jnp.zeros((T, 2)), norm, cfg))
@@ -160,6 +185,7 @@ def test_batchnorm_train_vs_eval(model, norm, data):
     module = V.CVAE(cfg)
     x_n = (x - np.asarray(norm.x_mean)) / np.asarray(norm.x_std)
     c_n = (c - np.asarray(norm.c_mean)) / np.asarray(norm.c_std)
+    x_n, c_n = x_n.astype(np.float32), c_n.astype(np.float32)
     x_alt = x_n.copy()
     x_alt[1:] = 3.0 * x_alt[1:] + 1.0  # change every example except the first
     c_alt = c_n.copy()
@@ -217,7 +243,7 @@ def test_loss_matches_float64_reference(model, norm, data):
     z = np.asarray(mean, np.float64) + np.exp(np.asarray(log_std, np.float64)) * eps
     x_hat = np.asarray(V.decode(model, jnp.asarray(z, jnp.float32), c), np.float64)
     xm, xs = np.asarray(norm.x_mean, np.float64), np.asarray(norm.x_std, np.float64)
-    xn, xhn = (x - xm) / xs, (x_hat - xm) / xs
+    xn, xhn = (_smooth64(x, cfg.smoothing_steps) - xm) / xs, (x_hat - xm) / xs
     mse = np.mean((xn - xhn) ** 2)
     ls = 0.5 * np.log(mse)
     ls = -6.0 + np.log1p(np.exp(ls + 6.0))

@@ -70,6 +70,8 @@ __all__ = [
     "sample_controls",
     "save_vae",
     "sigma_vae_loss",
+    "smooth_controls",
+    "smoothing_matrix",
     "vae_context",
 ]
 
@@ -91,6 +93,12 @@ class VAEConfig:
       horizon: T, future control steps.
       history: H, history steps of the context.
       bn_momentum: BatchNorm running-average momentum.
+      smoothing_steps: width (Gaussian sigma, in steps) of the zero-phase low-pass filter
+        applied to the controls (x and the control channels of c) before everything else;
+        0 disables it. NGSIM controls recovered from video-tracked positions carry
+        step-to-step jitter (about half of the steering variance) that no low-dimensional
+        latent can or should encode; 1.5 steps moves the rolled-out positions by 0.06 m
+        (median) / 0.2 m (p95) at 2 s on the val split. See `smooth_controls`.
       min_accel, max_accel, max_steer: control bounds (m/s^2, m/s^2, rad) of the decoder's
         tanh squash; the defaults are `dynamics.BicycleConfig()`'s (`from_bicycle`).
     """
@@ -102,6 +110,7 @@ class VAEConfig:
     horizon: int = HORIZON_STEPS
     history: int = HISTORY_STEPS
     bn_momentum: float = 0.9
+    smoothing_steps: float = 1.5
     min_accel: float = BicycleConfig().min_accel
     max_accel: float = BicycleConfig().max_accel
     max_steer: float = BicycleConfig().max_steer
@@ -118,6 +127,10 @@ class VAEConfig:
         if not self.min_accel < self.max_accel:
             raise ValueError(
                 f"VAEConfig: min_accel {self.min_accel} must be < max_accel {self.max_accel}"
+            )
+        if self.smoothing_steps < 0:
+            raise ValueError(
+                f"VAEConfig.smoothing_steps must be >= 0, got {self.smoothing_steps}"
             )
         if not self.max_steer > 0:
             raise ValueError(f"VAEConfig.max_steer must be positive, got {self.max_steer}")
@@ -190,6 +203,33 @@ def vae_context(scene: Scene) -> jnp.ndarray:
             f"history_controls {hc.shape}, got {speed.shape}"
         )
     return jnp.concatenate([hc, speed[..., 1:, None]], axis=-1)
+
+
+def smoothing_matrix(num_steps: int, sigma_steps: float) -> np.ndarray:
+    """`(T, T)` row-stochastic Gaussian low-pass: W[t, s] = exp(-(t - s)^2 / (2 sigma^2)),
+    each row normalised to sum 1 (so the ends use a one-sided window, no padding).
+    sigma = 0 gives the identity."""
+    if sigma_steps <= 0:
+        return np.eye(num_steps, dtype=np.float32)
+    t = np.arange(num_steps, dtype=np.float64)
+    w = np.exp(-0.5 * ((t[:, None] - t[None, :]) / sigma_steps) ** 2)
+    return (w / w.sum(1, keepdims=True)).astype(np.float32)
+
+
+def smooth_controls(controls: jnp.ndarray, sigma_steps: float) -> jnp.ndarray:
+    """Zero-phase Gaussian smoothing along time of `(..., T, C)`: `W @ controls`."""
+    w = jnp.asarray(smoothing_matrix(jnp.shape(controls)[-2], sigma_steps))
+    return jnp.einsum("ts,...sc->...tc", w, controls)
+
+
+def _prepare(x: jnp.ndarray | None, c: jnp.ndarray, config: VAEConfig):
+    """Smooth the controls of x `(B, T, 2)` and of the context `(B, H, 3)` (not its speed)."""
+    if config.smoothing_steps > 0:
+        if x is not None:
+            x = smooth_controls(x, config.smoothing_steps)
+        c = jnp.concatenate([smooth_controls(c[..., :2], config.smoothing_steps), c[..., 2:]],
+                            axis=-1)
+    return x, c
 
 
 def compute_normalizer(controls: Any, context: Any) -> Normalizer:
@@ -341,8 +381,9 @@ def encode(
     bc = _check_last("context", context, (cfg.history, 3))
     if bx != bc:
         raise ValueError(f"controls batch shape {bx} does not match context batch shape {bc}")
-    x_n = _normalize_x(_flat(controls, 2), model.norm)
-    c_n = _normalize_c(_flat(context, 2), model.norm)
+    x, c = _prepare(_flat(controls, 2), _flat(context, 2), cfg)
+    x_n = _normalize_x(x, model.norm)
+    c_n = _normalize_c(c, model.norm)
     mean, log_std = CVAE(cfg).apply(model.variables, x_n, c_n, False, method=CVAE.encode)
     return mean.reshape(*bx, cfg.latent_dim), log_std.reshape(*bx, cfg.latent_dim)
 
@@ -360,7 +401,8 @@ def decode(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray
     bc = _check_last("context", context, (cfg.history, 3))
     if bz != bc:
         raise ValueError(f"z batch shape {bz} does not match context batch shape {bc}")
-    c_n = _normalize_c(_flat(context, 2), model.norm)
+    _, c = _prepare(None, _flat(context, 2), cfg)
+    c_n = _normalize_c(c, model.norm)
     u = CVAE(cfg).apply(model.variables, _flat(z, 1), c_n, False, method=CVAE.decode)
     return squash(u, model.norm, cfg).reshape(*bz, cfg.horizon, 2)
 
@@ -405,7 +447,8 @@ def sigma_vae_loss(
     """The sigma-VAE loss of a batch (formula in the module docstring).
 
     Args:
-      controls: `(B, T, 2)` physical units; context: `(B, H, 3)`.
+      controls: `(B, T, 2)` physical units (raw; smoothed here as in `encode`, and the
+        smoothed controls are the reconstruction target); context: `(B, H, 3)`.
       key: PRNG key of the reparameterised sample z = mean + std * eps.
       train: batch-norm mode; True uses batch statistics and returns updated running ones.
 
@@ -413,8 +456,9 @@ def sigma_vae_loss(
       (loss, (new_batch_stats, metrics)) with metrics: loss, nll, kl (per example, summed
       over dims), mse (normalised units), log_sigma, sigma, kl_per_dim `(D,)`.
     """
-    x_n = _normalize_x(controls.astype(jnp.float32), norm)
-    c_n = _normalize_c(context.astype(jnp.float32), norm)
+    x, c = _prepare(controls.astype(jnp.float32), context.astype(jnp.float32), config)
+    x_n = _normalize_x(x, norm)
+    c_n = _normalize_c(c, norm)
     module = CVAE(config)
     variables = {"params": params, "batch_stats": batch_stats}
 

@@ -4,7 +4,8 @@
     python -m flowplan_jax.train.vae --data DIR --out DIR --sweep 3,5,8,16,32 --epochs N
 
 Validation after every epoch (on the val split, eval-mode batch norm, z = encoder mean):
-control MSE (normalised units, and per channel in m^2/s^4, rad^2), the position error of the
+control MSE against the model's (smoothed, see `VAEConfig.smoothing_steps`) target
+(normalised units, and per channel in m^2/s^4, rad^2), the position error of the
 reconstruction rolled out with `rollout_bicycle` from the expert's step-0 state, against the
 rollout of the expert's own controls (the VAE's target, so the number isolates the VAE's
 error) at 1 s and 2 s (median, p95, m), the same against the logged expert positions, the
@@ -30,12 +31,14 @@ from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bic
 from flowplan_jax.models.vae import (
     VAEConfig,
     VAEModel,
+    _prepare,
     compute_normalizer,
     decode,
     encode,
     init_vae,
     save_vae,
     sigma_vae_loss,
+    smooth_controls,
     vae_context,
 )
 from flowplan_jax.train.common import (
@@ -62,7 +65,7 @@ class VAETrainConfig:
       learning_rate, weight_decay, warmup_epochs, end_lr_factor, clip_norm: AdamW with a
         warmup-cosine schedule over the whole run and global-norm clipping.
       seed: parameter init, reparameterisation noise and data order.
-      latent_dim, conv_channels, kernel_size, hidden: the `VAEConfig`.
+      latent_dim, conv_channels, kernel_size, hidden, smoothing_steps: the `VAEConfig`.
       bicycle: dynamics (decoder bounds and validation rollouts).
       eval_batch_size: validation batch; keep_checkpoints: orbax keeps the last k.
       progress: tqdm bar.
@@ -80,6 +83,7 @@ class VAETrainConfig:
     conv_channels: tuple[int, ...] = VAEConfig().conv_channels
     kernel_size: int = VAEConfig().kernel_size
     hidden: int = VAEConfig().hidden
+    smoothing_steps: float = VAEConfig().smoothing_steps
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
     keep_checkpoints: int = 3
@@ -92,6 +96,7 @@ class VAETrainConfig:
             conv_channels=tuple(self.conv_channels),
             kernel_size=self.kernel_size,
             hidden=self.hidden,
+            smoothing_steps=self.smoothing_steps,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -133,7 +138,8 @@ def _eval_batch(model: VAEModel, batch: dict[str, jnp.ndarray],
     mean, log_std = encode(model, batch["x"], batch["c"])
     x_hat = decode(model, mean, batch["c"])
     norm = model.norm
-    sq_n = ((x_hat - batch["x"]) / norm.x_std) ** 2
+    target = smooth_controls(batch["x"], model.config.smoothing_steps)
+    sq_n = ((x_hat - target) / norm.x_std) ** 2
     traj = rollout_bicycle(batch["state0"], x_hat, bicycle)
     ref = rollout_bicycle(batch["state0"], batch["x"], bicycle)
     err_ref = jnp.linalg.norm(traj.xy - ref.xy, axis=-1)
@@ -141,7 +147,7 @@ def _eval_batch(model: VAEModel, batch: dict[str, jnp.ndarray],
     kl_dims = 0.5 * (mean**2 + jnp.exp(2.0 * log_std) - 1.0 - 2.0 * log_std)
     return {
         "mse_n": jnp.mean(sq_n, axis=(1, 2)),
-        "sq_phys": jnp.mean((x_hat - batch["x"]) ** 2, axis=1),
+        "sq_phys": jnp.mean((x_hat - target) ** 2, axis=1),
         "err_ref": err_ref,
         "err_log": err_log,
         "kl_dims": kl_dims,
@@ -206,7 +212,8 @@ def train_vae(
             f"dataset.train: horizon/history {train['x'].shape[1]}/{train['c'].shape[1]} do "
             f"not match the VAEConfig {vcfg.horizon}/{vcfg.history}"
         )
-    norm = compute_normalizer(train["x"], train["c"])
+    x_s, c_s = _prepare(jnp.asarray(train["x"]), jnp.asarray(train["c"]), vcfg)
+    norm = compute_normalizer(np.asarray(x_s), np.asarray(c_s))  # of what the networks see
     key_init, key_state = jax.random.split(jax.random.PRNGKey(config.seed))
     model0 = init_vae(vcfg, norm, key=key_init)
     n = train["x"].shape[0]
