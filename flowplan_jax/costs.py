@@ -41,24 +41,28 @@ class CostConfig:
     progress" (`w_progress = 1`); every other gain says how much progress a deviation is
     worth over the 2 s horizon (T = 20 steps of 0.1 s):
 
-    - `w_centerline = 0.1` per m^2 and step: a constant 1 m offset held over the horizon
-      costs 20 * 0.1 = 2 (2 m of progress); a typical in-lane expert (|d| ~ 0.3 m) pays
-      ~0.2, a half-lane (1.8 m) swerve held for 1 s pays ~3, an off-lane (3.6 m) excursion
-      held over the horizon ~26.
-    - `w_jerk = 0.05` per (m/s^3)^2 and step: a sustained 1 m/s^3 jerk over the horizon
-      costs 20 * 0.05 = 1 (1 m of progress); slamming the brakes (0 -> -6 m/s^2 in one
-      step, 60 m/s^3) costs 180 on its own.
-    - `w_twist = 500` per (1/(m s))^2: the lateral jerk of a curvature rate kappa' at speed
-      v is ~v^2 kappa', so `w_twist = w_jerk * v_ref^4` with v_ref = 10 m/s (the middle of
-      the NGSIM speed range) makes a lateral jerk cost like a longitudinal one there.
-    - `w_obstacle = 1` per m^2 and step: an actor at zero footprint distance (boxes
-      touching) costs r^2 = 9 (9 m of progress) per step and mode probability; the
-      penalty fades quadratically to 0 at `obstacle_radius` (3 m, the paper's value).
+    - `w_centerline = 0.2` per m^2 and step: a 1 m offset held over the horizon costs
+      20 * 0.2 = 4 (4 m of progress); an in-lane expert (|d| ~ 0.3 m) pays ~0.4.
+    - `w_obstacle = 0.3` per m^2 and step: an actor at zero footprint distance costs
+      0.3 r^2 = 2.7 per step and unit mode probability, fading quadratically to 0 at
+      `obstacle_radius` (3 m, the paper's value); driving into a car costs tens of metres.
+    - `w_jerk = 0.005` per (m/s^3)^2 and step: a one-step 1 m/s^2 change (10 m/s^3) costs
+      0.5, slamming the brakes (0 -> -6 m/s^2 in one step) 18, alternating +-1 m/s^2
+      controls ~40.
+    - `w_twist = 50` per (1/(m s))^2: the lateral jerk of a curvature rate kappa' at speed v
+      is ~v^2 kappa', so `w_twist = w_jerk * v_ref^4` with v_ref = 10 m/s (NGSIM speeds)
+      prices a lateral jerk like a longitudinal one.
 
-    The defaults were checked on hand-made scenes (tests/test_costs.py) and on real
-    NGSIM snippets (see the report): the logged expert costs less than braking hard to a
-    stop, swerving off the lane, driving on into a slower lead vehicle and jittery
-    controls.
+    Calibration on real data (NGSIM, 600 train snippets from 6 files, each compared with
+    variants rolled out from its own recovered controls): the logged expert costs less
+    than braking at -6 m/s^2 in 80 %, a 0.04 rad steering swerve in 84 %, +2.5 m/s^2
+    into a lead (snippets where that collides) in 83 % and +-1 m/s^2, +-0.01 rad jittery
+    controls in 97 % of snippets (88-100 % on 72 val snippets). The losses come from the
+    expert's own jerk/twist: controls recovered from tracked positions are noisy (median
+    expert C_j ~ 900 (m/s^3)^2, i.e. RMS jerk ~7 m/s^3), so larger comfort gains rank the
+    expert below smooth bad plans more often. Typical expert weighted terms: progress
+    -11, centerline 0.4, obstacle 30 (dense traffic: neighbours within 3 m), jerk 5,
+    twist < 0.1. The hand-made scenes in tests/test_costs.py check the ordering exactly.
 
     Attributes:
       w_progress, w_centerline, w_obstacle, w_jerk, w_twist: gains (>= 0).
@@ -68,10 +72,10 @@ class CostConfig:
     """
 
     w_progress: float = 1.0
-    w_centerline: float = 0.1
-    w_obstacle: float = 1.0
-    w_jerk: float = 0.05
-    w_twist: float = 500.0
+    w_centerline: float = 0.2
+    w_obstacle: float = 0.3
+    w_jerk: float = 0.005
+    w_twist: float = 50.0
     obstacle_radius: float = 3.0
     num_circles: int = 3
     dt: float = DT
