@@ -178,6 +178,9 @@ def centerline_from_bounds(left: np.ndarray, right: np.ndarray, spacing: float =
     return _remove_duplicates(center)
 
 
+_STATE_FIELDS = ("x", "y", "orientation", "velocity", "acceleration", "time")
+
+
 class _Reader:
     """Parses one file; every lookup names the file and element on failure."""
 
@@ -263,6 +266,31 @@ class _Reader:
         )
 
     def state(self, elem: ET.Element, where: str) -> tuple[float, ...]:
+        # Fast path (one pass over the children, plain-tag lookups): every field present and
+        # a finite number; acceleration may be absent. Anything else takes the checked path.
+        texts: dict[str, str | None] = {"acceleration": "nan"}
+        for child in elem:
+            tag = child.tag
+            if tag == "position":
+                point = child.find("point")
+                if point is None:
+                    return self.state_checked(elem, where)
+                texts["x"], texts["y"] = point.findtext("x"), point.findtext("y")
+            else:
+                texts[tag] = child.findtext("exact")
+        try:
+            values = [float(texts[k]) for k in _STATE_FIELDS]  # type: ignore[arg-type]
+        except (KeyError, TypeError, ValueError):
+            return self.state_checked(elem, where)
+        x, y, theta, v, _, t = values
+        if not math.isfinite(x + y + theta + v + t):  # a nan / inf anywhere (or overflow)
+            return self.state_checked(elem, where)
+        if values[5] != int(values[5]):
+            raise self.fail(f"{where} <time>", f"time step must be an integer, got {values[5]}")
+        return tuple(values)
+
+    def state_checked(self, elem: ET.Element, where: str) -> tuple[float, ...]:
+        """Element-by-element parse of a state, raising a precise error."""
         point = self.child(self.child(elem, "position", where), "point", f"{where} <position>")
         x = self.number(point, "x", f"{where} <position>")
         y = self.number(point, "y", f"{where} <position>")
