@@ -160,6 +160,13 @@ def test_map_and_location_ids():
          r"dynamicObstacle id=5.*state 0.*<orientation>.*not finite"),
         ('timeStepSize="0.1"', 'timeStepSize="fast"', r"<commonRoad>.*timeStepSize"),
         ('<successor ref="11"/>', '<successor ref="eleven"/>', r"lanelet id=10.*successor"),
+        # acceleration is optional, but not for some states only
+        ("<acceleration><exact>-0.5</exact></acceleration>", "",
+         r"dynamicObstacle id=5.*state 0.*missing <acceleration>"),
+        ("<time><exact>4</exact></time>", "<time><exact>4.5</exact></time>",
+         r"dynamicObstacle id=5.*state 0 <time>.*integer"),
+        ("<time><exact>4</exact></time>", "<time><exact>3</exact></time>",
+         r"dynamicObstacle id=5.*strictly increasing"),
     ],
 )
 def test_malformed_variants_name_file_and_element(tmp_path, old, new, pattern):
