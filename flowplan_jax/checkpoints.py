@@ -2,10 +2,12 @@
 
 A run folder (written by `python -m experiments.run`) holds one sub-folder per model:
 
-    RUN/vae/        sigma-VAE       (`models.vae.save_vae`)
-    RUN/flowplan/   FlowPlan flow   (`models.flow.save_flow_model`)
-    RUN/naf/        NAF flow over the controls
-    RUN/il/         imitation-learning flow
+    RUN/vae/model/        sigma-VAE       (`models.vae.save_vae`)
+    RUN/flowplan/model/   FlowPlan flow   (`models.flow.save_flow_model`)
+    RUN/naf/model/        NAF flow over the controls
+    RUN/il/model/         imitation-learning flow
+
+(`RUN/NAME/` itself is the trainer's run folder: orbax checkpoints and metrics.jsonl.)
 
 `load_planner_params(RUN, example_scene)` reads whichever of them exist into a
 `samplers.learned.SamplerParams`; a sampler whose model is missing fails in `plan()` with a
@@ -31,7 +33,7 @@ def model_dir(run_dir: str | Path, name: str) -> Path:
     """Where model `name` (a key of `MODEL_DIRS`) of a run lives."""
     if name not in MODEL_DIRS:
         raise ValueError(f"model_dir: unknown model {name!r}, expected one of {tuple(MODEL_DIRS)}")
-    return Path(run_dir) / MODEL_DIRS[name]
+    return Path(run_dir) / MODEL_DIRS[name] / "model"
 
 
 def saved_models(run_dir: str | Path) -> list[str]:

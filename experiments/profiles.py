@@ -1,0 +1,108 @@
+"""Experiment profiles: "quick" (CI, minutes) and "paper" (the full setup, under an hour here).
+
+A profile fixes every setting of a run (data subset, model sizes, epochs, evaluation
+budgets, seeds); `results.json` records it, so a report says exactly what produced it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from flowplan_jax.train.flow import FlowTrainConfig
+from flowplan_jax.train.vae import VAETrainConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class Profile:
+    """Everything a run does.
+
+    Attributes:
+      name: "quick" or "paper".
+      max_files: real-data subset (None = every file); synthetic_sizes: scenes per split
+        when running without data.
+      vae, flowplan, naf, il: training configs.
+      eval_scenes: test scenes evaluated (the first ones of the test split).
+      table_samples: N per plan for the metrics table.
+      best_of_ns: N values of the best-of-N curves.
+      cem_density_iterations, cem_samples, cem_elites: figure (b).
+      cem_cost_iterations: the appendix refinement (1, 2, 5 iterations).
+      latent_sweep: sigma-VAE + FlowPlan latent sizes; sweep_vae_epochs, sweep_flow_epochs.
+      diag_samples: samples per scene of the partition-function estimates.
+      seed: the root seed (recorded).
+    """
+
+    name: str
+    max_files: int | None
+    synthetic_sizes: tuple[int, int, int]
+    vae: VAETrainConfig
+    flowplan: FlowTrainConfig
+    naf: FlowTrainConfig
+    il: FlowTrainConfig
+    eval_scenes: int
+    table_samples: int
+    best_of_ns: tuple[int, ...]
+    cem_density_iterations: int
+    cem_samples: int
+    cem_elites: int
+    cem_cost_iterations: tuple[int, ...]
+    latent_sweep: tuple[int, ...]
+    sweep_vae_epochs: int
+    sweep_flow_epochs: int
+    diag_samples: int
+    seed: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _flow(variant: str, **kw: Any) -> FlowTrainConfig:
+    return FlowTrainConfig(variant=variant, **kw)
+
+
+QUICK = Profile(
+    name="quick",
+    max_files=4,
+    synthetic_sizes=(256, 32, 32),
+    vae=VAETrainConfig(epochs=4, batch_size=64, progress=False),
+    flowplan=_flow("flowplan", epochs=1, batch_size=16, num_samples=8, hidden=64,
+                   num_layers=2, eval_scenes=16, eval_samples=16, progress=False),
+    naf=_flow("naf", epochs=1, batch_size=16, num_samples=8, hidden=64, num_layers=2,
+              eval_scenes=16, eval_samples=16, progress=False),
+    il=_flow("il", epochs=1, batch_size=16, hidden=64, num_layers=2, eval_scenes=16,
+             eval_samples=16, progress=False),
+    eval_scenes=16,
+    table_samples=32,
+    best_of_ns=(1, 4, 16, 64),
+    cem_density_iterations=3,
+    cem_samples=32,
+    cem_elites=4,
+    cem_cost_iterations=(1, 2),
+    latent_sweep=(3, 5),
+    sweep_vae_epochs=2,
+    sweep_flow_epochs=1,
+    diag_samples=64,
+)
+
+PAPER = Profile(
+    name="paper",
+    max_files=None,
+    synthetic_sizes=(4096, 512, 512),
+    vae=VAETrainConfig(epochs=40),
+    flowplan=_flow("flowplan", epochs=4),
+    naf=_flow("naf", epochs=4),
+    il=_flow("il", epochs=8),
+    eval_scenes=512,
+    table_samples=64,
+    best_of_ns=(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024),
+    cem_density_iterations=5,
+    cem_samples=64,
+    cem_elites=8,
+    cem_cost_iterations=(1, 2, 5),
+    latent_sweep=(3, 5, 8, 16, 32),
+    sweep_vae_epochs=15,
+    sweep_flow_epochs=2,
+    diag_samples=256,
+)
+
+PROFILES = {"quick": QUICK, "paper": PAPER}

@@ -1,0 +1,215 @@
+"""The paper end to end: data -> sigma-VAE -> FlowPlan / NAF / IL -> evaluation -> report.
+
+    python -m experiments.run                                   # synthetic scenes, quick
+    python -m experiments.run --data ../shared/data/ngsim-commonroad --profile paper \\
+        --out outputs/paper
+
+Stages (each skipped when its model exists in OUT/models, resumed from its last orbax
+checkpoint when it was interrupted):
+
+1. data      `data.dataset.load_dataset` (cached), split by file
+2. vae       sigma-VAE, D = 5                      -> OUT/models/vae
+3. flowplan  reverse-KL flow in the VAE latent      -> OUT/models/flowplan
+4. naf       reverse-KL flow over the 40 controls   -> OUT/models/naf
+5. il        maximum-likelihood flow on expert z    -> OUT/models/il
+6. sweep     sigma-VAE + FlowPlan for each latent size -> OUT/models/sweep/D<d>
+7. evaluate  `experiments.evaluate.evaluate_models` on the test split
+8. report    OUT/results.json, OUT/report.md, OUT/figures/*.png
+
+Seeds come from the profile and are recorded, with the package versions, the whole config
+and the data hash, in results.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from experiments.evaluate import data_summary, evaluate_models, load_split, sweep_cost
+from experiments.profiles import PROFILES, Profile
+from flowplan_jax.checkpoints import model_dir
+from flowplan_jax.models.flow import load_flow_model
+from flowplan_jax.models.vae import load_vae
+from flowplan_jax.samplers.learned import SamplerParams
+from flowplan_jax.train.flow import train_flow
+from flowplan_jax.train.vae import train_vae
+
+
+def versions() -> dict[str, str]:
+    import importlib.metadata as md
+
+    out = {"python": sys.version.split()[0]}
+    for pkg in ("jax", "jaxlib", "flax", "optax", "distrax", "chex", "numpy", "orbax-checkpoint"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = "missing"
+    return out
+
+
+class Stages:
+    """Runs or skips the training stages of one run folder and records their wall time."""
+
+    def __init__(self, models: Path, dataset: Any, example: Any, resume: bool):
+        self.models = models
+        self.dataset = dataset
+        self.example = example
+        self.resume = resume
+        self.timing: dict[str, float] = {}
+        self.skipped: list[str] = []
+
+    def _timed(self, name: str, fn):
+        start = time.perf_counter()
+        out = fn()
+        self.timing[name] = round(time.perf_counter() - start, 1)
+        print(f"[run] {name}: {self.timing[name]:.1f} s", flush=True)
+        return out
+
+    def vae(self, name: str, folder: Path, config) -> Any:
+        if (folder / "model" / "vae_config.json").is_file():
+            self.skipped.append(name)
+            return load_vae(folder / "model")
+        return self._timed(
+            name, lambda: train_vae(self.dataset, config, folder, resume=self.resume)[0]
+        )
+
+    def flow(self, name: str, folder: Path, config, vae: Any) -> Any:
+        if (folder / "model" / "flow_config.json").is_file():
+            self.skipped.append(name)
+            return load_flow_model(folder / "model", self.example)
+        return self._timed(
+            name,
+            lambda: train_flow(self.dataset, config, folder, vae=vae, resume=self.resume)[0],
+        )
+
+
+def run(data: Path | None, out: Path, profile: Profile, *, resume: bool = True) -> dict:
+    """Train (or reuse) every model, evaluate on the test split, write the report."""
+    from experiments.report import write_outputs
+
+    out.mkdir(parents=True, exist_ok=True)
+    marker = out / "run_profile.json"
+    if marker.is_file():
+        previous = json.loads(marker.read_text())
+        if previous.get("profile") != profile.name or previous.get("data") != str(data):
+            raise ValueError(
+                f"{out} holds a run of profile {previous.get('profile')!r} on "
+                f"{previous.get('data')!r}; use another --out for profile {profile.name!r} "
+                f"on {str(data)!r}"
+            )
+    marker.write_text(json.dumps({"profile": profile.name, "data": str(data)}))
+
+    start = time.perf_counter()
+    dataset, test = load_split(data, profile, "test")
+    if len(dataset.train) == 0 or len(dataset.test) == 0:
+        raise ValueError(
+            f"the data at {data} gives no train or test snippets: {data_summary(dataset)}"
+        )
+    example = jax.tree_util.tree_map(lambda a: a[0], test)
+    models = out / "models"
+    stages = Stages(models, dataset, example, resume)
+    stages.timing["data"] = round(time.perf_counter() - start, 1)
+
+    vae = stages.vae("vae", model_dir(models, "vae").parent, profile.vae)
+    flows = {}
+    for variant in ("flowplan", "naf", "il"):
+        cfg = getattr(profile, variant)
+        flows[variant] = stages.flow(variant, model_dir(models, variant).parent, cfg, vae)
+    params = SamplerParams(vae=vae, **flows)
+
+    sweep: dict[str, Any] = {"latent_dim": [], "flowplan_cost": [], "vae_cost": [],
+                             "vae_pos_err_2s_median": []}
+    for d in profile.latent_sweep:
+        if d == profile.vae.latent_dim:
+            p_d = params
+        else:
+            folder = models / "sweep" / f"D{d}"
+            vcfg = dataclasses.replace(profile.vae, latent_dim=d, epochs=profile.sweep_vae_epochs)
+            fcfg = dataclasses.replace(profile.flowplan, epochs=profile.sweep_flow_epochs)
+            v_d = stages.vae(f"sweep/D{d}/vae", folder / "vae", vcfg)
+            f_d = stages.flow(f"sweep/D{d}/flowplan", folder / "flowplan", fcfg, v_d)
+            p_d = SamplerParams(vae=v_d, flowplan=f_d)
+        costs = sweep_cost(p_d, test, profile)
+        sweep["latent_dim"].append(d)
+        sweep["flowplan_cost"].append(costs["flowplan"])
+        sweep["vae_cost"].append(costs["vae"])
+        sweep["vae_pos_err_2s_median"].append(_vae_val_metric(models, d, profile))
+
+    eval_start = time.perf_counter()
+    results = evaluate_models(params, test, profile)
+    stages.timing["evaluate"] = round(time.perf_counter() - eval_start, 1)
+    results["latent_sweep"] = sweep
+    results["vae"] = _vae_summary(model_dir(models, "vae").parent)
+    results["training"] = {
+        v: _flow_summary(model_dir(models, v).parent) for v in ("flowplan", "naf", "il")
+    }
+    results["config"] = {"profile": profile.to_dict(), "seed": profile.seed,
+                         "data_dir": str(data) if data else None}
+    results["data"] = data_summary(dataset) | {"split": "test"}
+    results["versions"] = versions()
+    results["timing_s"] = stages.timing | {"total": round(time.perf_counter() - start, 1)}
+    results["skipped_stages"] = stages.skipped
+    write_outputs(results, out, vae=vae, scenes=test)
+    return results
+
+
+def _last_metrics(folder: Path) -> dict[str, Any]:
+    path = folder / "metrics.jsonl"
+    if not path.is_file():
+        return {}
+    lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return lines[-1] if lines else {}
+
+
+def _vae_summary(folder: Path) -> dict[str, Any]:
+    last = _last_metrics(folder)
+    keys = ("epoch", "val_pos_err_1s_median", "val_pos_err_1s_p95", "val_pos_err_2s_median",
+            "val_pos_err_2s_p95", "val_mse", "val_kl", "val_kl_per_dim", "val_sigma")
+    return {k: last[k] for k in keys if k in last}
+
+
+def _vae_val_metric(models: Path, d: int, profile: Profile) -> float | None:
+    folder = (
+        model_dir(models, "vae").parent
+        if d == profile.vae.latent_dim
+        else models / "sweep" / f"D{d}" / "vae"
+    )
+    return _last_metrics(folder).get("val_pos_err_2s_median")
+
+
+def _flow_summary(folder: Path) -> dict[str, Any]:
+    last = _last_metrics(folder)
+    return {k: v for k, v in last.items() if isinstance(v, int | float)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.run", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("--data", type=Path, default=None,
+                        help="CommonRoad folder (default: the built-in synthetic scenes)")
+    parser.add_argument("--out", type=Path, default=None, help="default outputs/run-PROFILE")
+    parser.add_argument("--profile", choices=tuple(PROFILES), default="quick")
+    parser.add_argument("--no-resume", action="store_true",
+                        help="retrain stages that were interrupted from scratch")
+    args = parser.parse_args(argv)
+    out = args.out or Path("outputs") / f"run-{args.profile}"
+    try:
+        results = run(args.data, out, PROFILES[args.profile], resume=not args.no_resume)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"wrote {out / 'results.json'} and {out / 'report.md'} "
+          f"({results['timing_s']['total']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
