@@ -27,7 +27,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from flowplan_jax.geometry import box_circles, project_to_centerline
+from flowplan_jax.geometry import box_circles, compute_once, project_to_centerline
 from flowplan_jax.types import DT, Scene, Trajectory
 
 TERMS = ("progress", "centerline", "obstacle", "jerk", "twist")
@@ -313,20 +313,6 @@ def _min_pair_d2(
     return d2 + best
 
 
-def _compute_once(*arrays: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
-    """Return `arrays` unchanged, but computed once into memory (a fusion boundary).
-
-    XLA fuses cheap-looking producers such as cos/sin into a broadcasting consumer and
-    then re-evaluates them for every output element: for the `(T, A K, N)` obstacle loop
-    that is 4 transcendentals per pair and a ~6x slowdown on CPU. XLA:CPU strips
-    `lax.optimization_barrier` before fusion, but a reduction is always a fusion root, so
-    a sum over a stacked zero slice materialises the values (exactly: `x + 0 = x`).
-    """
-    stacked = jnp.stack(arrays, axis=0)
-    stacked = jnp.sum(jnp.stack([stacked, jnp.zeros_like(stacked)], axis=0), axis=0)
-    return tuple(stacked[i] for i in range(len(arrays)))
-
-
 def _positive_offsets(length: jnp.ndarray, num_circles: int) -> tuple[list[jnp.ndarray], bool]:
     """Positive circle offsets (m) along a box of `length` (as `box_circles`), odd-C flag."""
     fracs = [(i + 0.5) / num_circles - 0.5 for i in range(num_circles)]
@@ -370,15 +356,15 @@ def batched_cost_terms_raw(
         (0.5 * act_len / c) ** 2 + (0.5 * act_wid) ** 2
     )  # (1, AK, 1)
     # Candidate-major -> step-major transposes, transcendentals and every per-row factor
-    # are computed once here (see `_compute_once`); the (T, AK, N) loop below then
+    # are computed once here (see `geometry.compute_once`); the (T, AK, N) loop below then
     # streams contiguous rows and does ~35 flops per element.
-    ex, ey, ecos, esin = _compute_once(ex, ey, jnp.cos(eh), jnp.sin(eh))  # (T, 1, N)
+    ex, ey, ecos, esin = compute_once(ex, ey, jnp.cos(eh), jnp.sin(eh))  # (T, 1, N)
     acos, asin = jnp.cos(ah), jnp.sin(ah)
     row = lambda v: jnp.broadcast_to(v, ax.shape)  # noqa: E731
     rows = [ax, ay, row(config.obstacle_radius + radius)]
     for q in act_off:
         rows += [row(q * q), 2.0 * q * acos, 2.0 * q * asin, q * acos, q * asin]
-    ax, ay, reach, *flat = _compute_once(*rows)  # each (T, AK, 1)
+    ax, ay, reach, *flat = compute_once(*rows)  # each (T, AK, 1)
     act_terms = [tuple(flat[5 * i : 5 * i + 5]) for i in range(len(act_off))]
     d2 = _min_pair_d2(ex - ax, ey - ay, (ecos, esin), ego_off, act_terms, odd)
     # penalty = relu(r - (|.| - radii))^2; sqrt(max(., eps)) has a zero gradient at the

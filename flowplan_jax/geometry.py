@@ -34,6 +34,20 @@ def safe_norm(v: jnp.ndarray, axis: int = -1, eps: float = _EPS) -> jnp.ndarray:
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
+def compute_once(*arrays: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
+    """Return `arrays` unchanged, but computed once into memory (a fusion boundary).
+
+    XLA fuses producers into every consumer and re-evaluates them per output element:
+    cos/sin feeding a broadcast, or a tree of minima feeding several gathers, are then
+    recomputed many times (a 2-6x slowdown on CPU in this package's hot loops). XLA:CPU
+    strips `lax.optimization_barrier` before fusion, but a reduction is always a fusion
+    root, so a sum over a stacked zero slice materialises the values (exactly: x + 0 = x).
+    """
+    stacked = jnp.stack(arrays, axis=0)
+    stacked = jnp.sum(jnp.stack([stacked, jnp.zeros_like(stacked)], axis=0), axis=0)
+    return tuple(stacked[i] for i in range(len(arrays)))
+
+
 def wrap_angle(angle: jnp.ndarray) -> jnp.ndarray:
     """Wrap angles (rad) to [-pi, pi)."""
     return (angle + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
@@ -238,13 +252,19 @@ def project_to_centerline(
     num_pts = seg.points.shape[0]
     bits = max(1, (num_pts - 1).bit_length())
     c = jnp.where(seg.mask[:, None], seg.points, 1e15)  # padding is never nearest
-    # (P, M) layout: the min runs over the major axis, i.e. element-wise across rows,
-    # which vectorises well on CPU (a minor-axis reduction is ~2x slower).
+    # (P, M) layout, reduced by a tree of element-wise minima over row halves: XLA fuses
+    # the whole tree into one vectorised loop (a `reduce` over P is ~3x slower on CPU).
     d2 = (c[:, :1] - p[None, :, 0]) ** 2 + (c[:, 1:] - p[None, :, 1]) ** 2  # (P, M)
     key = (jax.lax.bitcast_convert_type(d2, jnp.int32) & ~((1 << bits) - 1)) | jnp.arange(
         num_pts, dtype=jnp.int32
     )[:, None]
-    i = jnp.min(key, axis=0) & ((1 << bits) - 1)  # (M,)
+    while key.shape[0] > 1:  # static: log2(P) halvings
+        half = (key.shape[0] + 1) // 2
+        lo, hi = key[:half], key[half:]
+        if hi.shape[0] < half:  # odd row count: carry the last row over
+            hi = jnp.concatenate([hi, lo[-1:]], axis=0)
+        key = jnp.minimum(lo, hi)
+    (i,) = compute_once(key[0] & ((1 << bits) - 1))  # (M,) nearest vertex, one pass
     i = jax.lax.stop_gradient(i)
 
     j0 = jnp.clip(i - 1, 0, seg.last)
