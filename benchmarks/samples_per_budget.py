@@ -1,0 +1,194 @@
+"""What a sample and a millisecond buy: FlowPlan and sigma-VAE against polynomial Frenet sampling.
+
+    python -m benchmarks.samples_per_budget --checkpoint OUT/models --data DIR \\
+        --json outputs/bench/samples_per_budget.json [--scenes 64]
+
+For sample budgets N in {1, 2, 4, ..., 1024}: the mean best-of cost, collision rate at 2 s
+(against the actors' logged futures) and progress of the plan that `plan()` returns, for
+FlowPlan, sigma-VAE, random Frenet and grid Frenet. Everyone plans on the same test scenes
+with the same cost and the same two safety fallbacks. The Frenet grid at budget N is the
+grid a user would pick for that budget: as many lateral offsets (odd, so 0 is included) and
+target speeds as fit, 1-3 durations, over the same ranges as the random mode.
+
+Wall-clock budgets: the median latency of one jitted single-scene `plan()` call is measured
+for every (sampler, N); for a budget of B ms a sampler gets the largest N it can run in B.
+The sample-efficiency ratio is the smallest Frenet N whose mean best cost is at most
+FlowPlan's at N = 16, divided by 16 (None when no measured N matches it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks.common import device_info, measure_matmul_gflops, median_time, write_json
+from experiments import evaluation as ev
+from flowplan_jax.checkpoints import init_planner_params, load_planner_params
+from flowplan_jax.planner import PlannerConfig, plan
+from flowplan_jax.samplers.frenet import FrenetConfig
+
+NS = tuple(2**k for k in range(11))
+BUDGETS_MS = (1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
+SAMPLERS = ("flowplan", "vae", "frenet_random", "frenet_grid")
+REFERENCE_N = 16
+
+
+def grid_config_for(n: int, base: FrenetConfig = FrenetConfig()) -> FrenetConfig:
+    """The Frenet grid with at most `n` samples spanning the random mode's ranges."""
+    num_dur = 1 if n < 8 else 2 if n < 64 else 3
+    per = max(1, n // num_dur)
+    num_lat = max(1, int(math.sqrt(per)))
+    if num_lat % 2 == 0:
+        num_lat -= 1
+    num_lat = max(num_lat, 1)
+    num_speed = max(1, per // num_lat)
+
+    def span(lo: float, hi: float, k: int) -> tuple[float, ...]:
+        if k == 1:
+            return (0.5 * (lo + hi),) if lo > 0 else (0.0,)
+        return tuple(float(v) for v in np.linspace(lo, hi, k))
+
+    lat = (0.0,) if num_lat == 1 else span(*base.lateral_range, num_lat)
+    speed = (0.0,) if num_speed == 1 else span(*base.speed_offset_range, num_speed)
+    dur = span(*base.duration_range, num_dur) if num_dur > 1 else (2.0,)
+    return dataclasses.replace(base, lateral_offsets=lat, speed_offsets=speed, durations=dur)
+
+
+def config_for(sampler: str, n: int) -> PlannerConfig:
+    if sampler == "frenet_grid":
+        return PlannerConfig(sampler=sampler, frenet=grid_config_for(n))
+    return PlannerConfig(sampler=sampler, num_samples=n)
+
+
+def samples_of(config: PlannerConfig) -> int:
+    return config.frenet.grid_size if config.sampler == "frenet_grid" else config.num_samples
+
+
+def latency_ms(params: Any, scene: Any, config: PlannerConfig, repeats: int) -> float:
+    fn = jax.jit(lambda p, s, k: plan(p, s, k, config).cost)
+    return 1e3 * median_time(fn, params, scene, jax.random.key(0), repeats=repeats)
+
+
+def efficiency_ratio(rows: list[dict], frenet: str, reference: float) -> float | None:
+    ok = [r["n"] for r in rows if r["sampler"] == frenet and r["cost"] <= reference]
+    return min(ok) / REFERENCE_N if ok else None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="OUT/models of a run (default: random weights, timing only)")
+    parser.add_argument("--data", type=Path, default=None, help="default: synthetic scenes")
+    parser.add_argument("--json", type=Path, default=Path("outputs/bench/samples_per_budget.json"))
+    parser.add_argument("--scenes", type=int, default=64)
+    parser.add_argument("--ns", type=str, default=",".join(map(str, NS)))
+    parser.add_argument("--samplers", type=str, default=",".join(SAMPLERS))
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    ns = tuple(int(v) for v in args.ns.split(","))
+    samplers = tuple(args.samplers.split(","))
+    if REFERENCE_N not in ns:
+        parser.error(f"--ns must include the reference N = {REFERENCE_N}")
+
+    from experiments.evaluate import data_summary, load_split
+    from experiments.profiles import PAPER
+
+    dataset, scenes = load_split(args.data, PAPER, "test")
+    scenes = ev.take(scenes, args.scenes)
+    example = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), scenes)
+    if args.checkpoint is not None:
+        params = load_planner_params(args.checkpoint, example)
+    else:
+        params = init_planner_params(example, key=jax.random.key(args.seed))
+    key = jax.random.key(args.seed + 1000)
+    matmul = measure_matmul_gflops()
+    rows = []
+    for sampler in samplers:
+        for n in ns:
+            cfg = config_for(sampler, n)
+            row = ev.planner_row(params, scenes, cfg, key=key)
+            out = {
+                "sampler": sampler,
+                "n": samples_of(cfg),
+                "requested_n": n,
+                "cost": row["cost"],
+                "collision_2s": row["collision"]["2.0"],
+                "progress": row["progress"],
+                "fallback_rate": row["fallback_rate"],
+                "latency_ms": latency_ms(params, example, cfg, args.repeats),
+            }
+            rows.append(out)
+            print(f"{sampler:14s} N={out['n']:5d} cost={out['cost']:8.3f} "
+                  f"coll2s={out['collision_2s']:.3f} progress={out['progress']:6.2f} "
+                  f"fallback={out['fallback_rate']:.2f} {out['latency_ms']:8.2f} ms", flush=True)
+    by_budget = {}
+    for sampler in samplers:
+        mine = [r for r in rows if r["sampler"] == sampler]
+        by_budget[sampler] = []
+        for budget in BUDGETS_MS:
+            fits = [r for r in mine if r["latency_ms"] <= budget]
+            best = max(fits, key=lambda r: r["n"]) if fits else None
+            by_budget[sampler].append({
+                "budget_ms": budget,
+                "n": best["n"] if best else None,
+                "cost": best["cost"] if best else None,
+                "collision_2s": best["collision_2s"] if best else None,
+                "progress": best["progress"] if best else None,
+            })
+    ratios = {}
+    ref = [r for r in rows if r["sampler"] == "flowplan" and r["requested_n"] == REFERENCE_N]
+    if ref:
+        for frenet in ("frenet_random", "frenet_grid"):
+            ratios[frenet] = efficiency_ratio(rows, frenet, ref[0]["cost"])
+    payload = {
+        "rows": rows,
+        "by_budget_ms": by_budget,
+        "sample_efficiency_vs_flowplan_at_16": ratios,
+        "matmul_gflops": matmul,
+        "device": device_info(),
+        "weights": "trained" if args.checkpoint else "random",
+        "data": data_summary(dataset) | {"scenes": ev.num_scenes(scenes)},
+    }
+    write_json(args.json, payload)
+    plot(payload, args.json.with_suffix(".png"))
+    print(f"sample efficiency (Frenet N / 16 to match FlowPlan@16): {ratios}")
+    print(f"wrote {args.json} and {args.json.with_suffix('.png')}")
+    return 0
+
+
+def plot(payload: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    for sampler in dict.fromkeys(r["sampler"] for r in payload["rows"]):
+        mine = [r for r in payload["rows"] if r["sampler"] == sampler]
+        ax1.plot([r["n"] for r in mine], [r["cost"] for r in mine], "o-", label=sampler)
+        ax2.plot([r["latency_ms"] for r in mine], [r["cost"] for r in mine], "o-", label=sampler)
+    for ax, xl in ((ax1, "samples N"), (ax2, "median plan() latency (ms, one scene)")):
+        ax.set_xscale("log")
+        ax.set_xlabel(xl)
+        ax.set_ylabel("mean plan cost (fallbacks included)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"samples per budget ({payload['weights']} weights, "
+                 f"{payload['device']['device']})")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
