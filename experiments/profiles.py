@@ -62,7 +62,7 @@ def _flow(variant: str, **kw: Any) -> FlowTrainConfig:
 
 QUICK = Profile(
     name="quick",
-    max_files=4,
+    max_files=6,
     synthetic_sizes=(256, 32, 32),
     vae=VAETrainConfig(epochs=4, batch_size=64, progress=False),
     flowplan=_flow("flowplan", epochs=1, batch_size=16, num_samples=8, hidden=64,
