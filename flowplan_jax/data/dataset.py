@@ -68,7 +68,7 @@ __all__ = [
     "select_files",
 ]
 
-CACHE_VERSION = 4
+CACHE_VERSION = 5
 SPLITS = ("train", "val", "test")
 
 

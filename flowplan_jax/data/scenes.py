@@ -17,9 +17,9 @@ position, +x along its logged orientation). Per scene:
   follows the matched lanelets from t0 - H onward the way the logged track went (successors,
   lane changes, turns), then the straightest successors until it reaches
   `max(route_ahead_min, route_ahead_time * v0)` metres ahead of the ego; it starts
-  `route_behind` metres behind (predecessors prepended where needed). A lane change blends
-  the two lane centerlines with a smoothstep over +-`lane_change_time * v` metres around
-  the point where the ego crossed. The polyline is cropped to [-behind, +ahead] and resampled
+  `route_behind` metres behind (predecessors prepended where needed). A lane change switches
+  lanes where the ego crossed and is smoothed into a smoothstep of the lateral offset over
+  +-`lane_change_time * v` metres of arc length around that point (across lanelet ends). The polyline is cropped to [-behind, +ahead] and resampled
   at a uniform spacing `(behind + ahead) / (P - 1)` (1.1 m at <= 20 m/s, 1.6 m at 30 m/s);
   where the map ends first the remaining points are masked.
 - **actors**: every other vehicle recorded at t0 within `actor_radius` metres (centre
@@ -409,13 +409,39 @@ def _straightest(prep: PreparedRecording, current: int, options: list[int]) -> i
     return best
 
 
+def _dense(points: np.ndarray, step: float = 0.5) -> np.ndarray:
+    """The polyline resampled uniformly at about `step` m (at least its own vertex count)."""
+    num = max(len(points), int(math.ceil(_arc(points)[-1] / step)) + 1, 2)
+    return _at_fractions(points, np.linspace(0.0, 1.0, num))
+
+
+def _left_normals(points: np.ndarray) -> np.ndarray:
+    """Unit left normals `(N, 2)` of a polyline `(N, 2)` (central-difference tangents);
+    NaN for a single point (the caller fills it from a neighbour)."""
+    if len(points) < 2:
+        return np.full((len(points), 2), np.nan)
+    tangent = np.gradient(points, axis=0)
+    tangent /= np.maximum(np.hypot(tangent[:, 0], tangent[:, 1]), 1e-9)[:, None]
+    return np.stack([-tangent[:, 1], tangent[:, 0]], -1)
+
+
+def _from_station(points: np.ndarray, start: float) -> np.ndarray:
+    return _crop(points, start, _arc(points)[-1])
+
+
 def _route_polyline(
     prep: PreparedRecording, lanes: np.ndarray, xy: np.ndarray, speed: np.ndarray, k0: int
 ) -> tuple[np.ndarray, list[int], bool]:
     """Route polyline in map coordinates (float64) for the track steps `lanes` (from t0-H).
 
     `xy`, `speed` are the track positions / speeds for the same steps; `k0` indexes t0 in
-    them. Returns the polyline, the lanelet ids along it and whether it changes lane.
+    them. The matched lanelets are chained (successors as they are; a lane change cuts the
+    old lane and enters the new one where the ego crossed), extended with predecessors
+    behind and the straightest successors ahead. Each lane change is then smoothed on the
+    chained polyline: points within +-`lane_change_time * v` m (arc length) of the switch
+    are shifted along the local normal by (smoothstep - step) times the lateral offset
+    between the two lanes, which removes the jump even when the blend spans lanelet ends.
+    Returns the polyline, the lanelet ids along it and whether it changes lane.
     """
     cfg = prep.config
     runs: list[tuple[int, int]] = []  # (lanelet index, first step)
@@ -424,76 +450,109 @@ def _route_polyline(
             runs.append((int(lane), k))
     if not runs:
         raise SceneError("the ego track matches no lanelet")
-    # Pieces: (lanelet index, polyline). Lateral changes blend the last piece in place.
-    first = runs[0][0]
-    pieces: list[list[Any]] = [[first, prep.lines[first].copy()]]
-    behind, guard = 0.0, 0
-    head = first
+
+    # Pieces: [lanelet index, dense points, join] with join "succ" or ("lateral", o, half).
+    def piece(idx: int) -> list[Any]:
+        return [idx, _dense(prep.lines[idx]), "succ"]
+
+    pieces: list[list[Any]] = [piece(runs[0][0])]
+    behind, guard, head = 0.0, 0, runs[0][0]
     while behind < cfg.route_behind + 20.0 and prep.pred[head] and guard < 5:
         head = _straightest(prep, head, prep.pred[head]) if len(prep.pred[head]) > 1 else (
             prep.pred[head][0]
         )
-        pieces.insert(0, [head, prep.lines[head].copy()])
+        pieces.insert(0, piece(head))
         behind += _arc(prep.lines[head])[-1]
         guard += 1
-    lane_change = False
+
+    def lateral(to: int, kb: int) -> None:
+        """Leave the last piece where the ego crossed (steps kb-1, kb) and enter `to`."""
+        crossing = xy[max(kb - 1, 0) : kb + 1].mean(0, keepdims=True)
+        last = pieces[-1][1]
+        _, s_from, _ = _project(crossing, last)
+        target = _dense(prep.lines[to])
+        _, s_to, _ = _project(crossing, target)
+        kept = _crop(last, 0.0, s_from[0]) if s_from[0] > 1e-6 else last[:1]
+        entered = _from_station(target, s_to[0])
+        if len(entered) < 2:
+            entered = target[-2:]
+        _, _, tangent = _project(kept[-1:], last)
+        normal = np.array([-math.sin(tangent[0]), math.cos(tangent[0])])
+        offset = float(np.dot(entered[0] - kept[-1], normal))
+        half = max(cfg.lane_change_time * max(float(speed[kb]), 2.0), 5.0)
+        pieces[-1][1] = kept
+        pieces.append([to, entered, ("lateral", offset, half)])
+
     for (a, _), (b, kb) in zip(runs[:-1], runs[1:], strict=True):
         if b in prep.succ[a]:
-            pieces.append([b, prep.lines[b].copy()])
+            pieces.append(piece(b))
             continue
         mids = [m for m in prep.succ[a] if b in prep.succ[m]]
         if mids:
-            pieces.append([mids[0], prep.lines[mids[0]].copy()])
-            pieces.append([b, prep.lines[b].copy()])
+            pieces.append(piece(mids[0]))
+            pieces.append(piece(b))
             continue
-        lateral_from = None
         if b in prep.same_adj[a]:
-            lateral_from = a
-        else:
-            via = [m for m in prep.succ[a] if b in prep.same_adj[m]]
-            if via:
-                pieces.append([via[0], prep.lines[via[0]].copy()])
-                lateral_from = via[0]
-            else:
-                via = [m for m in prep.same_adj[a] if b in prep.succ[m]]
-                if via:  # changed lane right at the lanelet boundary
-                    lane_change = True
-                    pieces[-1] = [via[0], prep.lines[via[0]].copy()]
-                    pieces.append([b, prep.lines[b].copy()])
-                    continue
-        if lateral_from is None:
-            break  # disconnected (map gap): the route ends at the last connected lanelet
-        lane_change = True
-        last = pieces[-1][1]
-        # Blend on a dense (<= 0.5 m) grid so that the smoothstep is resolved.
-        num = max(len(last), int(math.ceil(_arc(last)[-1] / 0.5)) + 1)
-        last = _at_fractions(last, np.linspace(0.0, 1.0, num))
-        frac = _arc(last) / max(_arc(last)[-1], 1e-9)
-        target = _at_fractions(prep.lines[b], frac)
-        crossing = xy[max(kb - 1, 0) : kb + 1].mean(0, keepdims=True)
-        _, s_c, _ = _project(crossing, last)
-        length = max(_arc(last)[-1], 1e-9)
-        f_c = s_c[0] / length
-        half = max(cfg.lane_change_time * max(float(speed[kb]), 2.0), 5.0) / length
-        w = _smoothstep((frac - (f_c - half)) / (2.0 * half))
-        pieces[-1] = [b, (1.0 - w[:, None]) * last + w[:, None] * target, pieces[-1][0]]
+            lateral(b, kb)
+            continue
+        via = [m for m in prep.succ[a] if b in prep.same_adj[m]]
+        if via:  # entered the successor, then changed lane
+            pieces.append(piece(via[0]))
+            lateral(b, kb)
+            continue
+        via = [m for m in prep.same_adj[a] if b in prep.succ[m]]
+        if via:  # changed lane right at the lanelet end
+            lateral(via[0], kb)
+            pieces.append(piece(b))
+            continue
+        break  # disconnected (map gap): the route ends at the last connected lanelet
+
     # Extend ahead with the straightest successors.
     needed = max(cfg.route_ahead_min, cfg.route_ahead_time * float(speed[k0])) + 5.0
-    route = _dedupe(np.concatenate([p[1] for p in pieces]))
-    _, s_ego, _ = _project(xy[k0 : k0 + 1], route)
-    ahead = _arc(route)[-1] - s_ego[0]
+    _, s_ego, _ = _project(xy[k0 : k0 + 1], np.concatenate([p[1] for p in pieces]))
+    ahead = sum(_arc(p[1])[-1] for p in pieces) - s_ego[0]
     tail, guard = pieces[-1][0], 0
     while ahead < needed and prep.succ[tail] and guard < 20:
         tail = _straightest(prep, tail, prep.succ[tail])
-        pieces.append([tail, prep.lines[tail].copy()])
+        pieces.append(piece(tail))
         ahead += _arc(prep.lines[tail])[-1]
         guard += 1
-    route = _dedupe(np.concatenate([p[1] for p in pieces]))
-    ids = []
+
+    # Chain: stations along the pieces (a lateral join adds no length), then smooth joins.
+    points, stations, normals, owner = [], [], [], []
+    station = 0.0
+    for i, (_, pts, join) in enumerate(pieces):
+        if i > 0 and join == "succ":
+            station += float(np.hypot(*(pts[0] - points[-1][-1])))
+        local = _arc(pts)
+        points.append(pts)
+        stations.append(station + local)
+        normals.append(_left_normals(pts))
+        owner.append(np.full(len(pts), i))
+        station += local[-1]
+    for i, n in enumerate(normals):  # single-point pieces borrow a neighbour's normal
+        if np.isnan(n).any():
+            other = normals[i + 1] if i + 1 < len(normals) else normals[i - 1]
+            n[:] = other[0] if i + 1 < len(normals) else other[-1]
+    pts_all = np.concatenate(points)
+    st_all = np.concatenate(stations)
+    n_all = np.nan_to_num(np.concatenate(normals))
+    own = np.concatenate(owner)
+    lane_change = False
+    for i, (_, _, join) in enumerate(pieces):
+        if join == "succ":
+            continue
+        lane_change = True
+        _, offset, half = join
+        switch = stations[i][0]
+        w = _smoothstep((st_all - (switch - half)) / (2.0 * half))
+        step = (own >= i).astype(float)
+        pts_all = pts_all + ((w - step) * offset)[:, None] * n_all
+    route = _dedupe(pts_all)
+    ids: list[int] = []
     for p in pieces:
-        for idx in (p[2], p[0]) if len(p) > 2 else (p[0],):
-            if not ids or ids[-1] != prep.ids[idx]:
-                ids.append(prep.ids[idx])
+        if not ids or ids[-1] != prep.ids[p[0]]:
+            ids.append(prep.ids[p[0]])
     return route, ids, lane_change
 
 
