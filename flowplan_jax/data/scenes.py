@@ -19,9 +19,10 @@ position, +x along its logged orientation). Per scene:
   `max(route_ahead_min, route_ahead_time * v0)` metres ahead of the ego; it starts
   `route_behind` metres behind (predecessors prepended where needed). A lane change switches
   lanes where the ego crossed and is smoothed into a smoothstep of the lateral offset over
-  +-`lane_change_time * v` metres of arc length around that point (across lanelet ends). The polyline is cropped to [-behind, +ahead] and resampled
-  at a uniform spacing `(behind + ahead) / (P - 1)` (1.1 m at <= 20 m/s, 1.6 m at 30 m/s);
-  where the map ends first the remaining points are masked.
+  +-`lane_change_time * v` metres of arc length around that point (across lanelet ends).
+  The polyline is cropped to [-behind, +ahead] and resampled at a uniform spacing
+  `(behind + ahead) / (P - 1)` (1.1 m at <= 20 m/s, 1.6 m at 30 m/s); where the map ends
+  first the remaining points are masked.
 - **actors**: every other vehicle recorded at t0 within `actor_radius` metres (centre
   distance), nearest first, up to A; their size, state at t0, logged future (mask False
   where not recorded) and `predict.predict_actors` hypotheses (turn rate from their last 1 s
