@@ -112,6 +112,12 @@ def test_slice_scenes_valid_and_ego_frame(sliced):
         for m in batch.meta:
             assert m["route_offset_m"] <= SLICE.max_route_offset
             assert m["route_ahead_m"] >= SLICE.min_route_ahead
+        # No jump or backtrack in a route (a lane change is smoothed; a step back would turn
+        # by ~pi). Lankershim lanelet junctions have map kinks of up to ~0.7 rad per segment.
+        seg = np.diff(sc.centerline.astype(np.float64), axis=1)
+        heading = np.arctan2(seg[..., 1], seg[..., 0])
+        turn = np.abs((np.diff(heading, axis=1) + np.pi) % (2 * np.pi) - np.pi)
+        assert np.all(turn[sc.centerline_mask[:, 2:]] < 1.0)
 
 
 def test_quality_figures_on_slice(sliced):

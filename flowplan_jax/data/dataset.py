@@ -68,7 +68,7 @@ __all__ = [
     "select_files",
 ]
 
-CACHE_VERSION = 5
+CACHE_VERSION = 6
 SPLITS = ("train", "val", "test")
 
 

@@ -549,6 +549,15 @@ def _route_polyline(
         w = _smoothstep((st_all - (switch - half)) / (2.0 * half))
         step = (own >= i).astype(float)
         pts_all = pts_all + ((w - step) * offset)[:, None] * n_all
+    if lane_change:
+        # Drop points that step backwards along the local direction (where the cut and the
+        # entry point of a lane change do not line up exactly), so the route never loops.
+        tangent = np.stack([n_all[:, 1], -n_all[:, 0]], -1)
+        step_len = np.concatenate([[1.0], np.sum(np.diff(pts_all, axis=0) * tangent[1:], -1)])
+        progress = np.cumsum(step_len)
+        keep = progress >= np.maximum.accumulate(progress) - 1e-9
+        keep[0] = True
+        pts_all = pts_all[keep]
     route = _dedupe(pts_all)
     ids: list[int] = []
     for p in pieces:
