@@ -196,8 +196,10 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
     """highway-env evaluation of Frenet (and FlowPlan / sigma-VAE with params)."""
     from flowplan_jax.sim import highway_env as hw
 
-    planners = [("Frenet (polynomial)", None, PlannerConfig(sampler="frenet_random",
-                                                            num_samples=n))]
+    planners = [
+        ("Frenet (polynomial)", None, PlannerConfig(sampler="frenet_random", num_samples=n)),
+        ("fallback only", None, PlannerConfig(sampler="fallback", num_samples=1)),
+    ]
     if params is not None:
         for name, sampler in (("FlowPlan", "flowplan"), ("sigma-VAE", "vae")):
             needed = ("flowplan", "vae") if sampler == "flowplan" else ("vae",)
@@ -213,7 +215,7 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
             res = hw.evaluate(steps[name], cfg, seeds,
                               key=jax.random.PRNGKey(args.seed), max_steps=args.highway_steps)
             res["seconds"] = round(time.perf_counter() - t, 1)
-            res["planner"] = f"{pcfg.sampler}, N={n}"
+            res["planner"] = pcfg.sampler + (f", N={n}" if pcfg.sampler != "fallback" else "")
             out["results"].setdefault(env_id, {})[name] = res
             a = res["aggregate"]
             print(f"{env_id} {name}: collision={a['collision_rate']:.2f} "

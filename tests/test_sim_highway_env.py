@@ -18,10 +18,16 @@ from flowplan_jax.sim.replay import Decision  # noqa: E402
 
 
 def test_acceleration_maps_linearly_and_clips():
-    cfg = HW.HighwayConfig()
-    np.testing.assert_allclose(HW.controls_to_action(np.array([2.5, 0.0]), cfg), [0.5, 0.0])
-    np.testing.assert_allclose(HW.controls_to_action(np.array([-5.0, 0.0]), cfg), [-1.0, 0.0])
-    np.testing.assert_allclose(HW.controls_to_action(np.array([-8.0, 0.0]), cfg), [-1.0, 0.0])
+    env_default = HW.HighwayConfig(acceleration_range=(-5.0, 5.0))
+    np.testing.assert_allclose(HW.controls_to_action(np.array([2.5, 0.0]), env_default),
+                               [0.5, 0.0])
+    np.testing.assert_allclose(HW.controls_to_action(np.array([-8.0, 0.0]), env_default),
+                               [-1.0, 0.0])
+    cfg = HW.HighwayConfig()  # our bounds (-8, 4): a = 2 (a + 8) / 12 - 1
+    np.testing.assert_allclose(HW.controls_to_action(np.array([-2.0, 0.0]), cfg), [0.0, 0.0],
+                               atol=1e-7)
+    np.testing.assert_allclose(HW.controls_to_action(np.array([4.0, 0.0]), cfg), [1.0, 0.0])
+    np.testing.assert_allclose(HW.controls_to_action(np.array([-9.0, 0.0]), cfg), [-1.0, 0.0])
 
 
 def test_steering_conversion_reproduces_our_path_curvature():

@@ -11,8 +11,9 @@ state repeated). The first control of the plan is applied as a `ContinuousAction
 Facts of highway-env 1.12.1 (read from its source) and how they are converted here:
 
 - `ContinuousAction` maps [-1, 1]^2 linearly (`utils.lmap`) to acceleration in
-  `acceleration_range` (-5, 5) m/s^2 and steering in `steering_range` (-pi/4, pi/4) rad,
-  clipped; `controls_to_action` inverts that map.
+  `acceleration_range` (default (-5, 5) m/s^2; we configure our planner's (-8, 4)) and
+  steering in `steering_range` (-pi/4, pi/4) rad, clipped; `controls_to_action` inverts
+  that map.
 - Its `Vehicle.step` is a kinematic bicycle about the body centre with slip angle
   beta = atan(tan(delta) / 2): the centre moves at speed v along heading + beta and
   heading' = v sin(beta) / (LENGTH / 2), LENGTH = 5 m. The centre's path curvature is
@@ -94,7 +95,11 @@ class HighwayConfig:
       duration: episode length (s of simulated time); merge-v0 also ends past its road end.
       simulation_frequency, policy_frequency: Hz; the policy step must equal `dt`.
       env_overrides: extra highway-env config entries as (key, value) pairs.
-      acceleration_range, steering_range: the ContinuousAction ranges.
+      acceleration_range, steering_range: the ContinuousAction ranges. The acceleration
+        range defaults to our planner's bounds (`BicycleConfig` min / max_accel, -8 / 4
+        m/s^2) instead of highway-env's +-5, so that a planned hard brake is executed as
+        planned; the steering range stays highway-env's +-pi/4 (curvature up to
+        2 sin(atan(tan(pi/4) / 2)) / 5 = 0.179 1/m; tighter planned turns are clipped).
       history_steps, horizon_steps, num_centerline_points, max_actors: H, T, P, A.
       actor_radius: vehicles within this centre distance are actors.
       route_behind, route_ahead_min, route_ahead_time: centerline window as in the data
@@ -110,7 +115,7 @@ class HighwayConfig:
     simulation_frequency: int = 20
     policy_frequency: int = 10
     env_overrides: tuple[tuple[str, Any], ...] = ()
-    acceleration_range: tuple[float, float] = (-5.0, 5.0)
+    acceleration_range: tuple[float, float] = (-8.0, 4.0)
     steering_range: tuple[float, float] = (-math.pi / 4, math.pi / 4)
     history_steps: int = HISTORY_STEPS
     horizon_steps: int = HORIZON_STEPS
