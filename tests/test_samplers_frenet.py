@@ -174,6 +174,7 @@ def test_straight_road_grid_offsets_and_speeds():
     ("curved", "tol"),
     [
         (False, dict(speed=2e-3, heading=2e-4, accel=0.05, curvature=2e-3)),
+        ("arc", dict(speed=2e-3, heading=2e-3, accel=0.05, curvature=2e-3)),
         # On a polyline the reference point moves along the segment direction while the
         # frame's heading is interpolated: errors of about half a segment's turn (here
         # 120 m / 255 segments on a 60 m radius: 0.008 rad) and its rate are expected.
@@ -183,11 +184,15 @@ def test_straight_road_grid_offsets_and_speeds():
 def test_cartesian_fields_are_consistent(curved, tol):
     """speed/heading match the finite-difference velocity; accel = dv/dt; kappa = dth/ds."""
     # 256 points either way, so that both cases share one compilation.
-    cl = arc_centerline(num_points=256) if curved else np.stack(
+    cl = arc_centerline(num_points=256) if curved is True else np.stack(
         [np.linspace(-20, 100, 256), np.zeros(256)], -1
     )
-    scene = make_scene((0, 0, 0.05, 12.0, 0.5, 0.0), cl)
-    params = jnp.array([[2.0, -3.0, 1.5], [-1.5, 2.0, 2.0], [0.0, 0.0, 1.0]], jnp.float32)
+    if curved == "arc":  # low-speed mode (lateral quintic in arc length), straight road
+        scene = make_scene((0, 0, 0.05, 1.5, 0.5, 0.01), cl)
+        params = jnp.array([[1.0, 2.0, 2.0], [-0.5, 1.0, 1.5], [0.3, 3.0, 1.0]], jnp.float32)
+    else:
+        scene = make_scene((0, 0, 0.05, 12.0, 0.5, 0.0), cl)
+        params = jnp.array([[2.0, -3.0, 1.5], [-1.5, 2.0, 2.0], [0.0, 0.0, 1.0]], jnp.float32)
     fine = FrenetConfig(horizon=200, dt=0.01)
     traj = trajectories_jit(scene, params, fine)
     x, y = np.asarray(traj.x, np.float64), np.asarray(traj.y, np.float64)
@@ -197,10 +202,22 @@ def test_cartesian_fields_are_consistent(curved, tol):
     np.testing.assert_allclose(np.hypot(vx, vy)[:, sl], traj.speed[:, sl], atol=tol["speed"])
     np.testing.assert_allclose(np.arctan2(vy, vx)[:, sl], traj.heading[:, sl],
                                atol=tol["heading"])
-    acc = np.gradient(np.asarray(traj.speed, np.float64), dt, axis=-1)
-    np.testing.assert_allclose(acc[:, sl], traj.acceleration[:, sl], atol=tol["accel"])
+    # A central difference is the mean derivative over [t-dt, t+dt]: compare it with the
+    # trapezoid mean (1-2-1) of the reference rates (exact at the kinks of piecewise-linear
+    # rates, e.g. where a manoeuvre ends).
+    def mean_rate(r):
+        r = np.asarray(r, np.float64)
+        return np.concatenate([r[:, :1], (r[:, :-2] + 2 * r[:, 1:-1] + r[:, 2:]) / 4, r[:, -1:]],
+                              -1)
+
+    speed = np.asarray(traj.speed, np.float64)
+    acc = np.gradient(speed, dt, axis=-1)
+    np.testing.assert_allclose(acc[:, sl], mean_rate(traj.acceleration)[:, sl],
+                               atol=tol["accel"])
     dth = np.gradient(np.asarray(traj.heading, np.float64), dt, axis=-1)
-    np.testing.assert_allclose((dth / traj.speed)[:, sl], traj.curvature[:, sl],
+    fast = speed[:, sl] > 0.5
+    yaw_rate = mean_rate(np.asarray(traj.curvature) * speed)
+    np.testing.assert_allclose((dth / speed)[:, sl][fast], (yaw_rate / speed)[:, sl][fast],
                                atol=tol["curvature"])
 
 
@@ -238,6 +255,29 @@ def test_vmap_over_scenes_matches_per_scene_and_stopping_is_sane():
     assert rest.sum() > 0 and np.all(held == 0.0)
 
 
+@pytest.mark.parametrize("v0", [0.0, 1.5])
+def test_low_speed_mode_step0_and_no_sideways_motion(v0):
+    # Offset 0.4 m left of the centerline, heading 0.1 rad, curvature 0.02 (steered);
+    # accelerating when rolling, at rest without acceleration when standing.
+    current = np.array([0.0, 0.0, 0.1, v0, 0.3 if v0 else 0.0, 0.02], np.float32)
+    cl = np.stack([np.linspace(-20, 100, P), np.full(P, -0.4)], -1)
+    scene = make_scene(current, centerline=cl)
+    traj = grid_jit(scene)
+    np.testing.assert_allclose(traj.stack()[:, 0], np.tile(current, (CFG.grid_size, 1)),
+                               atol=2e-4)
+    params = np.asarray(frenet_grid_params(CFG))
+    dx = np.diff(np.asarray(traj.x), axis=-1)
+    assert np.all(dx >= -1e-6)  # never backwards
+    assert np.all(np.abs(np.asarray(traj.heading)) < np.pi / 2)
+    # (Heading vs the direction of motion: test_cartesian_fields_are_consistent[arc].)
+    if v0 == 0.0:
+        # Samples that stay at 0 m/s (dV <= 0) keep the current pose exactly.
+        still = params[:, 1] <= 0
+        np.testing.assert_allclose(traj.stack()[still][..., :4],
+                                   np.broadcast_to(current[:4], (still.sum(), T + 1, 4)),
+                                   atol=1e-5)
+
+
 def test_controls_reroll_close_to_samples():
     scene = make_scene((0, 0, 0, 10.0, 0, 0))
     params = np.asarray(frenet_grid_params(CFG))
@@ -258,5 +298,7 @@ def test_bad_config_and_params_raise():
         FrenetConfig(lateral_offsets=())
     with pytest.raises(ValueError, match="speed_offset_range"):
         FrenetConfig(speed_offset_range=(2.0, -2.0))
+    with pytest.raises(ValueError, match="min_lateral_distance"):
+        FrenetConfig(min_lateral_distance=0.0)
     with pytest.raises(ValueError, match="params"):
         trajectories_jit(make_scene(), jnp.zeros((4, 2)))

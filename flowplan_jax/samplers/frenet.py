@@ -31,10 +31,16 @@ every sample is therefore the current state (up to float32 round-off). Samples a
 t_k = k dt, k = 0..T: acceleration and curvature are the instantaneous values at t_k (not
 clipped to the bicycle's bounds: the planner's costs judge them). Below 0.1 m/s heading is
 undefined: it holds the last moving step's (or the current) heading, and curvature is 0.
-Known limitation (as in Werling's time-based lateral mode): a sample that brakes to a stop
-while its lateral manoeuvre is still under way moves sideways at the end (large curvature,
-which the planner's costs penalise); the sampler never reverses (s' is clamped at 0 for the
-velocity-derived fields).
+The sampler never reverses (s' is clamped at 0 for the velocity-derived fields).
+
+Low-speed mode (the low-speed lateral mode of Werling et al. 2010): when the current speed is below
+`FrenetConfig.low_speed`, a time-based lateral quintic would move a (nearly) standing car
+sideways. The lateral quintic is then a function of the arc length sigma = s - s0 instead,
+from the current (d, dd/ds, d^2d/ds^2) (`initial_arc_lateral_state`) to (D, 0, 0) after
+max(s(tau) - s0, `min_lateral_distance`) metres; heading = theta_r + atan2(dd/ds, q) and
+curvature follow from the path, so both stay defined at rest, and a car that stays put
+keeps its pose. The boundary conditions in time (d, d', d'' at 0 and at tau) are the same
+whenever the car covers at least `min_lateral_distance` within tau.
 """
 
 from __future__ import annotations
@@ -63,6 +69,7 @@ __all__ = [
     "frenet_random",
     "frenet_random_params",
     "frenet_trajectories",
+    "initial_arc_lateral_state",
     "initial_frenet_state",
 ]
 
@@ -79,6 +86,12 @@ class FrenetConfig:
         (the manoeuvre is then still under way at the horizon's end).
       lateral_range, speed_offset_range, duration_range: (low, high) uniform ranges of the
         random mode (same units).
+      low_speed: current speed (m/s) below which the lateral quintic is a function of the
+        arc length travelled instead of time (Werling's low-speed mode, see the module
+        docstring); 0 disables it.
+      min_lateral_distance: in the low-speed mode, the lateral target is reached after
+        max(distance travelled in tau, this) metres (m), so a car that (almost) stays put
+        (almost) keeps its lateral offset.
       horizon: T, steps after the current one; dt: step (s).
 
     The grid has N = len(lateral_offsets) * len(speed_offsets) * len(durations) samples
@@ -91,6 +104,8 @@ class FrenetConfig:
     lateral_range: tuple[float, float] = (-3.5, 3.5)
     speed_offset_range: tuple[float, float] = (-6.0, 4.0)
     duration_range: tuple[float, float] = (0.8, 3.0)
+    low_speed: float = 3.0
+    min_lateral_distance: float = 5.0
     horizon: int = HORIZON_STEPS
     dt: float = DT
 
@@ -108,6 +123,11 @@ class FrenetConfig:
         if self.duration_range[0] <= 0:
             raise ValueError(
                 f"FrenetConfig.duration_range: must be positive, got {self.duration_range}"
+            )
+        if self.low_speed < 0 or self.min_lateral_distance <= 0:
+            raise ValueError(
+                "FrenetConfig: need low_speed >= 0 and min_lateral_distance > 0, got "
+                f"{self.low_speed}, {self.min_lateral_distance}"
             )
         if self.horizon < 1 or self.dt <= 0:
             raise ValueError(
@@ -151,12 +171,8 @@ def _frame(s: jnp.ndarray, d: jnp.ndarray, scene: Scene):
     return xy, theta_r, kappa_r, q
 
 
-def initial_frenet_state(scene: Scene) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Frenet state of the current ego state (last step of `scene.history`).
-
-    Returns:
-      `(3,)` (s, s', s'') and `(3,)` (d, d', d'') in m, m/s, m/s^2 (time derivatives).
-    """
+def _current_frame(scene: Scene):
+    """Current ego state and its smooth-frame (s, d, theta_r, kappa_r, q)."""
     h = scene.history
     x, y, th, v, a, k = (h.stack()[..., -1, i] for i in range(6))
     v = jnp.maximum(v, 0.0)
@@ -172,6 +188,16 @@ def initial_frenet_state(scene: Scene) -> tuple[jnp.ndarray, jnp.ndarray]:
         s = s + jnp.sum(err * tangent, -1) / q
         d = d + jnp.sum(err * normal, -1)
     _, theta_r, kappa_r, q = _frame(s, d, scene)
+    return s, d, th, v, a, k, theta_r, kappa_r, q
+
+
+def initial_frenet_state(scene: Scene) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Frenet state of the current ego state (last step of `scene.history`).
+
+    Returns:
+      `(3,)` (s, s', s'') and `(3,)` (d, d', d'') in m, m/s, m/s^2 (time derivatives).
+    """
+    s, d, th, v, a, k, theta_r, kappa_r, q = _current_frame(scene)
     dth = th - theta_r
     c, sn = jnp.cos(dth), jnp.sin(dth)
     s_dot = v * c / q
@@ -181,6 +207,21 @@ def initial_frenet_state(scene: Scene) -> tuple[jnp.ndarray, jnp.ndarray]:
     s_ddot = (a_t + 2.0 * kappa_r * s_dot * d_dot) / q
     d_ddot = a_n - kappa_r * s_dot * s_dot * q
     return jnp.stack([s, s_dot, s_ddot]), jnp.stack([d, d_dot, d_ddot])
+
+
+def initial_arc_lateral_state(scene: Scene) -> jnp.ndarray:
+    """`(3,)` (d, dd/ds, d^2d/ds^2) of the current ego state (m, 1, 1/m), low-speed mode.
+
+    dd/ds = q tan(dth), d^2d/ds^2 = -kappa_r dd/ds tan(dth) + q / cos^2(dth) *
+    (kappa q / cos(dth) - kappa_r) (Werling et al. 2010, kappa_r' = 0), with the heading
+    offset dth clipped to +-1.2 rad. Defined at rest (it is geometry, not motion).
+    """
+    _, d, th, _, _, k, theta_r, kappa_r, q = _current_frame(scene)
+    dth = jnp.clip(geometry.wrap_angle(th - theta_r), -1.2, 1.2)
+    c, tan = jnp.cos(dth), jnp.tan(dth)
+    d1 = q * tan
+    d2 = -kappa_r * d1 * tan + q / (c * c) * (k * q / c - kappa_r)
+    return jnp.stack([d, d1, d2])
 
 
 def _quintic(d0: jnp.ndarray, target: jnp.ndarray, tau: jnp.ndarray, t: jnp.ndarray):
@@ -229,15 +270,30 @@ def frenet_trajectories(
     if params.ndim != 2 or params.shape[-1] != 3:
         raise ValueError(f"params: expected shape (N, 3) (D, dV, tau), got {params.shape}")
     s_init, d_init = initial_frenet_state(scene)
+    arc_init = initial_arc_lateral_state(scene)
     v0 = jnp.maximum(scene.history.speed[..., -1], 0.0)
     current_heading = scene.history.heading[..., -1]
+    arc_mode = v0 < config.low_speed
     t = jnp.arange(config.horizon + 1, dtype=jnp.float32) * config.dt
 
     def one(p: jnp.ndarray) -> Trajectory:
         target_d, dv, tau = p[0], p[1], jnp.maximum(p[2], 1e-3)
         speed = jnp.maximum(v0 + dv, 0.0)
         s, s_dot, s_ddot = _quartic(s_init, speed, tau, t)
-        d, d_dot, d_ddot = _quintic(d_init, target_d, tau, t)
+        # Lateral, time mode: a quintic in t.
+        d_t, d1_t, d2_t = _quintic(d_init, target_d, tau, t)
+        # Lateral, low-speed mode: a quintic f in the arc length sigma = s - s0, reaching
+        # the target after the distance the longitudinal profile covers in tau; time
+        # derivatives by the chain rule.
+        s_tau = _quartic(s_init, speed, tau, tau[None])[0][0]
+        length = jnp.maximum(s_tau - s_init[0], config.min_lateral_distance)
+        sigma = jnp.maximum(s - s_init[0], 0.0)
+        f, f1, f2 = _quintic(arc_init, target_d, length, sigma)
+        fwd = jnp.maximum(s_dot, 0.0)
+        d = jnp.where(arc_mode, f, d_t)
+        d_dot = jnp.where(arc_mode, f1 * fwd, d1_t)
+        d_ddot = jnp.where(arc_mode, f2 * fwd * fwd + f1 * s_ddot, d2_t)
+
         xy, theta_r, kappa_r, q = _frame(s, d, scene)
         # A quartic that brakes to V = 0 may undershoot to s' < 0 by round-off or a
         # strong initial deceleration: the sampler never reverses (headings stay within
@@ -245,24 +301,29 @@ def frenet_trajectories(
         long_v = jnp.maximum(s_dot * q, 0.0)
         v2 = long_v * long_v + d_dot * d_dot
         moving = v2 > _MOVING_SPEED**2
-        dth = jnp.arctan2(d_dot, long_v)
         a_t = s_ddot * q - 2.0 * kappa_r * s_dot * d_dot
         a_n = kappa_r * s_dot * s_dot * q + d_ddot
-        c, sn = jnp.cos(dth), jnp.sin(dth)
-        curvature = jnp.where(moving, (a_n * c - a_t * sn) / jnp.where(moving, v2, 1.0), 0.0)
-        # Heading is undefined at rest: step 0 keeps the current heading, a standing step
-        # the heading of the last moving (or the current) step.
-        heading = (theta_r + dth).at[0].set(current_heading)
+        # Time mode: heading from the velocity, undefined at rest: step 0 keeps the current
+        # heading, a standing step the heading of the last moving (or the current) step.
+        dth_time = jnp.arctan2(d_dot, long_v)
+        c, sn = jnp.cos(dth_time), jnp.sin(dth_time)
+        curv_time = jnp.where(moving, (a_n * c - a_t * sn) / jnp.where(moving, v2, 1.0), 0.0)
+        head_time = (theta_r + dth_time).at[0].set(current_heading)
         last = jax.lax.cummax(jnp.where(moving, jnp.arange(t.shape[0]), 0), axis=0)
-        heading = jnp.where(moving, heading, heading[last])
+        head_time = jnp.where(moving, head_time, head_time[last])
+        # Low-speed mode: heading and curvature from the path d(sigma), defined at rest.
+        dth_arc = jnp.arctan2(f1, q)
+        ca, ta = jnp.cos(dth_arc), jnp.tan(dth_arc)
+        curv_arc = ((f2 + kappa_r * f1 * ta) * ca * ca / q + kappa_r) * ca / q
+        dth = jnp.where(arc_mode, dth_arc, dth_time)
         v = jnp.sqrt(jnp.where(v2 > 1e-12, v2, 1.0))
         return Trajectory(
             x=xy[:, 0],
             y=xy[:, 1],
-            heading=heading,
+            heading=jnp.where(arc_mode, theta_r + dth_arc, head_time),
             speed=jnp.where(v2 > 1e-12, v, 0.0),
-            acceleration=a_t * c + a_n * sn,
-            curvature=curvature,
+            acceleration=a_t * jnp.cos(dth) + a_n * jnp.sin(dth),
+            curvature=jnp.where(arc_mode, curv_arc, curv_time),
         )
 
     return jax.vmap(one)(params)
