@@ -43,9 +43,11 @@ def compute_once(*arrays: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
     strips `lax.optimization_barrier` before fusion, but a reduction is always a fusion
     root, so a sum over a stacked zero slice materialises the values (exactly: x + 0 = x).
     """
-    stacked = jnp.stack(arrays, axis=0)
-    stacked = jnp.sum(jnp.stack([stacked, jnp.zeros_like(stacked)], axis=0), axis=0)
-    return tuple(stacked[i] for i in range(len(arrays)))
+    stacked = jnp.stack(arrays, axis=-1)
+    # The zero slice goes on a new minor axis: that reduction is ~2x cheaper on XLA:CPU
+    # than one over a major axis (which is dispatched to a slow library kernel).
+    stacked = jnp.sum(jnp.stack([stacked, jnp.zeros_like(stacked)], axis=-1), axis=-1)
+    return tuple(stacked[..., i] for i in range(len(arrays)))
 
 
 def wrap_angle(angle: jnp.ndarray) -> jnp.ndarray:
