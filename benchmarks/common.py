@@ -7,6 +7,7 @@ run, so numbers from different (or differently loaded) machines can be compared.
 from __future__ import annotations
 
 import json
+import os
 import platform
 import statistics
 import time
@@ -18,13 +19,11 @@ import jax
 import jax.numpy as jnp
 
 
-def median_time(fn: Callable[..., Any], *args: Any, repeats: int = 20, warmup: int = 2) -> float:
-    """Median wall-clock seconds of `fn(*args)` (outputs blocked on), after `warmup` calls.
-
-    `fn` should already be jitted; the warm-up calls absorb compilation.
-    """
+def timings(fn: Callable[..., Any], *args: Any, repeats: int = 20, warmup: int = 2) -> list[float]:
+    """Wall-clock seconds of `repeats` calls `fn(*args)` (outputs blocked on), after
+    `warmup` calls (at least one: it absorbs compilation when `fn` is jitted)."""
     if repeats < 1:
-        raise ValueError(f"median_time: repeats must be >= 1, got {repeats}")
+        raise ValueError(f"timings: repeats must be >= 1, got {repeats}")
     for _ in range(max(warmup, 1)):
         jax.block_until_ready(fn(*args))
     times = []
@@ -32,7 +31,24 @@ def median_time(fn: Callable[..., Any], *args: Any, repeats: int = 20, warmup: i
         start = time.perf_counter()
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return times
+
+
+def median_time(fn: Callable[..., Any], *args: Any, repeats: int = 20, warmup: int = 2) -> float:
+    """Median wall-clock seconds of `fn(*args)` (outputs blocked on), after `warmup` calls.
+
+    `fn` should already be jitted; the warm-up calls absorb compilation.
+    """
+    return statistics.median(timings(fn, *args, repeats=repeats, warmup=warmup))
+
+
+def load_average() -> float | None:
+    """The 1-minute load average (None where the OS has none): timings on a machine
+    shared with other jobs are only comparable at similar load."""
+    try:
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return None
 
 
 def measure_matmul_gflops(size: int = 1024, repeats: int = 10) -> float:

@@ -17,7 +17,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import device_info, measure_matmul_gflops, median_time, write_json
+from benchmarks.common import (
+    device_info,
+    load_average,
+    measure_matmul_gflops,
+    median_time,
+    timings,
+    write_json,
+)
 from flowplan_jax import costs
 from flowplan_jax.dynamics import rollout_bicycle
 from flowplan_jax.geometry import project_to_centerline, resample_polyline
@@ -101,12 +108,16 @@ def main() -> None:
     scene = benchmark_scene()
     config = costs.CostConfig()
     fast = jax.jit(costs.batched_planner_cost, static_argnums=2)
-    us = []
+    load_start = load_average()
+    us, us_min = [], []
     for n in SIZES:
         trajs = candidates(n)
-        sec = median_time(fast, trajs, scene, config, repeats=args.repeats)
+        times = np.asarray(timings(fast, trajs, scene, config, repeats=args.repeats))
+        sec = float(np.median(times))
         us.append(sec / n * 1e6)
-        print(f"batched_planner_cost  N={n:5d}: {sec * 1e3:8.3f} ms  {us[-1]:7.3f} us/candidate")
+        us_min.append(float(times.min()) / n * 1e6)
+        print(f"batched_planner_cost  N={n:5d}: {sec * 1e3:8.3f} ms  {us[-1]:7.3f} us/candidate"
+              f"  (min {us_min[-1]:.3f})")
 
     trajs = candidates(1024)
     ref = jax.jit(jax.vmap(costs.planner_cost, in_axes=(0, None, None)), static_argnums=2)
@@ -120,11 +131,14 @@ def main() -> None:
     print(f"project_to_centerline 1024 x 20 points onto 64: {proj_ms:.3f} ms")
 
     gflops = measure_matmul_gflops()
-    print(f"float32 matmul (1024^3): {gflops:.1f} GFLOP/s")
+    print(f"float32 matmul (1024^3): {gflops:.1f} GFLOP/s; 1-min load average "
+          f"{load_start} -> {load_average()}")
     write_json(args.json, {
         "n": list(SIZES),
         "us_per_candidate": us,
+        "us_per_candidate_min": us_min,
         "matmul_gflops": gflops,
+        "load_average_1min": [load_start, load_average()],
         "reference_vmap_us_per_candidate_n1024": ref_us * 1e6,
         "projection_ms_1024x20": proj_ms,
         "device": device_info(),
