@@ -8,7 +8,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from flowplan_jax import geometry
 from flowplan_jax.dynamics import initial_state_from, rollout_bicycle
 from flowplan_jax.samplers import frenet
 from flowplan_jax.samplers.frenet import (
@@ -244,10 +243,8 @@ def test_vmap_over_scenes_matches_per_scene_and_stopping_is_sane():
     # Stopping samples never reverse: heading within pi/2 of the centerline's, speed >= 0,
     # and a standing step keeps its heading (no flips).
     traj = grid_jit(slow)
-    s_of, _ = geometry.project_to_centerline(traj.xy, slow.centerline, slow.centerline_mask)
-    _, theta_r, _ = geometry.frenet_to_cartesian(
-        s_of, jnp.zeros_like(s_of), slow.centerline, slow.centerline_mask
-    )
+    # The arc's heading at the foot of a point: the angle around its centre (-20, 59).
+    theta_r = np.arctan2(np.asarray(traj.x) + 20.0, 59.0 - np.asarray(traj.y))
     assert np.all(np.abs(np.asarray(traj.heading - theta_r)) <= np.pi / 2 + 0.05)
     assert np.all(np.asarray(traj.speed) >= 0)
     rest = np.asarray(traj.speed) < 0.1
