@@ -7,9 +7,9 @@ writes
   with the bicycle model from the expert's current state and coloured by planner cost
   (`costs.batched_planner_cost`), with the route centerline, the actors at t0 and the
   expert's logged future;
-- `vae_interpolation.png`: linear interpolation between the latents of two dataset snippets
-  (decoded with the first snippet's context), trajectories in x-y, heading and speed over
-  time, red (first) to blue (second).
+- `vae_interpolation.png`: linear interpolation between the latents of two dataset
+  trajectories (both encoded and decoded with the first snippet's context), trajectories in
+  x-y, heading and speed over time, red (first) to blue (second).
 """
 
 from __future__ import annotations
@@ -135,7 +135,9 @@ def interpolation_figure(
     num_steps: int = 9, bicycle: BicycleConfig | None = None,
 ) -> None:
     """Linear interpolation z = (1 - a) z_i + a z_j between the encoder means of two dataset
-    snippets, decoded with snippet i's context; one row per pair (x-y, heading, speed)."""
+    trajectories (x_i and x_j, both encoded and decoded with snippet i's context, so the
+    ends reconstruct the two experts from i's state); one row per pair (x-y, heading,
+    speed), dashed: the experts' own controls rolled out from i's state."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -147,22 +149,28 @@ def interpolation_figure(
     cmap = plt.get_cmap("coolwarm_r")  # red (a = 0) -> blue (a = 1)
     for row, (i, j) in zip(axes, pairs, strict=True):
         si, sj = _scene(batch, i), _scene(batch, j)
-        ci, cj = vae_context(si), vae_context(sj)
+        ci = vae_context(si)
         zi, _ = encode(model, si.expert_controls, ci)
-        zj, _ = encode(model, sj.expert_controls, cj)
+        zj, _ = encode(model, sj.expert_controls, ci)  # both latents under context i
         alphas = jnp.linspace(0.0, 1.0, num_steps)
         z = (1 - alphas[:, None]) * zi + alphas[:, None] * zj
         controls = decode(model, z, jnp.broadcast_to(ci, (num_steps, *ci.shape)))
         s0 = initial_state_from(si.expert, 0)
         trajs = rollout_bicycle(jnp.broadcast_to(s0, (num_steps, 6)), controls, bicycle)
         t = np.arange(trajs.num_steps) * DT
+        refs = rollout_bicycle(jnp.stack([s0, s0]),
+                               jnp.stack([si.expert_controls, sj.expert_controls]), bicycle)
+        for n, col in ((0, "darkred"), (1, "navy")):
+            row[0].plot(refs.x[n], refs.y[n], ls="--", color=col, lw=1.0)
+            row[1].plot(t, np.degrees(np.asarray(refs.heading[n])), ls="--", color=col, lw=1.0)
+            row[2].plot(t, refs.speed[n], ls="--", color=col, lw=1.0)
         for n in range(num_steps):
             col = cmap(n / max(1, num_steps - 1))
             row[0].plot(trajs.x[n], trajs.y[n], color=col, lw=1.6)
             row[1].plot(t, np.degrees(np.asarray(trajs.heading[n])), color=col, lw=1.4)
             row[2].plot(t, trajs.speed[n], color=col, lw=1.4)
-        row[0].set_title(f"z from snippet {i} (red) to {j} (blue), context of {i}",
-                         fontsize=9)
+        row[0].set_title(f"z = enc(x_{i}) (red) -> enc(x_{j}) (blue), both with the context "
+                         f"of {i}; dashed: the two experts' controls rolled out", fontsize=9)
         row[0].set_xlabel("x (m)")
         row[0].set_ylabel("y (m)")
         row[1].set_title("heading theta (deg)", fontsize=9)
@@ -177,18 +185,24 @@ def interpolation_figure(
 
 
 def _interp_pairs(model: VAEModel, batch: Any, num: int) -> list[tuple[int, int]]:
-    """Pairs of snippets with similar speed but far-apart latents (visibly different)."""
+    """Pairs of snippets with similar speed that differ visibly: the first pair by the
+    lateral end offset of the expert (e.g. lane keeping vs a lane change), the others by
+    the distance of their latents."""
     scenes = getattr(batch, "scenes", batch)
     ctx = vae_context(scenes)
     z, _ = encode(model, jnp.asarray(scenes.expert_controls), ctx)
     z = np.asarray(z)
     speed = np.asarray(scenes.history.speed)[:, -1]
+    y_end = np.asarray(scenes.expert.y)[:, -1]
+    # Skip tracking glitches (implausible heading swings) when picking partners.
+    plausible = (np.abs(np.asarray(scenes.expert.heading)).max(-1) < np.radians(15.0)) & (
+        np.abs(y_end) < 4.0)
     pairs = []
-    for q in np.linspace(0.3, 0.8, num):
+    for n, q in enumerate(np.linspace(0.3, 0.8, num)):
         i = int(np.argsort(speed)[int(q * (len(speed) - 1))])
-        near = np.abs(speed - speed[i]) < 2.0
-        d = np.where(near, np.linalg.norm(z - z[i], axis=-1), -1.0)
-        pairs.append((i, int(np.argmax(d))))
+        near = (np.abs(speed - speed[i]) < 2.0) & plausible
+        score = np.abs(y_end - y_end[i]) if n == 0 else np.linalg.norm(z - z[i], axis=-1)
+        pairs.append((i, int(np.argmax(np.where(near, score, -1.0)))))
     return pairs
 
 
