@@ -28,6 +28,10 @@ def test_acceleration_maps_linearly_and_clips():
                                atol=1e-7)
     np.testing.assert_allclose(HW.controls_to_action(np.array([4.0, 0.0]), cfg), [1.0, 0.0])
     np.testing.assert_allclose(HW.controls_to_action(np.array([-9.0, 0.0]), cfg), [-1.0, 0.0])
+    # Braking at 0.2 m/s stops within the 0.1 s step: a = -2 m/s^2, not -8 (no reversing).
+    np.testing.assert_allclose(
+        HW.controls_to_action(np.array([-8.0, 0.0]), cfg, speed=0.2), [0.0, 0.0], atol=1e-6
+    )
 
 
 def test_steering_conversion_reproduces_our_path_curvature():
@@ -74,6 +78,20 @@ def test_clock_runs_at_policy_rate(highway):
     np.testing.assert_allclose(float(base.vehicle.position[0]) - x0, 0.1 * v0, rtol=1e-6)
     with pytest.raises(ValueError, match="multiple of policy_frequency"):
         HW.HighwayConfig(simulation_frequency=15)
+
+
+def test_max_braking_stops_without_reversing():
+    cfg = HW.HighwayConfig(env_overrides=(("vehicles_count", 1),))
+    env = HW.make_env(cfg)
+    env.reset(seed=0)
+    base = env.unwrapped
+    speeds = []
+    for _ in range(40):  # 25 m/s at -8 m/s^2 stops after ~3.1 s
+        env.step(HW.controls_to_action(np.array([-8.0, 0.0]), cfg, speed=base.vehicle.speed))
+        speeds.append(float(base.vehicle.speed))
+    assert min(speeds) >= -1e-9
+    assert speeds[-1] == pytest.approx(0.0, abs=1e-9)
+    env.close()
 
 
 def test_scene_from_env_is_valid(highway):

@@ -185,10 +185,15 @@ def make_env(config: HighwayConfig = HighwayConfig()) -> Any:
     return gymnasium.make(config.env_id, config=env_config)
 
 
-def controls_to_action(control: np.ndarray, config: HighwayConfig = HighwayConfig()) -> np.ndarray:
+def controls_to_action(
+    control: np.ndarray, config: HighwayConfig = HighwayConfig(), speed: float | None = None
+) -> np.ndarray:
     """Our control (acceleration m/s^2, steering rad of the rear-axle model) -> env action.
 
-    Acceleration maps linearly into [-1, 1] over `acceleration_range`. The steering is
+    Acceleration maps linearly into [-1, 1] over `acceleration_range`. highway-env does not
+    stop a braking car at 0 (its speed goes negative, down to -40 m/s: the car reverses),
+    while our model clamps v >= 0; with the current `speed` given, the acceleration is
+    limited to -speed / dt so that the car stops at the end of the step instead. The steering is
     converted to the environment's body-centre steering with the same path curvature:
     kappa = tan(delta) / wheelbase, beta = asin(clip(kappa * 5 / 2, -1, 1)),
     delta_env = atan(2 tan(beta)), then mapped over `steering_range`. Both clipped.
@@ -197,6 +202,8 @@ def controls_to_action(control: np.ndarray, config: HighwayConfig = HighwayConfi
       `(2,)` float32 action in [-1, 1]^2.
     """
     a, delta = float(control[0]), float(control[1])
+    if speed is not None:
+        a = max(a, -max(float(speed), 0.0) / config.dt)
     kappa = math.tan(delta) / config.bicycle.wheelbase
     beta = math.asin(max(-1.0, min(1.0, kappa * ENV_LENGTH / 2.0)))
     delta_env = math.atan(2.0 * math.tan(beta))
@@ -387,7 +394,8 @@ def run_episode(
         dec = plan_step(scene, jax.random.fold_in(key, step))
         u = np.asarray(dec.controls, np.float64)[0]
         fallbacks += int(bool(dec.is_fallback))
-        _, _, terminated, truncated, _ = env.step(controls_to_action(u, config))
+        action = controls_to_action(u, config, speed=float(base.vehicle.speed))
+        _, _, terminated, truncated, _ = env.step(action)
         steps += 1
         s = _ego_state(base.vehicle)
         new = np.array([s[0], s[1], s[2], s[3], u[0], math.tan(u[1]) / wb])
