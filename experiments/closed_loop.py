@@ -5,15 +5,18 @@
 
 Episodes: every test-split vehicle with 2 s of history and >= 2 s of log after t0 (t0 = its
 first step + H; episodes up to 6 s), taken round-robin over the files up to
-`--max-episodes`. Planners at the same sample budget: FlowPlan and sigma-VAE (when
-`--checkpoint` holds them), random polynomial Frenet, and fallback-only; every planner
-keeps the safety fallbacks in its candidate set. Writes `closed_loop.json` (config, the
-aggregate per planner and per-episode metrics), `report.md` (the table) and
-`closed_loop.png` (a strip of episodes: driven paths vs the logged path, with the actors).
+`--max-episodes`. Files sharing a map id replay the same traffic (each lacks only its own
+planning-problem vehicle), so a vehicle already taken from another file of the same map
+id (same id, t0 and start position) is skipped. Planners at the same sample budget:
+FlowPlan and sigma-VAE (when `--checkpoint` holds them), random polynomial Frenet, and
+fallback-only; every planner keeps the safety fallbacks in its candidate set. Writes
+`closed_loop.json` (config, the aggregate per planner and per-episode metrics),
+`report.md` (the table) and `closed_loop.png` (a strip of episodes: driven paths vs the
+logged path, with the actors).
 
-With `--highway-seeds K` (needs the `[sim]` extra) the same planners (except fallback-only)
-also drive highway-v0 and merge-v0 for seeds 0..K-1 (`--highway-steps` policy steps each,
-reactive IDM/MOBIL traffic): `highway_env.json` and a second table in `report.md`.
+With `--highway-seeds K` (needs the `[sim]` extra) the same planners also drive highway-v0
+and merge-v0 for seeds 0..K-1 (`--highway-steps` policy steps each, reactive IDM/MOBIL
+traffic): `highway_env.json` and a second table in `report.md`.
 `--no-replay` skips the NGSIM part.
 """
 
@@ -61,10 +64,21 @@ def select_episodes(
     if not files:
         raise ValueError(f"split {split!r} has no files in {data_dir}")
     preps, cands = [], []
+    seen: set[tuple] = set()
     for p in files:
         prep = prepare_recording(read_recording(p), config.scene)
         preps.append(prep)
-        cands.append(replay.episode_candidates(prep, config))
+        # Files of one map id replay the same traffic (each lacks only its planning-problem
+        # vehicle): keep one episode per (map id, vehicle, t0, start position).
+        keep = []
+        for vid, t0 in replay.episode_candidates(prep, config):
+            tr = prep.recording.vehicles[vid]
+            key = (prep.recording.map_id, vid, t0, round(float(tr.x[0]), 2),
+                   round(float(tr.y[0]), 2))
+            if key not in seen:
+                seen.add(key)
+                keep.append((vid, t0))
+        cands.append(keep)
     picked: list[list[tuple[int, int]]] = [[] for _ in files]
     total, depth = 0, 0
     limit = max_episodes if max_episodes else sum(len(c) for c in cands)
