@@ -99,6 +99,10 @@ class VAEConfig:
         step-to-step jitter (about half of the steering variance) that no low-dimensional
         latent can or should encode; 1.5 steps moves the rolled-out positions by 0.06 m
         (median) / 0.2 m (p95) at 2 s on the val split. See `smooth_controls`.
+      init_log_std: offset added to the encoder's log-std output, so the posterior starts
+        narrow (std ~ 0.05). With 0 (std 1 at init) the KL term wins early and the latent
+        collapses on NGSIM (D = 16, 32 kept KL = 0 after 40 epochs, D = 5 reached 0.49 m
+        median error at 2 s); with -3, D = 16 reaches 0.46 m and D = 5 0.40 m.
       min_accel, max_accel, max_steer: control bounds (m/s^2, m/s^2, rad) of the decoder's
         tanh squash; the defaults are `dynamics.BicycleConfig()`'s (`from_bicycle`).
     """
@@ -111,6 +115,7 @@ class VAEConfig:
     history: int = HISTORY_STEPS
     bn_momentum: float = 0.9
     smoothing_steps: float = 1.5
+    init_log_std: float = -3.0
     min_accel: float = BicycleConfig().min_accel
     max_accel: float = BicycleConfig().max_accel
     max_steer: float = BicycleConfig().max_steer
@@ -294,7 +299,7 @@ class _Encoder(nn.Module):
         h = nn.relu(nn.Dense(cfg.hidden)(h))
         out = nn.Dense(2 * cfg.latent_dim)(h)
         mean, log_std = jnp.split(out, 2, axis=-1)
-        return mean, _soft_clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+        return mean, _soft_clip(log_std + cfg.init_log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
 class _Decoder(nn.Module):

@@ -84,6 +84,7 @@ class VAETrainConfig:
     kernel_size: int = VAEConfig().kernel_size
     hidden: int = VAEConfig().hidden
     smoothing_steps: float = VAEConfig().smoothing_steps
+    init_log_std: float = VAEConfig().init_log_std
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
     keep_checkpoints: int = 3
@@ -97,6 +98,7 @@ class VAETrainConfig:
             kernel_size=self.kernel_size,
             hidden=self.hidden,
             smoothing_steps=self.smoothing_steps,
+            init_log_std=self.init_log_std,
         )
 
     def to_dict(self) -> dict[str, Any]:
