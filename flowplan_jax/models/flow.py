@@ -250,7 +250,7 @@ def dsf_transform(
     log_w = jax.nn.log_softmax(w_logits, axis=-1)
     u = a * x[..., None] + b
     ls_pos = _log_sigmoid(u)
-    ls_neg = _log_sigmoid(-u)
+    ls_neg = ls_pos - u  # log sigmoid(-u) = log sigmoid(u) - u: one softplus fewer per term
     log_s = jax.nn.logsumexp(log_w + ls_pos, axis=-1)  # log s
     log_1ms = jax.nn.logsumexp(log_w + ls_neg, axis=-1)  # log (1 - s)
     log_ds = jax.nn.logsumexp(log_w + jnp.log(a) + ls_pos + ls_neg, axis=-1)  # log ds/dx
