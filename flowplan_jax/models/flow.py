@@ -218,12 +218,14 @@ def conditioner(layer_params: Params, x: jax.Array, context: jax.Array, config: 
     autoregressive structure holds for any parameter values.
     """
     masks = _layer_masks(config)
-    h = jnp.concatenate([x, context], axis=-1)
     n = config.num_hidden_layers
-    for i in range(n + 1):
+    w0 = layer_params["w0"] * masks[0]
+    # The context half of the first layer does not depend on x, so under vmap over samples
+    # it is computed once per scene rather than once per sample.
+    h = x @ w0[: config.dim] + context @ w0[config.dim :] + layer_params["b0"]
+    for i in range(1, n + 1):
+        h = jax.nn.elu(h)
         h = h @ (layer_params[f"w{i}"] * masks[i]) + layer_params[f"b{i}"]
-        if i < n:
-            h = jax.nn.elu(h)
     k = config.num_components
     out = h.reshape(config.dim, 3 * k)
     return out[:, :k], out[:, k : 2 * k], out[:, 2 * k :]
