@@ -134,3 +134,39 @@ def test_config_errors_are_clear():
         PlannerConfig(sampler="frenet_grid", cem=CEMConfig(iterations=2))
     with pytest.raises(ValueError, match="needs trained SamplerParams"):
         plan(None, make_scene(), jax.random.key(0), PlannerConfig(sampler="flowplan"))
+
+
+@pytest.fixture(scope="module")
+def real_scenes(data_dir):
+    from flowplan_jax.data.dataset import DatasetConfig, load_dataset
+
+    test = load_dataset(data_dir, DatasetConfig(max_files=6), progress=False).test
+    return jax.tree_util.tree_map(lambda a: a[:2], test.scenes)
+
+
+@pytest.mark.parametrize("objective", ["cost", "density"])
+def test_cem_lowers_its_objective_on_real_scenes(real_scenes, objective):
+    from flowplan_jax.cem import CEMConfig, run_cem
+    from flowplan_jax.checkpoints import init_planner_params
+    from flowplan_jax.dynamics import initial_state_from, rollout_bicycle
+    from flowplan_jax.samplers import learned
+
+    scene0 = jax.tree_util.tree_map(lambda a: a[0], real_scenes)
+    params = init_planner_params(scene0, key=jax.random.key(0), flow_config={"hidden": 32})
+    cem = CEMConfig(iterations=4, num_samples=32, num_elites=4)
+
+    def curve(scene, key):
+        ops = learned.latent_ops("flowplan", params, scene, PlannerConfig().bicycle)
+
+        def cost(z):
+            state = initial_state_from(scene.history, -1)
+            trajs = rollout_bicycle(jnp.broadcast_to(state, (z.shape[0], 6)), ops.decode(z))
+            return batched_planner_cost(trajs, scene)[0]
+
+        fn = cost if objective == "cost" else (lambda z: -ops.log_prob(z))
+        return run_cem(fn, jnp.zeros(ops.dim), jnp.ones(ops.dim), cem, key=key).mean_objective
+
+    keys = jax.random.split(jax.random.key(1), 2)
+    curves = np.asarray(jax.jit(jax.vmap(curve))(real_scenes, keys))
+    assert curves.shape == (2, 4)
+    assert np.all(curves[:, -1] < curves[:, 0]), curves
