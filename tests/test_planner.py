@@ -83,8 +83,14 @@ def test_vmap_over_scenes_matches_per_scene_calls(scene):
     for i, s in enumerate([scene, other]):
         single = plan_jit(None, s, keys[i], cfg)
         np.testing.assert_allclose(float(out.cost[i]), float(single.cost), rtol=1e-5, atol=1e-5)
+        assert int(out.index[i]) == int(single.index)
         np.testing.assert_allclose(
-            np.asarray(out.controls[i]), np.asarray(single.controls), atol=1e-5
+            np.asarray(out.trajectory.xy[i]), np.asarray(single.trajectory.xy), atol=1e-4
+        )
+        # Frenet controls come from the iterative (Levenberg-Marquardt) inverse, whose float32
+        # iterates depend on the reduction order that batching changes: ~1e-4 apart.
+        np.testing.assert_allclose(
+            np.asarray(out.controls[i]), np.asarray(single.controls), atol=2e-3
         )
 
 
