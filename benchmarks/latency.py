@@ -74,7 +74,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batches", type=str, default=",".join(map(str, BATCHES)))
     parser.add_argument("--samplers", type=str, default=",".join(SAMPLERS))
     parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--flow-layers", type=int, default=None,
+                        help="random-weight flows with this many DSF layers")
+    parser.add_argument("--flow-hidden", type=int, default=None,
+                        help="random-weight flows with this conditioner width")
     args = parser.parse_args(argv)
+    flow_config = {}
+    if args.flow_layers is not None:
+        flow_config["num_layers"] = args.flow_layers
+    if args.flow_hidden is not None:
+        flow_config["hidden"] = args.flow_hidden
     ns = tuple(int(v) for v in args.ns.split(","))
     batches = tuple(int(v) for v in args.batches.split(","))
     samplers = tuple(args.samplers.split(","))
@@ -91,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             example = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), scenes)
         params = load_planner_params(args.checkpoint, example)
     else:
-        params = init_planner_params(example, key=jax.random.key(0))
+        params = init_planner_params(example, key=jax.random.key(0), flow_config=flow_config)
 
     matmul = measure_matmul_gflops()
     rows = []
@@ -113,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         "matmul_gflops": matmul,
         "device": device_info(),
         "weights": "trained" if args.checkpoint else "random",
+        "flow_config_overrides": flow_config,
         "config": dataclasses.asdict(PlannerConfig()) | {"samplers": samplers},
     }
     print(f"matmul: {matmul:.1f} GFLOP/s")
