@@ -5,9 +5,11 @@
 For N in {64, 256, 1024, 4096} samples, one scene and a batch of 32 scenes, after warm-up:
 median milliseconds per call, the FLOPs per call from XLA's cost analysis, the achieved
 GFLOP/s and this machine's float32 matmul GFLOP/s measured in the same run (the ceiling a
-dense workload could reach here). Random weights cost the same FLOPs as trained ones, so no
-checkpoint is needed; `--checkpoint` uses trained weights and the first test scene of the
-data instead of a synthetic scene.
+dense workload could reach here). XLA's cost analysis counts the body of a loop once, not
+once per trip, so for the scanned parts (the flow's layers, the bicycle rollout, the
+fallbacks) `gflop_per_call` is a lower bound and `achieved_gflops` with it. Random weights
+cost the same FLOPs as trained ones, so no checkpoint is needed; `--checkpoint` uses
+trained weights and the first test scene of the data instead of a synthetic scene.
 """
 
 from __future__ import annotations
@@ -123,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         "device": device_info(),
         "weights": "trained" if args.checkpoint else "random",
         "flow_config_overrides": flow_config,
+        "flops_note": "XLA cost analysis counts each loop body once: a lower bound for scans",
         "config": dataclasses.asdict(PlannerConfig()) | {"samplers": samplers},
     }
     print(f"matmul: {matmul:.1f} GFLOP/s")
