@@ -583,6 +583,20 @@ def _to_ego(x: np.ndarray, y: np.ndarray, origin: tuple[float, float], theta0: f
     return c * dx + s * dy, -s * dx + c * dy
 
 
+def track_at(rec: Recording, vehicle_id: int, t0: int) -> tuple[Any, int]:
+    """The track of `vehicle_id` and the index of global step `t0` in it.
+
+    Raises `SceneError` naming the file when the vehicle or the step is missing.
+    """
+    if vehicle_id not in rec.vehicles:
+        raise SceneError(f"{rec.path}: no dynamicObstacle with id {vehicle_id}")
+    track = rec.vehicles[vehicle_id]
+    where = np.flatnonzero(track.time == t0)
+    if where.size == 0:
+        raise SceneError(f"{rec.path}: vehicle {vehicle_id} is not recorded at step {t0}")
+    return track, int(where[0])
+
+
 def raw_scene(prep: PreparedRecording, vehicle_id: int, t0: int) -> tuple[dict, dict]:
     """Host part of a scene: every `Scene` array except controls and predictions.
 
@@ -597,13 +611,7 @@ def raw_scene(prep: PreparedRecording, vehicle_id: int, t0: int) -> tuple[dict, 
     """
     cfg = prep.config
     rec = prep.recording
-    if vehicle_id not in rec.vehicles:
-        raise SceneError(f"{rec.path}: no dynamicObstacle with id {vehicle_id}")
-    track = rec.vehicles[vehicle_id]
-    where = np.flatnonzero(track.time == t0)
-    if where.size == 0:
-        raise SceneError(f"{rec.path}: vehicle {vehicle_id} is not recorded at step {t0}")
-    k0 = int(where[0])
+    track, k0 = track_at(rec, vehicle_id, t0)
     h, horizon = cfg.history_steps, cfg.horizon_steps
     lo, hi = k0 - h, k0 + horizon
     if lo < 0 or hi >= track.num_steps or np.any(np.diff(track.time[lo : hi + 1]) != 1):

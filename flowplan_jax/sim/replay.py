@@ -241,13 +241,7 @@ def episode_candidates(
 def _raw_episode(prep: PreparedRecording, vehicle_id: int, t0: int, config: SimConfig):
     scfg = config.scene
     rec = prep.recording
-    if vehicle_id not in rec.vehicles:
-        raise SceneError(f"{rec.path}: no dynamicObstacle with id {vehicle_id}")
-    track = rec.vehicles[vehicle_id]
-    where = np.flatnonzero(track.time == t0)
-    if where.size == 0:
-        raise SceneError(f"{rec.path}: vehicle {vehicle_id} is not recorded at step {t0}")
-    k0 = int(where[0])
+    track, k0 = scenes_lib.track_at(rec, vehicle_id, t0)
     h, horizon, num_s = scfg.history_steps, scfg.horizon_steps, config.max_steps
     lo = k0 - h
     if lo < 0 or np.any(np.diff(track.time[lo : k0 + 1]) != 1):
