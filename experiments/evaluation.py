@@ -257,7 +257,7 @@ def partition_estimates(
 
     out = {}
     for sampler in samplers:
-        if getattr(params, sampler if sampler != "vae" else "vae", None) is None:
+        if getattr(params, sampler, None) is None:
             continue
 
         def one(scene: Scene, k: jax.Array, sampler=sampler):

@@ -46,7 +46,9 @@ class PlannerConfig:
       sampler: one of `SAMPLERS`. "frenet_grid" ignores `num_samples` (the grid size is
         fixed by `frenet`); "fallback" plans with the safety fallbacks alone.
       num_samples: N initial samples.
-      cem: CEM settings (`cem.iterations = 0` disables it); latent samplers only.
+      cem: CEM settings (`cem.iterations = 0` disables it); latent samplers only. CEM starts
+        from the Gaussian fitted to the elites of the N initial samples; all its samples and
+        its final mean join the candidates.
       cem_objective: "cost" (planner cost of the decoded sample) or "density" (minus the
         sampler's log-density; the paper's "CEM on flow density" experiment).
       refine: gradient-refinement settings (`refine.steps = 0` disables it).
