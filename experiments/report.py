@@ -71,6 +71,21 @@ def figures(results: dict[str, Any], folder: Path) -> dict[str, str]:
                 ax.plot(curve["n"], curve["cost"], "s", ms=8, label=label)
             else:
                 ax.plot(curve["n"], curve["cost"], "o-", label=label)
+        # A single random sample can be absurd (N = 1 Frenet); keep the axis on the bulk and
+        # mark what lies above it instead of letting one point flatten every curve.
+        bulk = [c for curve in bon.values() for n, c in zip(curve["n"], curve["cost"], strict=True)
+                if n >= 4 and c is not None]
+        if bulk:
+            lo, hi = min(bulk), max(bulk)
+            top = hi + 0.15 * (hi - lo + 1e-6)
+            ax.set_ylim(lo - 0.05 * (hi - lo + 1e-6), top)
+            off = [f"{SAMPLER_LABELS.get(s, s)} N={n}: {c:.0f}"
+                   for s, curve in bon.items()
+                   for n, c in zip(curve["n"], curve["cost"], strict=True)
+                   if c is not None and c > top]
+            if off:
+                ax.text(0.98, 0.97, "off scale: " + "; ".join(off), transform=ax.transAxes,
+                        ha="right", va="top", fontsize=7)
         ax.set_xscale("log", base=2)
         ax.set_xlabel("number of samples N")
         ax.set_ylabel("mean best-of-N planner cost")
