@@ -53,6 +53,18 @@ def _fmt(x: Any, digits: int = 2) -> str:
     return str(x)
 
 
+def _finish(fig: Any, ax: Any, path: Path, *, legend: bool) -> None:
+    """Grid, optional legend, tight layout, save as PNG, close."""
+    import matplotlib.pyplot as plt
+
+    ax.grid(alpha=0.3)
+    if legend:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def figures(results: dict[str, Any], folder: Path) -> dict[str, str]:
     """Draw the report's figures from `results`; returns {name: file name}."""
     import matplotlib
@@ -90,11 +102,7 @@ def figures(results: dict[str, Any], folder: Path) -> dict[str, str]:
         ax.set_xlabel("number of samples N")
         ax.set_ylabel("mean best-of-N planner cost")
         ax.set_title("(a) best-of-N planner cost")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(folder / "best_of_n.png", dpi=120)
-        plt.close(fig)
+        _finish(fig, ax, folder / "best_of_n.png", legend=True)
         made["best_of_n"] = "best_of_n.png"
     cem = results.get("cem_density")
     if cem:
@@ -106,10 +114,7 @@ def figures(results: dict[str, Any], folder: Path) -> dict[str, str]:
         ax2.plot(cem["iteration"], cem["mean_log_density"], "s--", color="C1")
         ax2.set_ylabel("mean log q of the CEM set", color="C1")
         ax.set_title("(b) CEM on flow density")
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(folder / "cem_density.png", dpi=120)
-        plt.close(fig)
+        _finish(fig, ax, folder / "cem_density.png", legend=False)
         made["cem_density"] = "cem_density.png"
     cc = results.get("cem_cost")
     if cc and "flowplan" in bon:
@@ -122,11 +127,7 @@ def figures(results: dict[str, Any], folder: Path) -> dict[str, str]:
         ax.set_xlabel("total samples costed")
         ax.set_ylabel("mean best planner cost")
         ax.set_title("CEM refinement on the planner cost")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(folder / "cem_cost.png", dpi=120)
-        plt.close(fig)
+        _finish(fig, ax, folder / "cem_cost.png", legend=True)
         made["cem_cost"] = "cem_cost.png"
     sweep = results.get("latent_sweep")
     if sweep and sweep.get("latent_dim"):
@@ -138,11 +139,7 @@ def figures(results: dict[str, Any], folder: Path) -> dict[str, str]:
         ax.set_xlabel("latent size D")
         ax.set_ylabel("average plan cost")
         ax.set_title("latent size sweep")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(folder / "latent_sweep.png", dpi=120)
-        plt.close(fig)
+        _finish(fig, ax, folder / "latent_sweep.png", legend=True)
         made["latent_sweep"] = "latent_sweep.png"
     return made
 

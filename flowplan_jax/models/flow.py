@@ -60,6 +60,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flowplan_jax.models.arrays import load_tree, save_tree
 from flowplan_jax.models.encoder import EncoderConfig, encode_scene, init_encoder
 from flowplan_jax.types import Scene
 
@@ -524,10 +525,8 @@ def save_flow_model(model: ConditionalFlowModel, directory: str | Path) -> Path:
     """Write `model` to `directory` (`flow_arrays.npz` + `flow_config.json`)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    tree = {"flow": model.flow_params, "encoder": model.encoder_params}
-    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    np.savez(directory / "flow_arrays.npz",
-             **{jax.tree_util.keystr(p): np.asarray(v) for p, v in flat})
+    save_tree({"flow": model.flow_params, "encoder": model.encoder_params},
+              directory / "flow_arrays.npz")
     meta = {"flow_config": dataclasses.asdict(model.flow_config),
             "encoder_config": dataclasses.asdict(model.encoder_config),
             "direction": model.direction}
@@ -550,13 +549,5 @@ def load_flow_model(directory: str | Path, example_scene: Scene) -> ConditionalF
     ecfg = EncoderConfig(**meta["encoder_config"])
     template = {"flow": init_flow_params(fcfg, jax.random.key(0)),
                 "encoder": init_encoder(ecfg, example_scene, key=jax.random.key(0))}
-    flat, treedef = jax.tree_util.tree_flatten_with_path(template)
-    with np.load(arr_path) as data:
-        vals = []
-        for p, v in flat:
-            k = jax.tree_util.keystr(p)
-            if k not in data or data[k].shape != np.shape(v):
-                raise ValueError(f"load_flow_model: {arr_path} lacks {k} with shape {np.shape(v)}")
-            vals.append(jnp.asarray(data[k], jnp.float32))
-    tree = jax.tree_util.tree_unflatten(treedef, vals)
+    tree = load_tree(arr_path, template, "load_flow_model")
     return ConditionalFlowModel(tree["flow"], tree["encoder"], fcfg, ecfg, meta["direction"])

@@ -54,6 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from flowplan_jax.dynamics import BicycleConfig
+from flowplan_jax.models.arrays import load_tree, save_tree
 from flowplan_jax.types import HISTORY_STEPS, HORIZON_STEPS, Scene
 
 __all__ = [
@@ -505,9 +506,7 @@ def save_vae(model: VAEModel, directory: str | Path) -> Path:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     leaves = {"params": model.params, "batch_stats": model.batch_stats, "norm": model.norm}
-    flat, _ = jax.tree_util.tree_flatten_with_path(leaves)
-    arrays = {jax.tree_util.keystr(p): np.asarray(v) for p, v in flat}
-    np.savez(directory / "vae_arrays.npz", **arrays)
+    save_tree(leaves, directory / "vae_arrays.npz")
     (directory / "vae_config.json").write_text(json.dumps(model.config.to_dict(), indent=1))
     return directory
 
@@ -524,13 +523,5 @@ def load_vae(directory: str | Path) -> VAEModel:
     template = jax.eval_shape(lambda k: init_vae(config, norm0, key=k), jax.random.PRNGKey(0))
     target = {"params": template.params, "batch_stats": template.batch_stats,
               "norm": template.norm}
-    flat, treedef = jax.tree_util.tree_flatten_with_path(target)
-    with np.load(arr_path) as data:
-        vals = []
-        for p, v in flat:
-            k = jax.tree_util.keystr(p)
-            if k not in data or data[k].shape != np.shape(v):
-                raise ValueError(f"load_vae: {arr_path} lacks {k} with shape {np.shape(v)}")
-            vals.append(jnp.asarray(data[k], dtype=jnp.float32))
-    tree = jax.tree_util.tree_unflatten(treedef, vals)
+    tree = load_tree(arr_path, target, "load_vae")
     return VAEModel(tree["params"], tree["batch_stats"], tree["norm"], config)
