@@ -12,19 +12,42 @@ A run folder (written by `python -m experiments.run`) holds one sub-folder per m
 `load_planner_params(RUN, example_scene)` reads whichever of them exist into a
 `samplers.learned.SamplerParams`; a sampler whose model is missing fails in `plan()` with a
 message naming the missing field.
+
+Writes are atomic: the trainers write each `model/` folder into a temporary sibling and
+rename it into place (`save_model_dir`), the arrays themselves go through a temporary file
+and `os.replace` (`models.arrays.save_tree`), and orbax writes every epoch checkpoint into a
+`<step>.orbax-checkpoint-tmp-*` folder that it renames when the step is complete (a folder
+left behind by an interruption is ignored on resume). A model folder that is missing,
+truncated or does not fit raises `ModelFileError` (a `ValueError`) naming the file and the
+command that retrains it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
 
 from flowplan_jax.models import flow as flow_lib
 from flowplan_jax.models import vae as vae_lib
+from flowplan_jax.models.arrays import RETRAIN_HINT, ModelFileError
+from flowplan_jax.paths import atomic_replace_dir
 from flowplan_jax.samplers.learned import SamplerParams
 from flowplan_jax.types import Scene
+
+__all__ = [
+    "MODEL_DIRS",
+    "ModelFileError",
+    "init_planner_params",
+    "load_model",
+    "load_planner_params",
+    "model_dir",
+    "save_model_dir",
+    "saved_models",
+]
 
 MODEL_DIRS = {"vae": "vae", "flowplan": "flowplan", "naf": "naf", "il": "il"}
 
@@ -63,11 +86,40 @@ def load_planner_params(run_dir: str | Path, example_scene: Scene) -> SamplerPar
     kwargs = {}
     for name in present:
         path = model_dir(run_dir, name)
-        if name == "vae":
-            kwargs[name] = vae_lib.load_vae(path)
-        else:
-            kwargs[name] = flow_lib.load_flow_model(path, example_scene)
+        kwargs[name] = load_model(path, None if name == "vae" else example_scene)
     return SamplerParams(**kwargs)
+
+
+def save_model_dir(save: Callable[[Path], Any], directory: str | Path) -> Path:
+    """Write a model folder atomically: `save(tmp)` (e.g. `lambda d: save_vae(model, d)`)
+    fills a temporary sibling that then replaces `directory` (`paths.atomic_replace_dir`)."""
+    return atomic_replace_dir(save, directory)
+
+
+def load_model(directory: str | Path, example_scene: Scene | None = None) -> Any:
+    """`load_vae(directory)` (`example_scene` None) or `load_flow_model(directory,
+    example_scene)`, every failure as a `ModelFileError` naming the folder's file."""
+    directory = Path(directory)
+    vae = example_scene is None
+    cfg = directory / ("vae_config.json" if vae else "flow_config.json")
+    who = "load_vae" if vae else "load_flow_model"
+    try:
+        if vae:
+            return vae_lib.load_vae(directory)
+        return flow_lib.load_flow_model(directory, example_scene)
+    except ModelFileError:
+        raise
+    except FileNotFoundError as err:
+        raise ModelFileError(err.filename or cfg, f"{who}: no such model file") from err
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+        # A truncated / foreign JSON config (JSONDecodeError, unknown or missing fields)
+        # or a missing file reported by the model's own loader.
+        text = " ".join(str(err).split())
+        where = cfg if str(directory) not in text else directory
+        raise ModelFileError(
+            where, f"{who}: does not hold a readable model ({type(err).__name__}: {text})",
+            RETRAIN_HINT,
+        ) from err
 
 
 def init_planner_params(

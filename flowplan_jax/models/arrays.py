@@ -3,10 +3,19 @@
 Shared by the saved models (`vae.save_vae` / `load_vae`, `flow.save_flow_model` /
 `load_flow_model`): a file is read back into a template of the expected structure and
 shapes, so a missing or reshaped array is an error naming the file and the key.
+
+Writes are atomic (`paths.atomic_write_bytes`: unique temporary file + `os.replace`), so
+an interrupted save leaves the previous file or none, never a truncated one. Every failure
+to read a model file (missing, truncated, not an npz, a missing / mis-shaped array, a
+non-finite weight, an unreadable JSON config) is a `ModelFileError` naming the file and
+what to do.
 """
 
 from __future__ import annotations
 
+import io
+import json
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -14,25 +23,78 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flowplan_jax.paths import atomic_write_bytes
+
+__all__ = ["RETRAIN_HINT", "ModelFileError", "load_json", "load_tree", "save_tree"]
+
+RETRAIN_HINT = (
+    "retrain it: delete the model folder and rerun the command that wrote it "
+    "(`python -m experiments.run --out RUN` retrains the missing models of a run; "
+    "`python -m flowplan_jax.train.vae|flow --out DIR` a single one)"
+)
+
+
+class ModelFileError(ValueError):
+    """A model file is missing, truncated or does not match the model it should hold.
+
+    The message names the file, what is wrong with it and how to get a good one.
+    """
+
+    def __init__(self, path: str | Path, what: str, hint: str = RETRAIN_HINT):
+        self.path = Path(path)
+        super().__init__(f"{path}: {what}; {hint}")
+
 
 def save_tree(tree: Any, path: str | Path) -> None:
-    """Write every leaf of `tree` to the `.npz` file `path`."""
+    """Write every leaf of `tree` to the `.npz` file `path` (atomically)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    np.savez(path, **{jax.tree_util.keystr(p): np.asarray(v) for p, v in flat})
+    buf = io.BytesIO()
+    np.savez(buf, **{jax.tree_util.keystr(p): np.asarray(v) for p, v in flat})
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_tree(path: str | Path, template: Any, who: str) -> Any:
     """Read `path` into the structure of `template` (arrays or ShapeDtypeStructs), float32.
 
-    Raises ValueError("{who}: {path} lacks {key} with shape ...") for a missing or
-    mis-shaped array.
+    Raises ModelFileError("{path}: {who}: ...") for a missing, truncated or unreadable file
+    and for a missing, mis-shaped or non-finite array.
     """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(path, f"{who}: no such model file")
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
-    with np.load(path) as data:
-        vals = []
-        for p, v in flat:
-            k = jax.tree_util.keystr(p)
-            if k not in data or data[k].shape != np.shape(v):
-                raise ValueError(f"{who}: {path} lacks {k} with shape {np.shape(v)}")
-            vals.append(jnp.asarray(data[k], jnp.float32))
+    vals = []
+    try:
+        with np.load(path) as data:
+            for p, v in flat:
+                k = jax.tree_util.keystr(p)
+                if k not in data.files:
+                    raise ModelFileError(path, f"{who}: lacks array {k} (shape {np.shape(v)})")
+                arr = data[k]
+                if arr.shape != np.shape(v):
+                    raise ModelFileError(
+                        path, f"{who}: array {k} has shape {arr.shape}, expected {np.shape(v)}"
+                        " (written by a model of another size?)"
+                    )
+                if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+                    raise ModelFileError(path, f"{who}: array {k} holds NaN or inf")
+                vals.append(jnp.asarray(arr, jnp.float32))
+    except ModelFileError:
+        raise
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile, KeyError) as err:
+        raise ModelFileError(
+            path, f"{who}: cannot be read, truncated or not an .npz ({type(err).__name__}: "
+            f"{err})"
+        ) from err
     return jax.tree_util.tree_unflatten(treedef, vals)
+
+
+def load_json(path: str | Path, who: str) -> Any:
+    """`json.loads` of a model's config file; ModelFileError when missing or unreadable."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ModelFileError(path, f"{who}: no such model file") from None
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ModelFileError(path, f"{who}: cannot be read, truncated or not JSON ({err})") from err

@@ -61,6 +61,7 @@ from flowplan_jax.metrics import best_of_n_curve
 from flowplan_jax.models import flow as flow_lib
 from flowplan_jax.models import vae as vae_lib
 from flowplan_jax.models.encoder import EncoderConfig, init_encoder
+from flowplan_jax.paths import atomic_replace_dir, atomic_write_json
 from flowplan_jax.samplers import learned
 from flowplan_jax.train.common import (
     LoopConfig,
@@ -341,8 +342,9 @@ def train_flow(
         stop_after_epoch=stop_after_epoch, desc=f"flow {config.variant}",
     )
     model = jax.device_get(build_model(state.params, config, dim))
-    flow_lib.save_flow_model(model, out_dir / "model")
-    (out_dir / "train_config.json").write_text(json.dumps(config.to_dict(), indent=1))
+    # The whole model folder at once: an interrupted save leaves the old folder or none.
+    atomic_replace_dir(lambda d: flow_lib.save_flow_model(model, d), out_dir / "model")
+    atomic_write_json(out_dir / "train_config.json", config.to_dict())
     return model, history
 
 

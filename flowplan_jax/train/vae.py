@@ -41,6 +41,7 @@ from flowplan_jax.models.vae import (
     smooth_controls,
     vae_context,
 )
+from flowplan_jax.paths import atomic_replace_dir
 from flowplan_jax.train.common import (
     LoopConfig,
     OptimizerConfig,
@@ -261,7 +262,8 @@ def train_vae(
         stop_after_epoch=stop_after_epoch, desc=f"vae D={config.latent_dim}",
     )
     model = jax.device_get(to_model(state))
-    save_vae(model, out_dir / "model")
+    # The whole model folder at once: an interrupted save leaves the old folder or none.
+    atomic_replace_dir(lambda d: save_vae(model, d), out_dir / "model")
     return model, history
 
 
