@@ -76,7 +76,7 @@ def benchmark_scene(seed: int = 0) -> Scene:
     expert = Trajectory(x=(12.0 * np.arange(t + 1) * 0.1).astype(np.float32), y=zeros(t + 1),
                         heading=zeros(t + 1), speed=np.full(t + 1, 12.0, np.float32),
                         acceleration=zeros(t + 1), curvature=zeros(t + 1))
-    scene = Scene(
+    scene = Scene.from_fields(
         history=hist, history_controls=np.zeros((h, 2), np.float32),
         ego_size=np.array([EGO_LENGTH, EGO_WIDTH], np.float32),
         centerline=centerline, centerline_mask=cmask,

@@ -69,7 +69,7 @@ def make_scene(
         acceleration=np.zeros(t + 1, np.float32),
         curvature=np.zeros(t + 1, np.float32),
     )
-    return Scene(
+    return Scene.from_fields(
         history=hist,
         history_controls=np.zeros((HISTORY_STEPS, 2), np.float32),
         ego_size=np.array([4.8, 1.9], np.float32),

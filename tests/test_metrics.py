@@ -42,7 +42,7 @@ def make_scene(actors=(), centerline=None) -> Scene:
         fut[i], size[i], amask[i] = f, s, valid
         fmask[i] = (np.ones(T, bool) if m is None else m) & valid
         probs[i] = 1.0 / K if valid else 0.0
-    scene = Scene(
+    scene = Scene.from_fields(
         history=zeros,
         history_controls=np.zeros((H, 2), np.float32),
         ego_size=np.array([4.8, 1.9], np.float32),

@@ -41,7 +41,7 @@ def make_scene(current=(0, 0, 0, 10.0, 0, 0), centerline=None) -> Scene:
     if centerline is None:
         centerline = np.stack([np.linspace(-20, 100, P), np.zeros(P)], -1)
     zeros_t = Trajectory.from_stacked(np.zeros((T + 1, 6), np.float32))
-    scene = Scene(
+    scene = Scene.from_fields(
         history=Trajectory.from_stacked(hist),
         history_controls=np.zeros((H, 2), np.float32),
         ego_size=np.array([4.8, 1.9], np.float32),

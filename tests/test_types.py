@@ -16,7 +16,8 @@ def test_valid_scene_passes_and_is_a_pytree():
     scene = make_scene()
     scene.validate()
     leaves = jax.tree_util.tree_leaves(scene)
-    assert len(leaves) == 12 + 2 * 6
+    # 12 observation + 3 label arrays beside the two trajectories (6 fields each)
+    assert len(leaves) == 15 + 2 * 6
     doubled = jax.tree_util.tree_map(lambda x: x, scene)
     doubled.validate()
     make_scene(num_actors=0).validate()
@@ -31,10 +32,13 @@ def test_valid_scene_passes_and_is_a_pytree():
         ("predictions", np.zeros((16, 3, 20, 2), np.float32), "Scene.predictions"),
         ("ego_size", np.array([0.0, 1.9], np.float32), "Scene.ego_size"),
         ("centerline_mask", np.ones(64, np.float32), "Scene.centerline_mask"),
+        ("side_lanes", np.zeros((3, 64, 2), np.float32), "Scene.side_lanes"),
+        ("side_lanes_mask", np.ones((2, 64, 1), bool), "Scene.side_lanes_mask"),
+        ("speed_limit", np.float32(-1.0), "Scene.speed_limit"),
     ],
 )
 def test_wrong_shapes_and_dtypes_name_the_field(field, value, match):
-    scene = dataclasses.replace(make_scene(), **{field: value})
+    scene = make_scene().replace(**{field: value})
     with pytest.raises(ValueError, match=match):
         scene.validate()
 
@@ -44,12 +48,12 @@ def test_non_finite_value_names_field_and_index():
     bad = scene.actor_state.copy()
     bad[1, 2] = np.nan
     with pytest.raises(ValueError, match=r"Scene.actor_state: non-finite value at index \(1, 2\)"):
-        dataclasses.replace(scene, actor_state=bad).validate()
+        scene.replace(actor_state=bad).validate()
     traj = scene.expert
     speed = traj.speed.copy()
     speed[3] = np.inf
     with pytest.raises(ValueError, match="Scene.expert.speed"):
-        dataclasses.replace(scene, expert=dataclasses.replace(traj, speed=speed)).validate()
+        scene.replace(expert=dataclasses.replace(traj, speed=speed)).validate()
 
 
 def test_masks_must_match_the_data():
@@ -57,23 +61,23 @@ def test_masks_must_match_the_data():
     probs = scene.prediction_probs.copy()
     probs[5] = 1.0 / 3  # padded actor with probability mass
     with pytest.raises(ValueError, match="padded actor"):
-        dataclasses.replace(scene, prediction_probs=probs).validate()
+        scene.replace(prediction_probs=probs).validate()
     probs = scene.prediction_probs.copy()
     probs[0] = 0.1  # valid actor whose modes do not sum to 1
     with pytest.raises(ValueError, match="sum to 1"):
-        dataclasses.replace(scene, prediction_probs=probs).validate()
+        scene.replace(prediction_probs=probs).validate()
     fmask = scene.actor_future_mask.copy()
     fmask[7, 0] = True
     with pytest.raises(ValueError, match="actor_future_mask"):
-        dataclasses.replace(scene, actor_future_mask=fmask).validate()
+        scene.replace(actor_future_mask=fmask).validate()
     cmask = scene.centerline_mask.copy()
     cmask[10] = False  # a hole, not a prefix
     with pytest.raises(ValueError, match="prefix"):
-        dataclasses.replace(scene, centerline_mask=cmask).validate()
+        scene.replace(centerline_mask=cmask).validate()
     sizes = scene.actor_size.copy()
     sizes[1] = 0.0
     with pytest.raises(ValueError, match="actor_size"):
-        dataclasses.replace(scene, actor_size=sizes).validate()
+        scene.replace(actor_size=sizes).validate()
 
 
 def test_trajectory_stack_round_trip_and_indexing():
@@ -85,3 +89,25 @@ def test_trajectory_stack_round_trip_and_indexing():
     assert traj.batch_shape == (3,)
     with pytest.raises(ValueError, match="expected 20 steps"):
         traj.validate(num_steps=20)
+
+
+def test_observation_and_labels_are_separate_and_forwarded():
+    scene = make_scene(num_actors=2)
+    obs_leaves = jax.tree_util.tree_leaves(scene.observation)
+    label_leaves = jax.tree_util.tree_leaves(scene.labels)
+    assert len(obs_leaves) == 12 + 6 and len(label_leaves) == 3 + 6
+    assert scene.centerline is scene.observation.centerline
+    assert scene.expert is scene.labels.expert
+    moved = scene.replace(actor_future=scene.actor_future + 1.0)
+    assert moved.observation is scene.observation  # a label edit leaves the observation
+    with pytest.raises(ValueError, match="unknown fields"):
+        scene.replace(centreline=scene.centerline)
+    assert scene.lanes.shape == (3, 64, 2) and scene.lanes_mask.shape == (3, 64)
+
+
+def test_side_lane_with_one_point_is_rejected():
+    scene = make_scene()
+    smask = np.zeros((2, 64), bool)
+    smask[1, 0] = True
+    with pytest.raises(ValueError, match=r"side_lanes_mask\[1\] \(right\)"):
+        scene.replace(side_lanes_mask=smask).validate()

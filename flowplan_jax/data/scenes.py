@@ -54,6 +54,7 @@ from flowplan_jax.types import (
     HORIZON_STEPS,
     MAX_ACTORS,
     NUM_CENTERLINE_POINTS,
+    NUM_SIDE_LANES,
     Scene,
     Trajectory,
 )
@@ -840,7 +841,12 @@ def finish_scenes(raws: list[dict], config: SceneConfig, *, chunk: int = 64) -> 
         stacked["expert_states"], exp_controls, hist_controls[:, -1], wheelbase
     )
     f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
-    return Scene(
+    num = len(raws)
+    side = stacked.get("side_lanes")
+    return Scene.from_fields(
+        side_lanes=f32(side) if side is not None else None,
+        side_lanes_mask=stacked["side_lanes_mask"].astype(bool) if side is not None else None,
+        speed_limit=f32(stacked.get("speed_limit", np.zeros(num))),
         history=history,
         history_controls=f32(hist_controls),
         ego_size=f32(stacked["ego_size"]),
@@ -897,7 +903,10 @@ def empty_scenes(config: SceneConfig = SceneConfig(), num: int = 0) -> Scene:
     z = lambda *shape: np.zeros((num, *shape), np.float32)  # noqa: E731
     b = lambda *shape: np.zeros((num, *shape), bool)  # noqa: E731
     traj = lambda steps: Trajectory(*(z(steps) for _ in range(6)))  # noqa: E731
-    return Scene(
+    return Scene.from_fields(
+        side_lanes=z(NUM_SIDE_LANES, p, 2),
+        side_lanes_mask=b(NUM_SIDE_LANES, p),
+        speed_limit=z(),
         history=traj(h + 1),
         history_controls=z(h, 2),
         ego_size=z(2),

@@ -311,7 +311,7 @@ def scene_from_env(
         x=zeros_t, y=zeros_t.copy(), heading=zeros_t.copy(), speed=np.full(horizon + 1, cur[3]),
         acceleration=zeros_t.copy(), curvature=zeros_t.copy(),
     )
-    return Scene(
+    return Scene.from_fields(
         history=hist,
         history_controls=np.asarray(history_controls, np.float32),
         ego_size=np.array([ego.LENGTH, ego.WIDTH], np.float32),

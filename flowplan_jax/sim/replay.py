@@ -554,7 +554,7 @@ def scene_at(
     expert = Trajectory(exy[:, 0], exy[:, 1], exp[:, 2] - theta, exp[:, 3], exp[:, 4], exp[:, 5])
     exp_u = jax.lax.dynamic_slice_in_dim(episode.expert_controls, step, horizon, 0)
 
-    return Scene(
+    return Scene.from_fields(
         history=history,
         history_controls=hist_u,
         ego_size=episode.ego_size,
