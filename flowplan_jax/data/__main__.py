@@ -5,6 +5,9 @@
 
 `--data` defaults to `paths.default_data_dir()`; `--data synthetic` uses the built-in scenes.
 Works on any folder of CommonRoad 2020a files (the dataset cache is keyed by their bytes).
+A file that cannot be read is skipped with one warning line and listed under "skipped" in
+the stats JSON; `--strict` refuses instead (exit 2). User errors print one `error:` line
+and exit 2 (`--debug` shows the traceback).
 """
 
 from __future__ import annotations
@@ -17,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.data.dataset import SPLITS, DatasetConfig, dataset_stats, load_dataset
-from flowplan_jax.paths import default_data_dir
+from flowplan_jax.paths import atomic_write_text, default_data_dir
 
 
 def _data_arg(value: str | None) -> Path | None:
@@ -35,7 +39,8 @@ def _config(args: argparse.Namespace) -> DatasetConfig:
 
 def _load(args: argparse.Namespace):
     start = time.perf_counter()
-    ds = load_dataset(_data_arg(args.data), _config(args), cache=not args.no_cache)
+    ds = load_dataset(_data_arg(args.data), _config(args), cache=not args.no_cache,
+                      strict=args.strict)
     where = "cache" if ds.from_cache else f"built in {ds.build_seconds} s"
     print(f"loaded {sum(len(ds.split(s)) for s in SPLITS)} snippets ({where}) "
           f"in {time.perf_counter() - start:.1f} s", file=sys.stderr)
@@ -48,8 +53,7 @@ def _stats(args: argparse.Namespace) -> int:
     text = json.dumps(stats, indent=2)
     print(text)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(text + "\n")
+        atomic_write_text(args.json, text + "\n")
     return 0
 
 
@@ -59,8 +63,8 @@ def _plot(args: argparse.Namespace) -> int:
     ds = _load(args)
     batch = ds.split(args.split)
     if len(batch) == 0:
-        print(f"split {args.split} is empty", file=sys.stderr)
-        return 1
+        print(f"error: split {args.split} is empty", file=sys.stderr)
+        return 2
     rng = np.random.default_rng(args.seed)
     indices = sorted(rng.choice(len(batch), size=min(args.num, len(batch)), replace=False))
     out = plot_scenes(batch, [int(i) for i in indices], args.out, data_dir=_data_arg(args.data))
@@ -68,16 +72,20 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
+@main_guard
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m flowplan_jax.data", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_debug_flag(parser)
     sub = parser.add_subparsers(dest="command", required=True)
     for name in ("stats", "plot"):
-        p = sub.add_parser(name)
+        p = add_debug_flag(sub.add_parser(name))
         p.add_argument("--data", default=None, help="CommonRoad folder, or 'synthetic'")
         p.add_argument("--max-files", type=int, default=None, help="load a slice of the folder")
         p.add_argument("--split-seed", type=int, default=0)
         p.add_argument("--no-cache", action="store_true")
+        p.add_argument("--strict", action="store_true",
+                       help="refuse a folder with an unreadable file instead of skipping it")
         if name == "stats":
             p.add_argument("--json", default=None, help="also write the figures here")
         else:

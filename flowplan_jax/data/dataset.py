@@ -18,7 +18,16 @@ target file fraction. NGSIM has two Lankershim map ids, so Lankershim is in trai
 and test (Lanker-1) but not val.
 
 Cache: a compressed `.npz` under `paths.cache_dir()` named by a hash of the source files'
-bytes (`Dataset.data_hash`), the config and `CACHE_VERSION`.
+bytes (`Dataset.data_hash`), the config and `CACHE_VERSION`. It is written through a unique
+temporary file and an atomic rename (two processes building it at once both write a whole
+file; the last rename wins); one that cannot be read is reported in one warning line,
+deleted and rebuilt.
+
+Bad files: a file that cannot be read (`CommonRoadError`, an unreadable file) or that yields
+no scene because it is malformed (`SceneError` while preparing it) is skipped with one
+`warning:` line naming it and the reason, and listed in `Dataset.skipped` (also in the
+cache, so a cached load reports it too). `strict=True` raises instead; a folder where every
+file is bad is an error.
 """
 
 from __future__ import annotations
@@ -36,7 +45,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flowplan_jax.data.commonroad import location_of, map_id_of, read_recording
+from flowplan_jax.cli import warn
+from flowplan_jax.data.commonroad import CommonRoadError, location_of, map_id_of, read_recording
 from flowplan_jax.data.scenes import (
     YAW_HISTORY_STEPS,
     SceneBatch,
@@ -52,7 +62,7 @@ from flowplan_jax.data.scenes import (
 )
 from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
 from flowplan_jax.geometry import project_to_centerline
-from flowplan_jax.paths import cache_dir
+from flowplan_jax.paths import atomic_write_bytes, atomic_write_json, cache_dir
 from flowplan_jax.types import TRAJECTORY_FIELDS, Scene, Trajectory
 
 __all__ = [
@@ -120,6 +130,8 @@ class Dataset:
     - `split_of`: file name -> split; `filtered`: filter name -> snippets dropped.
     - `source`: the data folder (None for synthetic); `from_cache`: loaded from the cache;
       `build_seconds`: time spent building (None when loaded from the cache).
+    - `skipped`: `[{"file": NAME, "error": MESSAGE}, ...]`, the files of the folder that
+      could not be read and were left out (not in `split_of`).
     """
 
     train: SceneBatch
@@ -131,6 +143,7 @@ class Dataset:
     source: Path | None
     from_cache: bool = False
     build_seconds: float | None = None
+    skipped: list[dict[str, str]] = dataclasses.field(default_factory=list)
 
     def split(self, name: str) -> SceneBatch:
         if name not in SPLITS:
@@ -207,18 +220,24 @@ def data_hash(paths: list[Path]) -> str:
     Per-file digests are memoised in the cache folder keyed by path, size and mtime.
     """
     memo_path = cache_dir() / "file-digests.json"
-    try:
-        memo = json.loads(memo_path.read_text())
-    except (OSError, ValueError):
-        memo = {}
+    memo: Any = {}
+    if memo_path.is_file():
+        try:
+            memo = json.loads(memo_path.read_text())
+        except (OSError, ValueError) as err:
+            warn(f"{memo_path}: unreadable digest memo, rebuilt ({type(err).__name__})")
+        if not isinstance(memo, dict):
+            memo = {}
+    before = len(memo)
     h = hashlib.sha256()
     for path in sorted(paths, key=lambda p: p.name):
         h.update(path.name.encode())
         h.update(_file_digest(path, memo).encode())
-    try:
-        memo_path.write_text(json.dumps(memo))
-    except OSError:
-        pass
+    if len(memo) != before or not memo_path.is_file():
+        try:  # unique temporary file + atomic rename: concurrent writers never interleave
+            atomic_write_json(memo_path, memo, indent=None)
+        except OSError:
+            pass
     return h.hexdigest()[:16]
 
 
@@ -254,6 +273,14 @@ def _rows(cols: dict[str, list]) -> list[dict]:
 _NOT_CACHED = (".predictions", ".prediction_probs")
 
 
+def _leaf_key(config: SceneConfig, name: str) -> str:
+    """The flattened key (`keystr` path) of the Scene leaf called `name`, wherever it sits
+    in the Scene's structure."""
+    template = _flatten(empty_scenes(config, 0))
+    (key,) = [k for k in template if k == f".{name}" or k.endswith(f".{name}")]
+    return key
+
+
 def _save(path: Path, dataset: Dataset, headings: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
     """Write the cache. Predictions are not stored: they are recomputed on load from the
     stored actor heading histories (`headings[split]` = (N, A, M) values, mask), which is
@@ -261,7 +288,7 @@ def _save(path: Path, dataset: Dataset, headings: dict[str, tuple[np.ndarray, np
     arrays: dict[str, np.ndarray] = {}
     for split in SPLITS:
         for key, arr in _flatten(dataset.split(split).scenes).items():
-            if key not in _NOT_CACHED:
+            if not key.endswith(_NOT_CACHED):
                 arrays[f"{split}/{key}"] = arr
         arrays[f"{split}:yaw_history"], arrays[f"{split}:yaw_history_mask"] = headings[split]
     info = {
@@ -269,34 +296,34 @@ def _save(path: Path, dataset: Dataset, headings: dict[str, tuple[np.ndarray, np
         "data_hash": dataset.data_hash,
         "split_of": dataset.split_of,
         "filtered": dataset.filtered,
+        "skipped": dataset.skipped,
     }
     arrays["info"] = np.frombuffer(json.dumps(info).encode(), np.uint8)
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_bytes(buf.getvalue())
-    tmp.replace(path)
+    atomic_write_bytes(path, buf.getvalue())  # unique temp name + os.replace
 
 
 def _load(path: Path, config: DatasetConfig, source: Path) -> Dataset:
-    with np.load(path) as data:
+    with open(path, "rb") as f, np.load(f) as data:  # a bad file leaks no handle
         info = json.loads(data["info"].tobytes().decode())
         splits = {}
         for split in SPLITS:
             prefix = f"{split}/"
             arrays = {k[len(prefix) :]: data[k] for k in data.files if k.startswith(prefix)}
-            if len(arrays[".actor_mask"]):
+            leaf = functools.partial(_leaf_key, config.scene)
+            if len(arrays[leaf("actor_mask")]):
                 preds, probs = predict_batch(
-                    arrays[".actor_state"],
-                    arrays[".actor_mask"],
+                    arrays[leaf("actor_state")],
+                    arrays[leaf("actor_mask")],
                     data[f"{split}:yaw_history"],
                     data[f"{split}:yaw_history_mask"],
                     config.scene,
                 )
             else:
-                empty = empty_scenes(config.scene, 0)
-                preds, probs = empty.predictions, empty.prediction_probs
-            arrays[".predictions"], arrays[".prediction_probs"] = preds, probs
+                empty = _flatten(empty_scenes(config.scene, 0))
+                preds, probs = empty[leaf("predictions")], empty[leaf("prediction_probs")]
+            arrays[leaf("predictions")], arrays[leaf("prediction_probs")] = preds, probs
             meta = _rows(info["meta"][split])
             splits[split] = SceneBatch(_unflatten(arrays, config.scene), meta)
     return Dataset(
@@ -306,6 +333,7 @@ def _load(path: Path, config: DatasetConfig, source: Path) -> Dataset:
         filtered=info["filtered"],
         source=source,
         from_cache=True,
+        skipped=list(info.get("skipped", [])),
     )
 
 
@@ -317,15 +345,38 @@ def _progress(items: list, enabled: bool, desc: str):
     return tqdm(items, desc=desc, unit="file")
 
 
+def _skip_reason(path: Path, err: BaseException) -> str:
+    """The error message without its leading `PATH: ` (the record names the file)."""
+    text = " ".join(str(err).split())
+    for prefix in (f"{path}: ", f"{path.name}: "):
+        text = text.removeprefix(prefix)
+    return text or type(err).__name__
+
+
 def _build(
-    paths: list[Path], split_of: dict[str, str], config: DatasetConfig, progress: bool
+    paths: list[Path],
+    split_of: dict[str, str],
+    config: DatasetConfig,
+    progress: bool,
+    skipped: list[dict[str, str]] | None = None,
+    strict: bool = False,
 ) -> tuple[dict[str, SceneBatch], dict[str, int], dict[str, tuple]]:
+    """Scenes of `paths`. A file that cannot be read or prepared is appended to `skipped`
+    as `{"file", "error"}` with one warning line (`strict`: the error is raised)."""
     raws: dict[str, list[dict]] = {s: [] for s in SPLITS}
     metas: dict[str, list[dict]] = {s: [] for s in SPLITS}
     filtered = dict.fromkeys(("no_route", "off_lane", "short_route", "slow"), 0)
+    skipped = [] if skipped is None else skipped
     for path in _progress(paths, progress, "building scenes"):
-        rec = read_recording(path)
-        prep = prepare_recording(rec, config.scene)
+        try:
+            rec = read_recording(path)
+            prep = prepare_recording(rec, config.scene)
+        except (ValueError, OSError) as err:  # CommonRoadError, SceneError, unreadable
+            if strict:
+                raise
+            skipped.append({"file": path.name, "error": _skip_reason(path, err)})
+            warn(f"skipping {path}: {skipped[-1]['error']}")
+            continue
         split = split_of[path.name]
         for vid, track in rec.vehicles.items():
             for k0 in window_starts(track.num_steps, config.scene, config.stride):
@@ -384,6 +435,7 @@ def load_dataset(
     *,
     cache: bool = True,
     progress: bool = True,
+    strict: bool = False,
 ) -> Dataset:
     """Load (or build and cache) the snippets of a folder of CommonRoad XML files.
 
@@ -393,10 +445,14 @@ def load_dataset(
       config: windows, filters, split, subset.
       cache: read / write the compressed cache under `paths.cache_dir()`.
       progress: show a tqdm bar while building.
+      strict: raise on the first file that cannot be read instead of skipping it.
+
+    Returns:
+      the dataset; `Dataset.skipped` lists the files left out (one warning line each).
 
     Raises:
-      ValueError: the folder is missing or holds no `*.xml`; `CommonRoadError` for a
-        malformed file.
+      ValueError: the folder is missing or holds no `*.xml`; `CommonRoadError` when no
+        file can be read (or, with `strict`, for the first malformed file).
     """
     if data_dir is None:
         return _synthetic(config)
@@ -414,23 +470,42 @@ def load_dataset(
         f"{CACHE_VERSION}|{digest}|{config!r}|{sorted(split_of.items())}".encode()
     ).hexdigest()[:16]
     cache_path = cache_dir() / f"dataset-{key}.npz"
+    dataset = None
     if cache and cache_path.is_file():
         try:
-            return _load(cache_path, config, data_dir)
-        except (OSError, ValueError, KeyError):
-            pass  # a corrupt or stale cache is rebuilt
-    start = time.perf_counter()
-    splits, filtered, headings = _build(paths, split_of, config, progress)
-    dataset = Dataset(
-        **splits,
-        data_hash=digest,
-        split_of={n: split_of[n] for n in names},
-        filtered=filtered,
-        source=data_dir,
-        build_seconds=round(time.perf_counter() - start, 1),
-    )
-    if cache:
-        _save(cache_path, dataset, headings)
+            dataset = _load(cache_path, config, data_dir)
+        except Exception as err:  # any damage (BadZipFile, zlib, KeyError...): rebuild
+            warn(f"{cache_path}: unreadable dataset cache ({type(err).__name__}: {err}); "
+                 "deleted, rebuilding")
+            cache_path.unlink(missing_ok=True)
+        else:
+            for item in dataset.skipped:
+                if strict:
+                    raise CommonRoadError(f"{data_dir / item['file']}: {item['error']}")
+                warn(f"skipping {data_dir / item['file']}: {item['error']}")
+    if dataset is None:
+        start = time.perf_counter()
+        skipped: list[dict[str, str]] = []
+        splits, filtered, headings = _build(
+            paths, split_of, config, progress, skipped=skipped, strict=strict
+        )
+        if len(skipped) == len(paths):
+            raise CommonRoadError(
+                f"{data_dir}: none of the {len(paths)} *.xml files is a readable CommonRoad "
+                f"scenario (first: {skipped[0]['file']}: {skipped[0]['error']})"
+            )
+        bad = {item["file"] for item in skipped}
+        dataset = Dataset(
+            **splits,
+            data_hash=digest,
+            split_of={n: split_of[n] for n in names if n not in bad},
+            filtered=filtered,
+            source=data_dir,
+            build_seconds=round(time.perf_counter() - start, 1),
+            skipped=skipped,
+        )
+        if cache:
+            _save(cache_path, dataset, headings)
     return dataset
 
 
@@ -514,5 +589,6 @@ def dataset_stats(dataset: Dataset, bicycle: BicycleConfig = BicycleConfig()) ->
         },
         "centerline_within_1m": float(within.mean()) if within.size else None,
         "filtered": dataset.filtered,
+        "skipped": dataset.skipped,
         "data_hash": dataset.data_hash,
     }
