@@ -58,6 +58,7 @@ class Lanelet:
     adjacent_left_same_dir: bool
     adjacent_right: int | None
     adjacent_right_same_dir: bool
+    speed_limit: float = 0.0  # m/s, from a referenced speed-limit sign; 0 = none given
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,6 +188,7 @@ class _Reader:
     def __init__(self, path: Path, dt: float = 0.1):
         self.path = path
         self.dt = dt
+        self.speed_limits: dict[int, float] = {}  # sign id -> m/s, read before the lanelets
 
     def fail(self, where: str, what: str) -> CommonRoadError:
         return CommonRoadError(f"{self.path}: {where}: {what}")
@@ -252,6 +254,7 @@ class _Reader:
                     what = f"<{side}> drivingDir must be same/opposite: {direction!r}"
                     raise self.fail(where, what)
                 adj[side] = (self.ref(a, where), direction == "same")
+        refs = [self.ref(e, where) for e in elem.findall("trafficSignRef")]
         return Lanelet(
             id=lid,
             left=left,
@@ -263,6 +266,9 @@ class _Reader:
             adjacent_left_same_dir=adj["adjacentLeft"][1],
             adjacent_right=adj["adjacentRight"][0],
             adjacent_right_same_dir=adj["adjacentRight"][1],
+            speed_limit=min(
+                (self.speed_limits[r] for r in refs if r in self.speed_limits), default=0.0
+            ),
         )
 
     def state(self, elem: ET.Element, where: str) -> tuple[float, ...]:
@@ -366,6 +372,27 @@ def _truncation_error(path: Path, err: ET.ParseError) -> CommonRoadError:
     )
 
 
+SPEED_LIMIT_SIGNS = ("R2-1", "274")  # US MUTCD R2-1 and German 274: value in m/s
+
+
+def _speed_limit_signs(root: ET.Element) -> dict[int, float]:
+    """Sign id -> speed limit (m/s) of every `<trafficSign>` with a speed-limit element
+    whose `<additionalValue>` is a positive finite number (others are ignored: signs are
+    optional for planning)."""
+    out: dict[int, float] = {}
+    for sign in root.findall("trafficSign"):
+        for element in sign.findall("trafficSignElement"):
+            kind = (element.findtext("trafficSignID") or "").strip()
+            try:
+                value = float(element.findtext("additionalValue") or "nan")
+                sid = int(sign.get("id", ""))
+            except ValueError:
+                continue
+            if kind in SPEED_LIMIT_SIGNS and math.isfinite(value) and value > 0:
+                out[sid] = min(value, out.get(sid, math.inf))
+    return out
+
+
 def read_recording(path: str | Path) -> Recording:
     """Parse one CommonRoad 2020a XML file into a `Recording`.
 
@@ -392,6 +419,7 @@ def read_recording(path: str | Path) -> Recording:
     if not (dt > 0 and math.isfinite(dt)):
         raise reader.fail("<commonRoad>", f"timeStepSize must be positive: {dt_text!r}")
     reader.dt = dt
+    reader.speed_limits = _speed_limit_signs(root)
     benchmark_id = root.get("benchmarkID") or path.stem
     lanelets = {}
     for elem in root.findall("lanelet"):
