@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -105,7 +106,11 @@ def test_viterbi_matches_lanes_with_one_change(lane_change_scene, two_lane):
     assert all(lane in (3, 4) for lane, yy in zip(lanes, y, strict=True) if yy > 2.3)
     switches = sum(a != b for a, b in zip(lanes[:-1], lanes[1:], strict=True))
     assert switches == 1  # A1 -> B1 only (the track ends before x = 150)
-    assert meta["lane_change"] and meta["route_lanelets"][:2] == [1, 3]
+    # The route is the lane the ego is in at t0 (A1: y(50) = 0.86 m), never where it goes;
+    # the change into B is a label (the expert ends nearest the left lane).
+    assert prep.causal_lanes[1][50] == 0  # lanelet index 0 = id 1
+    assert meta["route_lanelets"] == [1] and meta["num_lanes"] == 2
+    assert meta["lane_change"] and meta["expert_lane"] == "left"
 
 
 def test_ego_frame_and_actors_hand_derived(lane_change_scene, two_lane):
@@ -143,7 +148,7 @@ def test_ego_frame_and_actors_hand_derived(lane_change_scene, two_lane):
     np.testing.assert_allclose(scene.prediction_probs[:2].sum(-1), 1.0, rtol=1e-6)
 
 
-def test_route_centerline_blends_lane_change(lane_change_scene, two_lane):
+def test_lanes_are_the_map_lanes_in_the_ego_frame(lane_change_scene, two_lane):
     _, batch, meta = lane_change_scene
     scene = batch.scene(0)
     n = int(scene.centerline_mask.sum())
@@ -152,21 +157,44 @@ def test_route_centerline_blends_lane_change(lane_change_scene, two_lane):
     spacing = np.hypot(*np.diff(pts, axis=0).T)
     expected = (CFG.route_behind + CFG.route_ahead_min) / (CFG.num_centerline_points - 1)
     np.testing.assert_allclose(spacing, expected, rtol=2e-3)
-    # Starts 10 m behind the ego (along the route), and the logged future stays close.
-    assert np.hypot(*pts[0]) == pytest.approx(CFG.route_behind, abs=0.3)
-    _, d = jax.jit(project_to_centerline)(scene.expert.xy, scene.centerline, scene.centerline_mask)
-    # Hand-derived: the route's y(x) is 3.5 smoothstep((x - x_c + w) / 2w) around the
-    # crossing x_c of the shared bound y = 1.75 (between steps 55 and 56 here), with
-    # w = lane_change_time * v; the ego's is 3.5 smoothstep((x - 50.3) / 30).
+    # Hand-derived: lane A is y = 0 and lane B y = 3.5 in the map; the ego frame has its
+    # origin at the ego (x0, y0) and +x along th0, and the lines run from 10 m behind the
+    # ego's projection (x0) to 60 m ahead of it.
     ego = two_lane.vehicles[1]
-    kb = int(np.argmax(ego.y > 1.75))
-    x_c = 0.5 * (ego.x[kb - 1] + ego.x[kb])
-    w = CFG.lane_change_time * ego.velocity[kb]
-    xs = ego.x[50:71]
-    expected = ego.y[50:71] - 3.5 * _smoothstep((xs - x_c + w) / (2 * w))
-    np.testing.assert_allclose(np.asarray(d), expected, atol=0.05, rtol=0.03)
-    # Far ahead the route is lane B's centerline, 3.5 m left of lane A.
-    assert meta["route_offset_m"] < 0.6
+    x0, y0, th0 = ego.x[50], ego.y[50], ego.orientation[50]
+    c, s = math.cos(th0), math.sin(th0)
+    xs = np.linspace(x0 - CFG.route_behind, x0 + CFG.route_ahead_min, n)
+    for lane_y, line, mask in (
+        (0.0, scene.centerline, scene.centerline_mask),
+        (3.5, scene.side_lanes[0], scene.side_lanes_mask[0]),
+    ):
+        assert mask.all()
+        want = np.stack([c * (xs - x0) + s * (lane_y - y0), -s * (xs - x0) + c * (lane_y - y0)], -1)
+        np.testing.assert_allclose(line, want, atol=2e-3)
+    assert not scene.side_lanes_mask[1].any()  # no lane right of A
+    assert meta["route_offset_m"] == pytest.approx(y0, abs=1e-6)
+    # The logged future ends in lane B: its offset from the route grows to ~3.5 m.
+    _, d = jax.jit(project_to_centerline)(scene.expert.xy, scene.centerline, scene.centerline_mask)
+    assert float(d[-1]) == pytest.approx(ego.y[70], abs=0.05)
+
+
+def test_moving_the_future_changes_no_observation(two_lane):
+    """The ego's logged positions after t0 moved 3.5 m sideways: every observation array is
+    bit-identical, the labels move."""
+    ego = two_lane.vehicles[1]
+    y = ego.y.copy()
+    y[51:] -= 3.5
+    moved = dataclasses.replace(ego, y=y)
+    rec = dataclasses.replace(two_lane, vehicles={**two_lane.vehicles, 1: moved})
+    a, _ = build_scene(two_lane, 1, 50, CFG)
+    b, _ = build_scene(rec, 1, 50, CFG)
+    for (path, x), (_, z) in zip(
+        jax.tree_util.tree_flatten_with_path(a.observation)[0],
+        jax.tree_util.tree_flatten_with_path(b.observation)[0],
+        strict=True,
+    ):
+        np.testing.assert_array_equal(x, z, err_msg=jax.tree_util.keystr(path))
+    assert np.abs(np.asarray(a.expert.y) - np.asarray(b.expert.y)).max() > 3.0
 
 
 def test_controls_and_trajectory_semantics(lane_change_scene):

@@ -78,7 +78,7 @@ __all__ = [
     "select_files",
 ]
 
-CACHE_VERSION = 6
+CACHE_VERSION = 7  # 7: map-only lanes (current + side lanes), speed limit
 SPLITS = ("train", "val", "test")
 
 

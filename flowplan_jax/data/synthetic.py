@@ -18,11 +18,11 @@ is a collision-free demonstration.
 
 Cartesian position at (s, d) is ref(s) + d n(s); speed and heading follow from
 (s' (1 - kappa d), d'). The ego (vehicle 0) is simulated for H + T steps around t0 and
-becomes the expert; the others are the actors. The route centerline follows the ego's
-lane, blending into its target lane over +-`lane_change_time` (3 s) of travel around the
-lane change (the same rule as the real-data route; the blend is centred where the ego
-crosses the lane boundary), from 10 m behind to max(60, 3 v0) m
-ahead. Controls and predictions come from `scenes.finish_scenes` (dynamics inverse,
+becomes the expert; the others are the actors. As for real data the lanes are what the map
+shows at t0: the centerline of the lane the ego is in at t0 and its neighbours (the side
+lanes), from 10 m behind to max(60, 3 v0) m ahead; no lane change of the future leaks in
+(`meta["lane_change"]`, a label, says whether the ego ends in another lane). Controls and
+predictions come from `scenes.finish_scenes` (dynamics inverse,
 `predict_actors`), exactly as for real data. Deterministic by seed (numpy Generator).
 """
 
@@ -53,6 +53,21 @@ def _ref(s: np.ndarray, kappa: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
 def _cartesian(s, d, kappa):
     x, y, theta = _ref(s, kappa)
     return x - d * np.sin(theta), y + d * np.cos(theta), theta
+
+
+def _lane_line(
+    index: int, num_lanes: int, s_grid: np.ndarray, kappa: float, frame: tuple[float, ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ego-frame centre line `(P, 2)` of lane `index` at stations `s_grid` `(P,)` and its
+    mask (all False for a lane the road does not have); `frame` = (x0, y0, theta0)."""
+    p = len(s_grid)
+    if not 0 <= index < num_lanes:
+        return np.zeros((p, 2)), np.zeros((p,), bool)
+    rx, ry, _ = _cartesian(s_grid, np.full(p, (index + 0.5) * LANE_WIDTH), kappa)
+    c, s = np.cos(frame[2]), np.sin(frame[2])
+    dx, dy = rx - frame[0], ry - frame[1]
+    route = np.stack([c * dx + s * dy, -s * dx + c * dy], -1)
+    return resample_polyline(route, p)  # uniform, ~ total / (P - 1) apart
 
 
 def _simulate(rng: np.random.Generator, num: int, config: SceneConfig):
@@ -200,19 +215,15 @@ def synthetic_scenes(
         ahead = max(config.route_ahead_min, config.route_ahead_time * v0)
         s0 = sim["s"][i, 0, h]
         s_grid = np.linspace(s0 - config.route_behind, s0 + ahead, p)
-        d_from = (sim["lane_from"][i, 0] + 0.5) * LANE_WIDTH
-        d_to = (sim["target"][i, 0] + 0.5) * LANE_WIDTH
-        if d_from == d_to:
-            d_route = np.full(p, d_from)
-        else:
-            half = max(config.lane_change_time * v0, 5.0)
-            u = np.clip((s_grid - (sim["change_s"][i, 0] - half)) / (2 * half), 0.0, 1.0)
-            d_route = d_from + (d_to - d_from) * u * u * (3 - 2 * u)
-        rx, ry, _ = _cartesian(s_grid, d_route, sim["kappa"][i])
-        rdx, rdy = rx - ox[i], ry - oy[i]
-        ci, si = np.cos(oth[i]), np.sin(oth[i])
-        route = np.stack([ci * rdx + si * rdy, -si * rdx + ci * rdy], -1)
-        centerline, cmask = resample_polyline(route, p)  # uniform, ~ total / (P - 1) apart
+        # Lanes from the map at t0: the lane the ego is in now and its neighbours.
+        num_lanes = int(sim["lanes"][i])
+        lane_now = int(np.clip(np.floor(sim["d"][i, 0, h] / LANE_WIDTH), 0, num_lanes - 1))
+        frame = (ox[i], oy[i], oth[i])
+        (centerline, cmask), left, right = (
+            _lane_line(lane_now + k, num_lanes, s_grid, sim["kappa"][i], frame)
+            for k in (0, 1, -1)  # current, left, right: d grows to the left
+        )
+        lane_end = int(np.clip(np.floor(sim["d"][i, 0, -1] / LANE_WIDTH), 0, num_lanes - 1))
 
         others = np.flatnonzero(sim["exists"][i, 1:]) + 1
         dist = np.hypot(ex[i, others, h], ey[i, others, h])
@@ -243,6 +254,9 @@ def synthetic_scenes(
                 "ego_size": sim["size"][i, 0],
                 "centerline": centerline,
                 "centerline_mask": cmask,
+                "side_lanes": np.stack([left[0], right[0]]),
+                "side_lanes_mask": np.stack([left[1], right[1]]),
+                "speed_limit": np.float64(0.0),
                 "actor_state": actor_state,
                 "actor_size": actor_size,
                 "actor_mask": actor_mask,
@@ -263,7 +277,10 @@ def synthetic_scenes(
                 "ego_speed": v0,
                 "curvature": float(sim["kappa"][i]),
                 "num_lanes": int(sim["lanes"][i]),
-                "lane_change": bool(d_from != d_to),
+                "lane_change": bool(lane_end != lane_now),
+                "expert_lane": ("current", "left", "right")[
+                    0 if lane_end == lane_now else (1 if lane_end > lane_now else 2)
+                ],
                 "num_actors": int(n),
             }
         )

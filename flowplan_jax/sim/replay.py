@@ -14,7 +14,8 @@ logged heading, so step 0's scene equals `data.scenes.build_scene`'s frame):
   past the end of the log, `expert_valid` False there) and its controls;
 - a route polyline (R points `route_spacing` m apart, starting `route_behind` m behind the
   ego at t0), built with the data module's map matching and route following
-  (`data.scenes._route_polyline`) extended far enough for S steps of driving plus the scene
+  (`data.routes.lane_options`: the ego's lanelet at t0 continued through its successors, from
+  the map alone) extended far enough for S steps of driving plus the scene
   window ahead;
 - the logged tracks of up to M candidate vehicles (those that come within
   `actor_radius + candidate_margin` m of the logged ego during the episode), time columns
@@ -40,7 +41,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -49,8 +49,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flowplan_jax.data import scenes as scenes_lib
-from flowplan_jax.data.scenes import PreparedRecording, SceneConfig, SceneError
+from flowplan_jax.data.polylines import to_frame
+from flowplan_jax.data.routes import lane_options, navigation_roads
+from flowplan_jax.data.scenes import (
+    YAW_HISTORY_STEPS,
+    PreparedRecording,
+    SceneConfig,
+    SceneError,
+    current_lanelet,
+    track_at,
+)
 from flowplan_jax.dynamics import BicycleConfig, InverseConfig, invert_bicycle, rollout_bicycle
 from flowplan_jax.geometry import project_to_centerline, resample_polyline
 from flowplan_jax.predict import predict_actors
@@ -73,7 +81,7 @@ __all__ = [
     "stack_episodes",
 ]
 
-YAW_STEPS = scenes_lib.YAW_HISTORY_STEPS  # Y: actor heading samples t0 - 1 s .. t0
+YAW_STEPS = YAW_HISTORY_STEPS  # Y: actor heading samples t0 - 1 s .. t0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,12 +208,6 @@ PlanFn = Callable[[Scene, jax.Array, jnp.ndarray], Decision]
 # --------------------------------------------------------------------------- host side
 
 
-def _to_frame_np(x: np.ndarray, y: np.ndarray, origin: tuple[float, float], theta0: float):
-    c, s = math.cos(theta0), math.sin(theta0)
-    dx, dy = np.asarray(x) - origin[0], np.asarray(y) - origin[1]
-    return c * dx + s * dy, -s * dx + c * dy
-
-
 @functools.lru_cache(maxsize=8)
 def _jitted_inverse(bicycle: BicycleConfig, iterations: int):
     def inv(states4: jnp.ndarray) -> jnp.ndarray:
@@ -241,7 +243,7 @@ def episode_candidates(
 def _raw_episode(prep: PreparedRecording, vehicle_id: int, t0: int, config: SimConfig):
     scfg = config.scene
     rec = prep.recording
-    track, k0 = scenes_lib.track_at(rec, vehicle_id, t0)
+    track, k0 = track_at(rec, vehicle_id, t0)
     h, horizon, num_s = scfg.history_steps, scfg.horizon_steps, config.max_steps
     lo = k0 - h
     if lo < 0 or np.any(np.diff(track.time[lo : k0 + 1]) != 1):
@@ -259,7 +261,7 @@ def _raw_episode(prep: PreparedRecording, vehicle_id: int, t0: int, config: SimC
     theta0 = float(theta[k0])
 
     # Ego: history and the (extrapolated) future, episode frame.
-    ex, ey = _to_frame_np(track.x[lo : k0 + length + 1], track.y[lo : k0 + length + 1],
+    ex, ey = to_frame(track.x[lo : k0 + length + 1], track.y[lo : k0 + length + 1],
                           origin, theta0)
     eth = theta[lo : k0 + length + 1] - theta0
     ev = track.velocity[lo : k0 + length + 1].astype(np.float64)
@@ -283,22 +285,20 @@ def _raw_episode(prep: PreparedRecording, vehicle_id: int, t0: int, config: SimC
     ahead_needed = (num_s + horizon) * scfg.dt * v_max + max(
         scfg.route_ahead_min, scfg.route_ahead_time * v_max
     ) + 10.0
-    long_cfg = dataclasses.replace(scfg, route_ahead_min=ahead_needed)
-    long_prep = dataclasses.replace(prep, config=long_cfg)
-    lanes = prep.lanes[vehicle_id][lo:]
-    xy_track = np.stack([track.x[lo:], track.y[lo:]], -1)
-    route, route_ids, lane_change = scenes_lib._route_polyline(
-        long_prep, lanes, xy_track, track.velocity[lo:], h
+    lanelet = current_lanelet(prep, vehicle_id, k0)
+    options = lane_options(
+        prep, lanelet, np.array(origin), config.route_behind, ahead_needed,
+        navigation_roads(prep, vehicle_id, k0),
     )
-    dist, s_ego, _ = scenes_lib._project(xy_track[h : h + 1], route)
-    if dist[0] > config.max_route_offset:
+    if options.offset > config.max_route_offset:
         raise SceneError(
-            f"{rec.path}: vehicle {vehicle_id} at {t0} is {dist[0]:.2f} m off its route"
+            f"{rec.path}: vehicle {vehicle_id} at {t0} is {options.offset:.2f} m off its route"
         )
-    cropped = scenes_lib._crop(route, s_ego[0] - config.route_behind, s_ego[0] + ahead_needed)
+    cropped = options.current
     if len(cropped) < 2:
         raise SceneError(f"{rec.path}: vehicle {vehicle_id} at {t0}: degenerate route")
-    cx, cy = _to_frame_np(cropped[:, 0], cropped[:, 1], origin, theta0)
+    route_ids = options.current_lanelets
+    cx, cy = to_frame(cropped[:, 0], cropped[:, 1], origin, theta0)
     route_xy, route_mask = resample_polyline(
         np.stack([cx, cy], -1), config.route_points, spacing=config.route_spacing
     )
@@ -328,7 +328,7 @@ def _raw_episode(prep: PreparedRecording, vehicle_id: int, t0: int, config: SimC
     actor_size = np.zeros((m, 2))
     n = len(cand)
     if n:
-        ax, ay = _to_frame_np(prep.x[cand][:, cc], prep.y[cand][:, cc], origin, theta0)
+        ax, ay = to_frame(prep.x[cand][:, cc], prep.y[cand][:, cc], origin, theta0)
         ath = prep.heading[cand][:, cc] - theta0
         pm = present[cand]
         actor_xyh[:n] = np.where(pm[..., None], np.stack([ax, ay, ath], -1), 0.0)
@@ -358,8 +358,7 @@ def _raw_episode(prep: PreparedRecording, vehicle_id: int, t0: int, config: SimC
         "num_steps": int(length),
         "ego_speed": float(track.velocity[k0]),
         "route_lanelets": route_ids,
-        "lane_change": bool(lane_change),
-        "route_offset_m": float(dist[0]),
+        "route_offset_m": options.offset,
         "num_candidates": int(n),
         "origin": origin,
         "theta0": theta0,
