@@ -106,3 +106,26 @@ def test_real_lanes_are_beside_the_route(pairs):
                 if mask.any():
                     gap = sign * (nearest(orig.side_lanes[i, side][mask])[1] - centre[1])
                     assert 2.5 < gap < 5.5, (i, side, gap)
+
+
+def test_scene_cli_writes_observation_and_labels(data_dir, tmp_path):
+    from flowplan_jax.data.__main__ import main
+    from flowplan_jax.data.scenes import build_scene
+
+    out = tmp_path / "scene.json"
+    spec = f"{data_dir / 'USA_Lanker-2_1_T-1.xml'}:227:50"
+    assert main(["scene", spec, "--json", str(out)]) == 0
+    import json
+
+    doc = json.loads(out.read_text())
+    scene, meta = build_scene(read_recording(data_dir / "USA_Lanker-2_1_T-1.xml"), 227, 50)
+    assert set(doc["observation"]) >= {"history.x", "centerline", "side_lanes", "speed_limit",
+                                       "predictions"}
+    assert set(doc["labels"]) == {"expert.x", "expert.y", "expert.heading", "expert.speed",
+                                  "expert.acceleration", "expert.curvature", "expert_controls",
+                                  "actor_future", "actor_future_mask"}
+    np.testing.assert_array_equal(np.asarray(doc["observation"]["side_lanes"], np.float32),
+                                  scene.side_lanes)
+    assert doc["observation"]["speed_limit"] == pytest.approx(13.4112, rel=1e-6)
+    assert doc["meta"]["vehicle_id"] == 227 and doc["meta"]["t0"] == meta["t0"] == 50
+    assert main(["scene", "nope.xml:1:2", "--json", str(out)]) == 2

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from flowplan_jax.plan import main, parse_scene_id
+from flowplan_jax.data.scenes import parse_scene_id
+from flowplan_jax.plan import main
 
 
 def test_parse_scene_id():

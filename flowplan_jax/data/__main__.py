@@ -1,7 +1,11 @@
-"""Command line: `python -m flowplan_jax.data stats|plot`.
+"""Command line: `python -m flowplan_jax.data stats|plot|scene`.
 
     python -m flowplan_jax.data stats --data DIR --json OUT.json
     python -m flowplan_jax.data plot --data DIR --out PNG [--num 6 --seed 0 --split test]
+    python -m flowplan_jax.data scene FILE.xml:VEHICLE:T0 --json OUT.json [--data DIR]
+
+`scene` writes one scene as {"observation": {...}, "labels": {...}, "meta": {...}} with the
+Scene's field names (nested ones dotted: "history.x"); FILE is a path, or a name in --data.
 
 `--data` defaults to `paths.default_data_dir()`; `--data synthetic` uses the built-in scenes.
 Works on any folder of CommonRoad 2020a files (the dataset cache is keyed by their bytes).
@@ -72,6 +76,27 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scene(args: argparse.Namespace) -> int:
+    from flowplan_jax.data.commonroad import read_recording
+    from flowplan_jax.data.scenes import build_scene, parse_scene_id, scene_to_json
+
+    name, vehicle, t0 = parse_scene_id(args.spec)
+    path = Path(name)
+    if not path.is_file():
+        path = (_data_arg(args.data) or Path(".")) / name
+    if not path.is_file():
+        raise ValueError(f"scene: no CommonRoad file {name!r} (nor {path})")
+    scene, meta = build_scene(read_recording(path), vehicle, t0)
+    scene.validate()
+    text = json.dumps(scene_to_json(scene, meta))
+    if args.json:
+        atomic_write_text(args.json, text + "\n")
+        print(f"wrote {args.json}", file=sys.stderr)
+    else:
+        print(text)
+    return 0
+
+
 @main_guard
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m flowplan_jax.data", description=__doc__,
@@ -93,8 +118,13 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--num", type=int, default=6)
             p.add_argument("--seed", type=int, default=0)
             p.add_argument("--split", default="test", choices=SPLITS)
+    p = add_debug_flag(sub.add_parser("scene", help="one scene as JSON"))
+    p.add_argument("spec", help="FILE.xml:VEHICLE:T0")
+    p.add_argument("--json", default=None, help="write here (default: stdout)")
+    p.add_argument("--data", default=None, help="folder to find FILE in")
     args = parser.parse_args(argv)
-    return _stats(args) if args.command == "stats" else _plot(args)
+    commands = {"stats": _stats, "plot": _plot, "scene": _scene}
+    return commands[args.command](args)
 
 
 if __name__ == "__main__":

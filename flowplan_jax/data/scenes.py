@@ -61,9 +61,11 @@ __all__ = [
     "chunked",
     "finish_scenes",
     "invert_controls",
+    "parse_scene_id",
     "predict_batch",
     "prepare_recording",
     "raw_scene",
+    "scene_to_json",
     "stack_scenes",
     "track_at",
     "window_starts",
@@ -466,6 +468,39 @@ def build_scene(
     raw, meta = raw_scene(prep, vehicle_id, t0)
     batch = finish_scenes([raw], config)
     return jax.tree_util.tree_map(lambda a: a[0], batch), meta
+
+
+def parse_scene_id(text: str) -> tuple[str, int, int]:
+    """`FILE:VEHICLE:T0` -> (file, vehicle id, t0 step); ValueError naming the part."""
+    parts = text.rsplit(":", 2)
+    if len(parts) != 3:
+        raise ValueError(f"--scene: expected FILE:VEHICLE:T0, got {text!r}")
+    name, vehicle, t0 = parts
+    try:
+        return name, int(vehicle), int(t0)
+    except ValueError:
+        raise ValueError(f"--scene: VEHICLE and T0 must be integers, got {text!r}") from None
+
+
+def scene_to_json(scene: Scene, meta: dict | None = None) -> dict[str, Any]:
+    """`{"observation": {field: nested lists}, "labels": {...}, "meta": {...}}` of one scene.
+
+    Field names are the Scene's own; nested pytrees are flattened with dotted names
+    (`"history.x"`). Floats are the float32 values as Python floats, masks as booleans.
+    """
+    def flat(part: Any) -> dict[str, Any]:
+        leaves = jax.tree_util.tree_flatten_with_path(part)[0]
+        out = {}
+        for path, leaf in leaves:
+            name = ".".join(str(getattr(k, "name", k)) for k in path)
+            out[name] = np.asarray(leaf).tolist()
+        return out
+
+    return {
+        "observation": flat(scene.observation),
+        "labels": flat(scene.labels),
+        "meta": dict(meta or {}),
+    }
 
 
 def empty_scenes(config: SceneConfig = SceneConfig(), num: int = 0) -> Scene:
