@@ -22,18 +22,6 @@ from flowplan_jax.planner import SAMPLERS, PlannerConfig, plan_jit
 from flowplan_jax.types import Plan, Scene
 
 
-def parse_scene_id(text: str) -> tuple[str, int, int]:
-    """`FILE:VEHICLE:T0` -> (file name, vehicle id, t0 step); ValueError naming the part."""
-    parts = text.rsplit(":", 2)
-    if len(parts) != 3:
-        raise ValueError(f"--scene: expected FILE:VEHICLE:T0, got {text!r}")
-    name, vehicle, t0 = parts
-    try:
-        return name, int(vehicle), int(t0)
-    except ValueError:
-        raise ValueError(f"--scene: VEHICLE and T0 must be integers, got {text!r}") from None
-
-
 def draw_plan(scene: Scene, result: Plan, path: Path, title: str = "") -> None:
     """Candidates coloured by cost, the plan, the expert, route and actors, ego frame."""
     import matplotlib
@@ -95,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from flowplan_jax.checkpoints import load_planner_params
     from flowplan_jax.data.commonroad import read_recording
-    from flowplan_jax.data.scenes import build_scene
+    from flowplan_jax.data.scenes import build_scene, parse_scene_id
     from flowplan_jax.paths import default_data_dir
 
     try:
