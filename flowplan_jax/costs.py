@@ -1,36 +1,81 @@
-"""The planner cost (paper appendix "Cost Functions"): five terms, gains, breakdown.
+"""The planner cost (paper appendix "Cost Functions"): five terms, driving options, breakdown.
 
-For one trajectory `tau` with T+1 steps (step 0 = now) and one `Scene`:
+For one trajectory `tau` with T+1 steps (step 0 = now) and one `Observation` (the planner's
+view of a scene: it never reads the expert's or the actors' logged future):
 
-- path distance  `C_d = -(s_T - s_0)`, the progress along the route centerline (m);
-- centerline     `C_c = sum_{t=1..T} d_t^2` (m^2), `d` the signed lateral offset;
+- path distance  `C_d = -(s_T - s_0)`, the progress along the route centerline (m), i.e.
+  along the CURRENT lane (`centerline`, the route) even during a lane change;
+- centerline     `C_c = sum_{t=1..T} min_l d_{l,t}^2` (m^2): the squared lateral offset to
+  the NEAREST lane option l (current lane, or a valid adjacent lane, see below);
 - obstacle       `C_o = sum_{a valid} sum_k p_{a,k} sum_{t=1..T} relu(r - dist_{a,k,t})^2`
   (m^2), `r = obstacle_radius` (3 m in the paper) and `dist` the footprint-aware distance
   between the ego box at step t and actor a's box under prediction mode k at step t
   (see `footprint_distance`);
 - jerk           `C_j = sum_{t=0..T-1} ((a_{t+1} - a_t) / dt)^2` ((m/s^3)^2); this includes
   the step from the current (measured) acceleration to the first control;
-- twist          `C_t = sum_{t=0..T-1} ((kappa_{t+1} - kappa_t) / dt)^2` ((1/(m s))^2).
+- twist          `C_t = sum_{t=0..T-1} ((kappa_{t+1} - kappa_t) / dt)^2` ((1/(m s))^2);
 
-`Final cost = w_progress C_d + w_centerline C_c + w_obstacle C_o + w_jerk C_j + w_twist C_t`.
+and three driving options (issue 13; gain 0, hence absent, in the paper's `CostConfig()`):
+
+- speed    `C_s = sum_{t=1..T} w_over relu(v_t - v_des)^2 + w_under relu(v_des - v_t)^2`,
+  `v_des = min(speed limit of the map, or default_speed_limit where it gives none,
+  desired_speed)`;
+- headway  `C_h = sum_{a,k} p_{a,k} sum_t g_{a,k,t} relu(v_t h + g_min - gap_{a,k,t})^2`
+  (m^2), the time-headway violation behind predicted leaders in the candidate's lane
+  (see `CostConfig`);
+- bounds   `C_b = sum_{t=1..T}` squared RELATIVE violations of the acceleration bounds,
+  the curvature bound and the lateral-acceleration limit (dimensionless).
+
+`Final cost = w_progress C_d + w_centerline C_c + w_obstacle C_o + w_jerk C_j + w_twist C_t
++ C_s + w_headway C_h + w_bounds C_b`.
+
+**Lane options (issue 11).** The observation carries up to three reference lines: the
+current lane (the route) and the adjacent same-direction lanes (left, right; masked when
+absent). The centerline term charges, per step, the squared distance to the nearest lane
+option, so a completed lane change into a valid lane costs as little as keeping the lane
+and the planner, not the route, chooses the lane. The current lane always counts (its end
+segments extended, as `geometry.project_to_centerline` does); a side lane counts at a
+point only where the point projects inside the lane's valid extent (`0 <= s <= length`),
+so a lane that ends (a merge, the end of the map) is not extended to infinity and stops
+offering a lane beyond its end. Between two lanes the term peaks half a lane width out (a
+lane change pays (w/2)^2 per step while straddling the line, ~3.2 m^2 for 3.6 m lanes).
+Progress is measured along the current lane: adjacent lanes run parallel to it, so
+progress is the same whichever lane the candidate ends in, and a route-based progress
+never rewards leaving the route at a fork. A distance-to-the-nearest-option term (rather
+than a per-lane cost plus a lane-change price) keeps the term continuous in the
+trajectory (except where a side lane ends) and needs no discrete lane decision.
 
 `planner_cost` is the readable one-trajectory reference; `batched_planner_cost` is the fast
-path for N candidates of one scene (one projection call for all N (T+1) points, one fused
-pass over all ego-circle / actor-circle pairs) and equals `jax.vmap(planner_cost)` to float
-tolerance. `best_of` picks the cheapest candidate and vmaps over scenes.
+path for N candidates of one scene (one projection call for all N (T+1) points and all lane
+options, one fused pass over all ego-circle / actor-circle pairs) and equals
+`jax.vmap(planner_cost)` to float tolerance. `best_of` picks the cheapest candidate and
+vmaps over scenes. `PAPER_COST = CostConfig()` (the paper's terms) and `DRIVING_COST` (the
+closed-loop preset with speed, headway and bounds) are exported presets.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
 
-from flowplan_jax.geometry import box_circles, compute_once, project_to_centerline
-from flowplan_jax.types import DT, Scene, Trajectory
+from flowplan_jax.dynamics import BicycleConfig
+from flowplan_jax.geometry import box_circles, compute_once, project_to_lanes
+from flowplan_jax.types import DT, Observation, Trajectory
 
-TERMS = ("progress", "centerline", "obstacle", "jerk", "twist")
+# The weighted breakdown (keys of `planner_cost`'s dict) and the raw (unweighted) terms.
+TERMS = ("progress", "centerline", "obstacle", "jerk", "twist", "speed", "headway", "bounds")
+RAW_TERMS = (
+    "progress", "centerline", "obstacle", "jerk", "twist", "speed_over", "speed_under",
+    "headway", "bounds",
+)
+_BIKE = BicycleConfig()
+_GAINS = (
+    "w_progress", "w_centerline", "w_obstacle", "w_jerk", "w_twist", "w_speed_over",
+    "w_speed_under", "w_headway", "w_bounds",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,7 +87,9 @@ class CostConfig:
     worth over the 2 s horizon (T = 20 steps of 0.1 s):
 
     - `w_centerline = 0.2` per m^2 and step: a 1 m offset held over the horizon costs
-      20 * 0.2 = 4 (4 m of progress); an in-lane expert (|d| ~ 0.3 m) pays ~0.4.
+      20 * 0.2 = 4 (4 m of progress); an in-lane expert (|d| ~ 0.3 m) pays ~0.4. The
+      offset is to the nearest lane option (module docstring), so an expert that ends a
+      lane change centred in the new lane pays ~0 at the end, not 20 * 0.2 * 3.6^2.
     - `w_obstacle = 0.3` per m^2 and step: an actor at zero footprint distance costs
       0.3 r^2 = 2.7 per step and unit mode probability, fading quadratically to 0 at
       `obstacle_radius` (3 m, the paper's value); driving into a car costs tens of metres.
@@ -64,10 +111,40 @@ class CostConfig:
     -11, centerline 0.4, obstacle 30 (dense traffic: neighbours within 3 m), jerk 5,
     twist < 0.1. The hand-made scenes in tests/test_costs.py check the ordering exactly.
 
+    Driving options (issue 13), all off (gain 0) here and on in `DRIVING_COST`:
+
+    - speed: `v_des = min(limit, desired_speed)`, `limit` the observation's map speed
+      limit or `default_speed_limit` where it is 0 (unknown); `w_speed_over` charges
+      `relu(v_t - v_des)^2` and `w_speed_under` `relu(v_des - v_t)^2` per step (per
+      (m/s)^2). Against the progress reward (dt = 0.1 m per step and m/s) a constant-speed
+      optimum sits `dt / (2 w_speed_over)` above `v_des`.
+    - headway: for step t and actor/mode (a, k), with (lon, lat) the predicted actor
+      centre in the frame of the ego pose at step t, the gap is `lon - (L_ego + L_a) / 2`
+      and the penalty `relu(v_t time_headway + min_gap - gap)^2` (m^2), weighted by
+      `p_{a,k}`, the actor mask and a gate `g = S(lon / (2 sigma) + 1/2)
+      S((half + W_a / 2 - |lat|) / (2 sigma) + 1/2)` that is 1 for an actor ahead whose box
+      reaches into the ego's lane corridor (`half = headway_half_lane` either side of
+      the ego, W_a the actor width) and 0 behind or in the next lane, blended over
+      `sigma = headway_softness` m by the C1 smoothstep `S(u) = 3u^2 - 2u^3` on [0, 1]
+      (so the term is differentiable). Every actor ahead in the corridor counts, but
+      only ones within `v time_headway + min_gap` of the front bumper pay, which in
+      practice is the leader.
+    - bounds: per step t >= 1, `(relu(a - max_accel) / max_accel)^2 + (relu(min_accel - a)
+      / |min_accel|)^2 + (relu(|kappa| - max_curvature) / max_curvature)^2 +
+      (relu(v^2 |kappa| - max_lateral_accel) / max_lateral_accel)^2` (relative, unitless),
+      times the big gain `w_bounds`: the acceleration and curvature bounds are the
+      bicycle's (`dynamics.BicycleConfig()`: [-8, 4] m/s^2, tan(0.6) / 2.8 = 0.245 1/m),
+      so bicycle rollouts never pay them; candidates that were not rolled out (Frenet
+      polynomials) do.
+
     Attributes:
-      w_progress, w_centerline, w_obstacle, w_jerk, w_twist: gains (>= 0).
+      w_progress, w_centerline, w_obstacle, w_jerk, w_twist: the paper's gains (>= 0).
+      w_speed_over, w_speed_under, w_headway, w_bounds: driving gains (>= 0; 0 = off).
       obstacle_radius: r (m), the distance below which an actor is penalised.
       num_circles: covering circles per box (ego and actors) for the distance.
+      desired_speed, default_speed_limit: m/s (see speed above).
+      time_headway (s), min_gap (m), headway_half_lane (m), headway_softness (m): headway.
+      min_accel, max_accel (m/s^2), max_curvature (1/m), max_lateral_accel (m/s^2): bounds.
       dt: the step (s) of the trajectories.
     """
 
@@ -76,39 +153,65 @@ class CostConfig:
     w_obstacle: float = 0.3
     w_jerk: float = 0.005
     w_twist: float = 50.0
+    w_speed_over: float = 0.0
+    w_speed_under: float = 0.0
+    w_headway: float = 0.0
+    w_bounds: float = 0.0
     obstacle_radius: float = 3.0
     num_circles: int = 3
+    desired_speed: float = 30.0
+    default_speed_limit: float = 29.0
+    time_headway: float = 1.0
+    min_gap: float = 2.0
+    headway_half_lane: float = 1.8
+    headway_softness: float = 0.25
+    min_accel: float = _BIKE.min_accel
+    max_accel: float = _BIKE.max_accel
+    max_curvature: float = math.tan(_BIKE.max_steer) / _BIKE.wheelbase
+    max_lateral_accel: float = 4.0
     dt: float = DT
 
     def __post_init__(self) -> None:
-        for name in ("w_progress", "w_centerline", "w_obstacle", "w_jerk", "w_twist"):
+        for name in _GAINS:
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"CostConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if not self.obstacle_radius > 0.0:
-            raise ValueError(f"CostConfig.obstacle_radius must be > 0, got {self.obstacle_radius}")
+        positive = (
+            "obstacle_radius", "dt", "desired_speed", "default_speed_limit", "headway_half_lane",
+            "headway_softness", "max_accel", "max_curvature", "max_lateral_accel",
+        )
+        for name in positive:
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"CostConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("time_headway", "min_gap"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"CostConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not self.min_accel < 0.0:
+            raise ValueError(f"CostConfig.min_accel must be < 0, got {self.min_accel}")
         if self.num_circles < 1:
             raise ValueError(f"CostConfig.num_circles must be >= 1, got {self.num_circles}")
-        if not self.dt > 0.0:
-            raise ValueError(f"CostConfig.dt must be > 0, got {self.dt}")
 
     def gains(self) -> dict[str, float]:
-        """The gain of each term, keyed like the cost breakdown."""
-        return {
-            "progress": self.w_progress,
-            "centerline": self.w_centerline,
-            "obstacle": self.w_obstacle,
-            "jerk": self.w_jerk,
-            "twist": self.w_twist,
-        }
+        """The gain of each raw term, keyed like `cost_terms_raw` (`RAW_TERMS`)."""
+        return {k: getattr(self, g) for k, g in zip(RAW_TERMS, _GAINS, strict=True)}
 
 
-DEFAULT_COST_CONFIG = CostConfig()
+PAPER_COST = CostConfig()
+DEFAULT_COST_CONFIG = PAPER_COST
+
+# The closed-loop preset (issue 13): the paper's terms plus speed, headway and bounds.
+# Gains chosen and calibrated as described in `CostConfig`.
+DRIVING_COST = CostConfig(
+    w_speed_over=0.5,
+    w_speed_under=0.0,
+    w_headway=0.1,
+    w_bounds=100.0,
+)
 
 
 # ------------------------------------------------------------------------------ checks
 
 
-def _check(traj: Trajectory, scene: Scene, batched: bool) -> None:
+def _check(traj: Trajectory, scene: Observation, batched: bool) -> None:
     """Static shape checks (run at trace time); raise ValueError naming the field."""
     shape = jnp.shape(traj.x)
     want = 2 if batched else 1
@@ -197,31 +300,115 @@ def _smoothness_terms(traj: Trajectory, dt: float) -> tuple[jnp.ndarray, jnp.nda
     return jnp.sum(jerk * jerk, axis=-1), jnp.sum(twist * twist, axis=-1)
 
 
+def _lane_terms(xy: jnp.ndarray, scene: Observation) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Arc length on the current lane and squared offset to the nearest lane option.
+
+    Args:
+      xy: `(..., 2)` points (m).
+
+    Returns:
+      s `(...)` (m) on `centerline` (ends extended) and `min_l d_l^2` `(...)` (m^2) over
+      the current lane and the valid side lanes onto whose valid extent the point projects.
+    """
+    s, d, length, valid = project_to_lanes(xy, scene.lanes, scene.lanes_mask)  # (L, ...)
+    shape = (s.shape[0],) + (1,) * (s.ndim - 1)
+    length, valid = length.reshape(shape), valid.reshape(shape)
+    current = (jnp.arange(s.shape[0]) == 0).reshape(shape)
+    option = current | (valid & (s >= 0.0) & (s <= length))
+    return s[0], jnp.min(jnp.where(option, d * d, jnp.inf), axis=0)
+
+
+def desired_speed(scene: Observation, config: CostConfig) -> jnp.ndarray:
+    """`v_des = min(map limit, or default_speed_limit where unknown, desired_speed)` (m/s)."""
+    limit = jnp.where(scene.speed_limit > 0.0, scene.speed_limit, config.default_speed_limit)
+    return jnp.minimum(limit, config.desired_speed)
+
+
+def _speed_terms(
+    traj: Trajectory, scene: Observation, config: CostConfig
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    excess = traj.speed[..., 1:] - desired_speed(scene, config)
+    over = jnp.sum(jax.nn.relu(excess) ** 2, axis=-1)
+    under = jnp.sum(jax.nn.relu(-excess) ** 2, axis=-1)
+    return over, under
+
+
+def _bounds_term(traj: Trajectory, config: CostConfig) -> jnp.ndarray:
+    acc = traj.acceleration[..., 1:]
+    kappa = jnp.abs(traj.curvature[..., 1:])
+    speed = traj.speed[..., 1:]
+    rel = lambda excess, bound: (jax.nn.relu(excess) / bound) ** 2  # noqa: E731
+    viol = (
+        rel(acc - config.max_accel, config.max_accel)
+        + rel(config.min_accel - acc, -config.min_accel)
+        + rel(kappa - config.max_curvature, config.max_curvature)
+        + rel(speed * speed * kappa - config.max_lateral_accel, config.max_lateral_accel)
+    )
+    return jnp.sum(viol, axis=-1)
+
+
+def _smoothstep(u: jnp.ndarray) -> jnp.ndarray:
+    u = jnp.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def _headway_penalty(
+    lon: jnp.ndarray,
+    abs_lat: jnp.ndarray,
+    speed: jnp.ndarray,
+    ego_len: jnp.ndarray,
+    act_len: jnp.ndarray,
+    act_wid: jnp.ndarray,
+    config: CostConfig,
+) -> jnp.ndarray:
+    """Gated time-headway violation (m^2) of an actor centre at (lon, |lat|) in the ego
+    pose frame (elementwise, broadcasting); see `CostConfig` (headway)."""
+    inv = 0.5 / config.headway_softness
+    gate = _smoothstep(lon * inv + 0.5) * _smoothstep(
+        (config.headway_half_lane + 0.5 * act_wid - abs_lat) * inv + 0.5
+    )
+    gap = lon - 0.5 * (ego_len + act_len)
+    return gate * jax.nn.relu(speed * config.time_headway + config.min_gap - gap) ** 2
+
+
+def _driving_terms(
+    traj: Trajectory, scene: Observation, config: CostConfig
+) -> dict[str, jnp.ndarray]:
+    over, under = _speed_terms(traj, scene, config)
+    return {"speed_over": over, "speed_under": under, "bounds": _bounds_term(traj, config)}
+
+
 def _weighted(raw: dict[str, jnp.ndarray], config: CostConfig):
-    gains = config.gains()
-    terms = {k: gains[k] * raw[k] for k in TERMS}
-    total = terms["progress"] + terms["centerline"] + terms["obstacle"]
-    total = total + terms["jerk"] + terms["twist"]
+    g = config.gains()
+    terms = {k: g[k] * raw[k] for k in ("progress", "centerline", "obstacle", "jerk", "twist")}
+    terms["speed"] = g["speed_over"] * raw["speed_over"] + g["speed_under"] * raw["speed_under"]
+    terms["headway"] = g["headway"] * raw["headway"]
+    terms["bounds"] = g["bounds"] * raw["bounds"]
+    total = terms["progress"]
+    for k in TERMS[1:]:
+        total = total + terms[k]
     return total, terms
 
 
 def cost_terms_raw(
-    traj: Trajectory, scene: Scene, config: CostConfig = DEFAULT_COST_CONFIG
+    traj: Trajectory, scene: Observation, config: CostConfig = DEFAULT_COST_CONFIG
 ) -> dict[str, jnp.ndarray]:
     """Unweighted cost terms of one trajectory (the reference implementation).
 
     Args:
       traj: Trajectory with fields `(T+1,)`.
-      scene: one (unbatched) Scene with predictions `(A, K, T, 3)`.
-      config: only `obstacle_radius`, `num_circles` and `dt` are used.
+      scene: one (unbatched) Observation (or Scene) with predictions `(A, K, T, 3)`.
+      config: parameters (the gains are not applied; `headway` is only computed when
+        `w_headway > 0`, 0 otherwise).
 
     Returns:
-      dict of scalars, keys `TERMS`: "progress" = C_d = -(s_T - s_0) (m), "centerline"
-      = C_c (m^2), "obstacle" = C_o (m^2), "jerk" = C_j, "twist" = C_t.
+      dict of scalars, keys `RAW_TERMS`: "progress" = C_d = -(s_T - s_0) (m),
+      "centerline" = C_c (m^2), "obstacle" = C_o (m^2), "jerk" = C_j, "twist" = C_t,
+      "speed_over", "speed_under" ((m/s)^2), "headway" (m^2), "bounds" (unitless).
     """
     _check(traj, scene, batched=False)
-    s, d = project_to_centerline(traj.xy, scene.centerline, scene.centerline_mask)  # (T+1,)
-    centerline = jnp.sum(d[1:] ** 2)
+    s, d2 = _lane_terms(traj.xy, scene)  # (T+1,)
+    centerline = jnp.sum(d2[1:])
 
     pred = scene.predictions  # (A, K, T, 3)
     dist = footprint_distance(
@@ -237,6 +424,23 @@ def cost_terms_raw(
     weight = scene.prediction_probs * scene.actor_mask[:, None]  # (A, K)
     obstacle = jnp.sum(weight * jnp.sum(penalty, axis=-1))
 
+    if config.w_headway > 0.0:
+        cos, sin = jnp.cos(traj.heading[1:]), jnp.sin(traj.heading[1:])  # (T,)
+        rx = pred[..., 0] - traj.x[1:]  # (A, K, T), ego -> actor centre
+        ry = pred[..., 1] - traj.y[1:]
+        pen = _headway_penalty(
+            rx * cos + ry * sin,
+            jnp.abs(ry * cos - rx * sin),
+            traj.speed[1:],
+            scene.ego_size[0],
+            scene.actor_size[:, 0, None, None],
+            scene.actor_size[:, 1, None, None],
+            config,
+        )
+        headway = jnp.sum(weight * jnp.sum(pen, axis=-1))
+    else:
+        headway = jnp.zeros((), jnp.float32)
+
     jerk, twist = _smoothness_terms(traj, config.dt)
     return {
         "progress": -(s[-1] - s[0]),
@@ -244,11 +448,13 @@ def cost_terms_raw(
         "obstacle": obstacle,
         "jerk": jerk,
         "twist": twist,
+        "headway": headway,
+        **_driving_terms(traj, scene, config),
     }
 
 
 def planner_cost(
-    traj: Trajectory, scene: Scene, config: CostConfig = DEFAULT_COST_CONFIG
+    traj: Trajectory, scene: Observation, config: CostConfig = DEFAULT_COST_CONFIG
 ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
     """Total planner cost of one trajectory and its weighted per-term breakdown.
 
@@ -256,8 +462,9 @@ def planner_cost(
       traj: Trajectory `(T+1,)`; scene: one Scene; config: gains.
 
     Returns:
-      total (scalar) and dict {"progress", "centerline", "obstacle", "jerk", "twist"} of
-      weighted scalars that sum to the total.
+      total (scalar) and dict of weighted scalars keyed `TERMS` ("progress",
+      "centerline", "obstacle", "jerk", "twist", "speed", "headway", "bounds") that sum
+      to the total (a driving term is 0 where its gain is 0).
     """
     return _weighted(cost_terms_raw(traj, scene, config), config)
 
@@ -320,20 +527,20 @@ def _positive_offsets(length: jnp.ndarray, num_circles: int) -> tuple[list[jnp.n
 
 
 def batched_cost_terms_raw(
-    trajs: Trajectory, scene: Scene, config: CostConfig = DEFAULT_COST_CONFIG
+    trajs: Trajectory, scene: Observation, config: CostConfig = DEFAULT_COST_CONFIG
 ) -> dict[str, jnp.ndarray]:
     """`cost_terms_raw` for N candidates of one scene at once; each value `(N,)`.
 
-    One `project_to_centerline` call on all `N (T+1)` points. The obstacle term is laid
+    One `project_to_lanes` call on all `N (T+1)` points and lane options. The obstacle
+    (and headway) terms are laid
     out `(T, A K, N)` with the candidates on the fast (minor) axis, the circle-pair
     minimum is taken in closed form (`_min_pair_d2`) before a single square root per
     (step, actor, mode, candidate), in one fused vectorised loop that never materialises
     the C x C pairs; the probability-weighted sum is a mat-vec.
     """
     _check(trajs, scene, batched=True)
-    xy = trajs.xy  # (N, T+1, 2)
-    s, d = project_to_centerline(xy, scene.centerline, scene.centerline_mask)
-    centerline = jnp.sum(d[:, 1:] ** 2, axis=-1)
+    s, d2 = _lane_terms(trajs.xy, scene)  # (N, T+1)
+    centerline = jnp.sum(d2[:, 1:], axis=-1)
 
     c = config.num_circles
     pred = scene.predictions  # (A, K, T, 3)
@@ -366,7 +573,8 @@ def batched_cost_terms_raw(
         rows += [row(q * q), 2.0 * q * acos, 2.0 * q * asin, q * acos, q * asin]
     ax, ay, reach, *flat = compute_once(*rows)  # each (T, AK, 1)
     act_terms = [tuple(flat[5 * i : 5 * i + 5]) for i in range(len(act_off))]
-    d2 = _min_pair_d2(ex - ax, ey - ay, (ecos, esin), ego_off, act_terms, odd)
+    dx, dy = ex - ax, ey - ay  # (T, AK, N), actor -> ego centre
+    d2 = _min_pair_d2(dx, dy, (ecos, esin), ego_off, act_terms, odd)
     # penalty = relu(r - (|.| - radii))^2; sqrt(max(., eps)) has a zero gradient at the
     # clamp, so coincident centres stay finite.
     penalty = jax.nn.relu(reach - jnp.sqrt(jnp.maximum(d2, 1e-12))) ** 2  # (T, AK, N)
@@ -375,6 +583,21 @@ def batched_cost_terms_raw(
     # A mat-vec over the major axes is ~2x faster on CPU than a broadcast-multiply-reduce.
     obstacle = weight @ penalty.reshape(horizon * ak, -1)  # (N,)
 
+    if config.w_headway > 0.0:
+        speed = trajs.speed[:, 1:].T[:, None, :]  # (T, 1, N)
+        pen = _headway_penalty(
+            -(dx * ecos + dy * esin),
+            jnp.abs(dy * ecos - dx * esin),
+            speed,
+            ego_len,
+            act_len,
+            act_wid,
+            config,
+        )  # (T, AK, N)
+        headway = weight @ pen.reshape(horizon * ak, -1)
+    else:
+        headway = jnp.zeros(trajs.x.shape[:1], jnp.float32)
+
     jerk, twist = _smoothness_terms(trajs, config.dt)
     return {
         "progress": -(s[:, -1] - s[:, 0]),
@@ -382,11 +605,13 @@ def batched_cost_terms_raw(
         "obstacle": obstacle,
         "jerk": jerk,
         "twist": twist,
+        "headway": headway,
+        **_driving_terms(trajs, scene, config),
     }
 
 
 def batched_planner_cost(
-    trajs: Trajectory, scene: Scene, config: CostConfig = DEFAULT_COST_CONFIG
+    trajs: Trajectory, scene: Observation, config: CostConfig = DEFAULT_COST_CONFIG
 ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
     """Planner cost of N candidates of one scene: total `(N,)` and weighted terms `(N,)`.
 
@@ -396,7 +621,7 @@ def batched_planner_cost(
 
 
 def best_of(
-    trajs: Trajectory, scene: Scene, config: CostConfig = DEFAULT_COST_CONFIG
+    trajs: Trajectory, scene: Observation, config: CostConfig = DEFAULT_COST_CONFIG
 ) -> tuple[jnp.ndarray, jnp.ndarray, dict[str, jnp.ndarray]]:
     """The cheapest of N candidates.
 

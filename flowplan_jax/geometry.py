@@ -499,3 +499,31 @@ def to_frame(
     dy = xy[..., 1] - origin_xy[..., 1]
     out = jnp.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
     return out, wrap_angle(jnp.asarray(heading) - origin_heading)
+
+
+def project_to_lanes(
+    points: jnp.ndarray, lanes: jnp.ndarray, masks: jnp.ndarray
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """`project_to_centerline` of the same points onto L lanes, plus lane lengths/validity.
+
+    Args:
+      points: `(..., 2)` query points (m).
+      lanes: `(L, P, 2)` reference lines (m); masks: `(L, P)` bool, a valid prefix per lane
+        (fewer than 2 valid points = no such lane: its s, d are finite but meaningless).
+
+    Returns:
+      s, d: `(L, ...)` Frenet coordinates on each lane (end segments extended, as in
+      `project_to_centerline`); length: `(L,)` arc length of each lane (m); valid: `(L,)`
+      bool, the lane has at least 2 valid points.
+    """
+    lanes = jnp.asarray(lanes, jnp.float32)
+    masks = jnp.asarray(masks, bool)
+    if lanes.ndim != 3 or lanes.shape[-1] != 2 or masks.shape != lanes.shape[:2]:
+        raise ValueError(
+            f"project_to_lanes: expected lanes (L, P, 2) and masks (L, P), got "
+            f"{lanes.shape} and {masks.shape}"
+        )
+    s, d = jax.vmap(project_to_centerline, in_axes=(None, 0, 0))(points, lanes, masks)
+    length = jax.vmap(arc_length)(lanes, masks)[:, -1]
+    valid = jnp.sum(masks.astype(jnp.int32), axis=-1) >= 2
+    return s, d, length, valid

@@ -130,16 +130,29 @@ def test_obstacle_monotone_in_distance_and_zero_beyond_radius():
 
 def test_weighted_terms_sum_to_total():
     scene = _place_actor(make_scene(num_actors=0), 0, 14.0, 2.5, 0.3)
-    traj = _traj(x=8.0 * TIME + 5.0, y=0.3 * TIME, acceleration=np.sin(TIME * 7),
+    traj = _traj(x=8.0 * TIME + 5.0, y=0.3 * TIME, speed=8.0, acceleration=np.sin(TIME * 7),
                  curvature=0.01 * np.cos(TIME * 5))
     cfg = costs.CostConfig(w_progress=1.5, w_centerline=0.3, w_obstacle=2.0, w_jerk=0.1,
-                           w_twist=50.0)
+                           w_twist=50.0, w_speed_over=0.7, w_speed_under=0.2, w_headway=0.3,
+                           w_bounds=10.0, desired_speed=5.0)
     total, terms = cost_one(traj, scene, cfg)
     raw = raw_one(traj, scene, cfg)
-    for k, gain in cfg.gains().items():
+    gains = cfg.gains()
+    assert set(gains) == set(raw) == set(costs.RAW_TERMS)
+    for k, gain in gains.items():
+        if k.startswith("speed"):
+            continue
         np.testing.assert_allclose(terms[k], gain * raw[k], rtol=1e-6)
+    np.testing.assert_allclose(
+        terms["speed"], 0.7 * raw["speed_over"] + 0.2 * raw["speed_under"], rtol=1e-6
+    )
+    assert float(raw["speed_over"]) > 0 and float(raw["headway"]) > 0
     np.testing.assert_allclose(total, sum(float(v) for v in terms.values()), rtol=1e-5)
     assert set(terms) == set(costs.TERMS)
+    # The paper's config: the driving terms are exactly 0 in the breakdown.
+    _, paper = cost_one(traj, scene, costs.PAPER_COST)
+    for k in ("speed", "headway", "bounds"):
+        assert float(paper[k]) == 0.0
 
 
 # ------------------------------------------------------------- batched vs reference
