@@ -1,17 +1,30 @@
 """Evaluate trained models on any folder of CommonRoad files, without retraining.
 
     python -m experiments.evaluate --checkpoint OUT/models --data DIR --out DIR [--profile paper]
-        [--split test|val|train|all]
+        [--split test|val|train|all] [--strict] [--no-resume] [--debug]
 
 Writes `results.json` (the layout of `experiments.run`), `report.md` and the figures.
 `experiments.run` calls the same `evaluate_models`, so on the same checkpoint, data and
 profile the numbers are identical.
+
+Resume: every finished section of the evaluation (the table, each best-of-N curve, CEM on
+density / cost, the partition estimates) is written at once to
+`OUT/eval-sections/SECTION.json` (atomically), keyed by a hash of what produced it: the
+model weights, the evaluated scenes, the profile and the section's name. A rerun after an
+interruption reuses the sections whose key matches and computes only the rest; a section
+written for other weights, data or settings is recomputed. `--no-resume` recomputes all.
+
+Data: a scene file that cannot be read is skipped with one warning line and listed in
+`results.json["data"]["skipped"]`; `--strict` refuses instead. User errors print one
+`error:` line and exit 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
+import json
 import sys
 import time
 from pathlib import Path
@@ -24,11 +37,90 @@ from experiments import evaluation as ev
 from experiments.profiles import PROFILES, Profile
 from flowplan_jax.cem import CEMConfig
 from flowplan_jax.checkpoints import load_planner_params
+from flowplan_jax.cli import add_debug_flag, main_guard, warn
+from flowplan_jax.paths import atomic_write_json
 from flowplan_jax.planner import PlannerConfig
 from flowplan_jax.samplers.learned import SamplerParams
 from flowplan_jax.types import Scene
 
 EVAL_SEED_OFFSET = 1000  # evaluation keys are independent of the training keys
+SECTIONS_DIR = "eval-sections"
+SECTION_VERSION = 1  # bump when a section's computation changes
+
+
+def evaluation_key(params: SamplerParams, scenes: Scene, profile: Profile) -> str:
+    """sha256 (16 hex) of everything an evaluation section depends on: every weight of
+    `params`, every array of `scenes`, the profile and `SECTION_VERSION`."""
+    h = hashlib.sha256(f"v{SECTION_VERSION}|{EVAL_SEED_OFFSET}|".encode())
+    h.update(json.dumps(profile.to_dict(), sort_keys=True, default=str).encode())
+    for part, tree in (("params", params), ("scenes", scenes)):
+        leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
+        h.update(f"|{part}:{len(leaves)}|{treedef}".encode())  # static configs too
+        for path, leaf in leaves:
+            arr = np.ascontiguousarray(jax.device_get(leaf))
+            h.update(f"{jax.tree_util.keystr(path)}|{arr.dtype}|{arr.shape}|".encode())
+            h.update(arr.tobytes())
+    return h.hexdigest()[:16]
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray | jax.Array):
+        return np.asarray(obj).tolist()
+    raise TypeError(f"evaluation section: {type(obj).__name__} is not JSON-able")
+
+
+class Sections:
+    """Finished evaluation sections on disk (`folder/NAME.json`), keyed by `key`.
+
+    `run(name, fn)` returns the saved value of `name` when its file holds the same key,
+    else computes `fn()`, writes it atomically and returns it (as its JSON round trip, so
+    a fresh and a resumed run give identical results). `folder=None`: nothing is saved.
+    `reused` lists the sections read back; `timing` the seconds each took when computed.
+    """
+
+    def __init__(self, folder: Path | None, key: str, *, progress: bool = True):
+        self.folder = Path(folder) if folder is not None else None
+        self.key = key
+        self.progress = progress
+        self.timing: dict[str, float] = {}
+        self.reused: list[str] = []
+
+    def path(self, name: str) -> Path:
+        assert self.folder is not None
+        return self.folder / (name.replace("/", "__") + ".json")
+
+    def _saved(self, name: str) -> dict[str, Any] | None:
+        if self.folder is None or not self.path(name).is_file():
+            return None
+        try:
+            record = json.loads(self.path(name).read_text())
+        except (OSError, ValueError) as err:
+            warn(f"{self.path(name)}: unreadable evaluation section ({err}); recomputing")
+            return None
+        if not isinstance(record, dict) or record.get("key") != self.key:
+            return None  # written for other weights, data or settings
+        return record
+
+    def run(self, name: str, fn, *args, **kwargs) -> Any:
+        saved = self._saved(name)
+        if saved is not None:
+            self.reused.append(name)
+            self.timing[name] = saved.get("seconds", 0.0)
+            if self.progress:
+                print(f"[evaluate] {name}: reused {self.path(name)}", flush=True)
+            return saved["value"]
+        start = time.perf_counter()
+        value = json.loads(json.dumps(fn(*args, **kwargs), default=_jsonable))
+        self.timing[name] = round(time.perf_counter() - start, 2)
+        if self.folder is not None:
+            record = {"key": self.key, "section": name, "seconds": self.timing[name],
+                      "value": value}
+            atomic_write_json(self.path(name), record, indent=None)
+        if self.progress:
+            print(f"[evaluate] {name}: {self.timing[name]:.1f} s", flush=True)
+        return value
 
 
 def available_rows(params: SamplerParams) -> dict[str, str]:
@@ -45,35 +137,62 @@ def available_rows(params: SamplerParams) -> dict[str, str]:
 
 
 def evaluate_models(
-    params: SamplerParams, scenes: Scene, profile: Profile, *, progress: bool = True
+    params: SamplerParams,
+    scenes: Scene,
+    profile: Profile,
+    *,
+    progress: bool = True,
+    sections_dir: Path | None = None,
+    meta: list[dict] | None = None,
 ) -> dict[str, Any]:
-    """Every evaluation of the report on `scenes` (the first `profile.eval_scenes`)."""
-    scenes = ev.take(scenes, profile.eval_scenes)
+    """Every evaluation of the report on `profile.eval_scenes` of `scenes`: a seeded sample
+    spread over locations and files when `meta` (the split's meta dicts) is given
+    (`evaluation.sample_scenes`), else the first ones. The meta's labels (location,
+    lane_change) only group the reported results.
+
+    The paper's protocol (`evaluation.table_per_scene` / `best_of_n_per_scene`): no
+    fallbacks, the same N for every sampler, `profile.num_seeds` seeds, 95 % paired-bootstrap
+    intervals; `results["per_scene"]` keeps the per-scene values (written to per_scene.json).
+
+    With `sections_dir`, each finished section is saved there and reused by a later call
+    on the same weights, scenes and profile (see `Sections`); `results["resumed_sections"]`
+    lists the reused ones.
+    """
+    scenes, meta, chosen = ev.select_scenes(scenes, meta, profile.eval_scenes, profile.seed)
     key = jax.random.key(profile.seed + EVAL_SEED_OFFSET)
     base = PlannerConfig()
     temperature = profile.flowplan.temperature
-    timing: dict[str, float] = {}
-
-    def timed(name: str, fn, *args, **kwargs):
-        start = time.perf_counter()
-        out = fn(*args, **kwargs)
-        timing[name] = round(time.perf_counter() - start, 2)
-        if progress:
-            print(f"[evaluate] {name}: {timing[name]:.1f} s", flush=True)
-        return out
+    run_key = evaluation_key(params, scenes, profile) if sections_dir is not None else ""
+    sections = Sections(sections_dir, run_key, progress=progress)
+    timed = sections.run
+    timing = sections.timing
 
     rows = available_rows(params)
     results: dict[str, Any] = {"num_eval_scenes": ev.num_scenes(scenes)}
-    results["table"] = timed(
-        "table", ev.motion_planning_table, params, scenes, num_samples=profile.table_samples,
-        key=key, rows=rows, base=base,
+    keys = ev.seed_keys(key, profile.num_seeds)
+    per: dict[str, Any] = {"scenes": ev.scene_labels(meta, chosen)}
+    per["table"] = timed(
+        "table", ev.table_per_scene, params, scenes, num_samples=profile.table_samples,
+        keys=keys, rows=rows, base=base,
     )
-    results["best_of_n"] = {}
+    # today's deployed setting, for comparison: fallbacks in, the default grid, one seed
+    per["table_with_fallbacks"] = timed(
+        "table_with_fallbacks", ev.table_per_scene, params, scenes,
+        num_samples=profile.table_samples, keys=keys[:1], rows=rows, base=base,
+        include_fallbacks=True, size_grid=False,
+    )
+    per["best_of_n"] = {}
     for sampler in rows.values():
-        results["best_of_n"][sampler] = timed(
-            f"best_of_n/{sampler}", ev.best_of_n, params, scenes, sampler,
-            profile.best_of_ns, key=key, base=base,
+        per["best_of_n"][sampler] = timed(
+            f"best_of_n/{sampler}", ev.best_of_n_per_scene, params, scenes, sampler,
+            profile.best_of_ns, keys=keys, base=base,
         )
+    results |= ev.summarise_protocol(per, meta, num_resamples=profile.bootstrap_resamples,
+                                     seed=profile.seed)
+    results["num_seeds"] = profile.num_seeds
+    results["scene_selection"] = (
+        "stratified over (location, file), seeded" if meta is not None else "first scenes")
+    results["per_scene"] = per
     if params.flowplan is not None and params.vae is not None:
         cem = CEMConfig(
             iterations=profile.cem_density_iterations, num_samples=profile.cem_samples,
@@ -93,12 +212,17 @@ def evaluate_models(
         n=profile.diag_samples, temperature=temperature, base=base,
     )
     results["timing_eval_s"] = timing
+    if sections_dir is not None:
+        results["resumed_sections"] = sections.reused
     return results
 
 
-def sweep_cost(params: SamplerParams, scenes: Scene, profile: Profile) -> dict[str, float]:
-    """The latent-size sweep's figure: FlowPlan (and sigma-VAE) plan cost at table N."""
-    scenes = ev.take(scenes, profile.eval_scenes)
+def sweep_cost(
+    params: SamplerParams, scenes: Scene, profile: Profile, meta: list[dict] | None = None
+) -> dict[str, float]:
+    """The latent-size sweep's figure: FlowPlan (and sigma-VAE) plan cost at table N, on
+    the scenes `evaluate_models` evaluates."""
+    scenes = ev.select_scenes(scenes, meta, profile.eval_scenes, profile.seed)[0]
     key = jax.random.key(profile.seed + EVAL_SEED_OFFSET)
     out = {}
     for sampler in ("flowplan", "vae"):
@@ -108,15 +232,19 @@ def sweep_cost(params: SamplerParams, scenes: Scene, profile: Profile) -> dict[s
     return out
 
 
-def load_split(data: Path | None, profile: Profile, split: str) -> tuple[Any, Scene]:
-    """(dataset, scenes of `split`) for a data folder (None: the synthetic scenes)."""
+def load_split(
+    data: Path | None, profile: Profile, split: str, *, strict: bool = False
+) -> tuple[Any, Scene]:
+    """(dataset, scenes of `split`) for a data folder (None: the synthetic scenes).
+
+    Unreadable files are skipped (`dataset.skipped`) unless `strict`."""
     from flowplan_jax.data.dataset import DatasetConfig, load_dataset
 
     cfg = DatasetConfig(
         max_files=profile.max_files if data is not None else None,
         synthetic_sizes=profile.synthetic_sizes, seed=profile.seed,
     )
-    dataset = load_dataset(data, cfg)
+    dataset = load_dataset(data, cfg, strict=strict)
     if split == "all":
         batches = [dataset.train, dataset.val, dataset.test]
         scenes = jax.tree_util.tree_map(
@@ -133,9 +261,11 @@ def data_summary(dataset: Any) -> dict[str, Any]:
         "files": len(dataset.split_of) if dataset.split_of else 0,
         "snippets": {s: len(getattr(dataset, s)) for s in ("train", "val", "test")},
         "filtered": dataset.filtered,
+        "skipped": list(getattr(dataset, "skipped", [])),
     }
 
 
+@main_guard
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.evaluate", description=__doc__.split("\n\n")[0]
@@ -145,17 +275,32 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--profile", choices=tuple(PROFILES), default="paper")
     parser.add_argument("--split", choices=("train", "val", "test", "all"), default="test")
+    parser.add_argument("--strict", action="store_true",
+                        help="refuse a data folder with an unreadable file (default: skip it)")
+    parser.add_argument("--no-resume", action="store_true",
+                        help="recompute every section (default: reuse OUT/eval-sections)")
+    add_debug_flag(parser)
     args = parser.parse_args(argv)
     from experiments.report import write_outputs
 
     profile = PROFILES[args.profile]
-    dataset, scenes = load_split(args.data, profile, args.split)
+    if not args.checkpoint.is_dir():
+        raise ValueError(f"--checkpoint: no folder {args.checkpoint} (the OUT/models of "
+                         "`python -m experiments.run --out OUT`)")
+    if args.data is not None and not args.data.is_dir():
+        raise ValueError(f"--data: no folder {args.data}")
+    dataset, scenes = load_split(args.data, profile, args.split, strict=args.strict)
     if ev.num_scenes(scenes) == 0:
         print(f"error: the {args.split} split of {args.data} holds no snippets", file=sys.stderr)
         return 2
     example = jax.tree_util.tree_map(lambda a: a[0], scenes)
     params = load_planner_params(args.checkpoint, example)
-    results = evaluate_models(params, scenes, profile)
+    sections = args.out / SECTIONS_DIR
+    if args.no_resume:
+        for old in sections.glob("*.json"):
+            old.unlink()
+    results = evaluate_models(params, scenes, profile, sections_dir=sections,
+                              meta=ev.split_meta(dataset, args.split))
     results["data"] = data_summary(dataset) | {"split": args.split}
     results["config"] = {"profile": profile.to_dict(), "checkpoint": str(args.checkpoint)}
     write_outputs(results, args.out, vae=params.vae, scenes=scenes)

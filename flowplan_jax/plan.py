@@ -7,6 +7,8 @@ Loads the trained models of a run, builds the ego-frame scene of (file, vehicle,
 plans it with `planner.plan` (jitted), prints the plan and its cost terms, and draws the
 candidates coloured by cost with the chosen plan, the expert's logged future, the route
 and the actors. Without `--checkpoint` only the Frenet and fallback samplers run.
+A user error (bad scene id, missing file, missing or damaged model) prints one `error:`
+line and exits 2 (`--debug` shows the traceback).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.planner import SAMPLERS, PlannerConfig, plan_jit
 from flowplan_jax.types import Plan, Scene
 
@@ -67,6 +70,7 @@ def draw_plan(scene: Scene, result: Plan, path: Path, title: str = "") -> None:
     plt.close(fig)
 
 
+@main_guard
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m flowplan_jax.plan", description=__doc__.split("\n\n")[0]
@@ -79,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="default: flowplan with a checkpoint, frenet_grid without")
     parser.add_argument("--num-samples", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
+    add_debug_flag(parser)
     args = parser.parse_args(argv)
 
     from flowplan_jax.checkpoints import load_planner_params
@@ -86,22 +91,18 @@ def main(argv: list[str] | None = None) -> int:
     from flowplan_jax.data.scenes import build_scene, parse_scene_id
     from flowplan_jax.paths import default_data_dir
 
-    try:
-        name, vehicle, t0 = parse_scene_id(args.scene)
-        data = args.data or default_data_dir()
-        path = data / name
-        if not path.is_file():
-            raise ValueError(f"--scene: no file {path}")
-        scene, meta = build_scene(read_recording(path), vehicle, t0)
-        scene.validate()
-        sampler = args.sampler or ("flowplan" if args.checkpoint else "frenet_grid")
-        params = load_planner_params(args.checkpoint, scene) if args.checkpoint else None
-        config = PlannerConfig(sampler=sampler, num_samples=args.num_samples,
-                               return_candidates=True)
-        result = plan_jit(params, scene, jax.random.key(args.seed), config)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    name, vehicle, t0 = parse_scene_id(args.scene)  # user errors: one line (main_guard)
+    data = args.data or default_data_dir()
+    path = data / name
+    if not path.is_file():
+        raise ValueError(f"--scene: no file {path}")
+    scene, meta = build_scene(read_recording(path), vehicle, t0)
+    scene.validate()
+    sampler = args.sampler or ("flowplan" if args.checkpoint else "frenet_grid")
+    params = load_planner_params(args.checkpoint, scene) if args.checkpoint else None
+    config = PlannerConfig(sampler=sampler, num_samples=args.num_samples,
+                           return_candidates=True)
+    result = plan_jit(params, scene, jax.random.key(args.seed), config)
     print(f"scene {name} vehicle {vehicle} t0 {t0} ({meta.get('location', '?')}), "
           f"sampler {sampler}, {result.num_samples} samples + fallbacks")
     print(f"plan: candidate {int(result.index)}{' (safety fallback)' if result.is_fallback else ''}"

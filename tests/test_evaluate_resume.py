@@ -1,0 +1,114 @@
+"""An interrupted evaluation resumes from its finished sections (and never reuses stale ones).
+
+The evaluation functions are replaced by counting fakes (the real ones are covered by
+`test_experiments`): what is tested is the section bookkeeping of `evaluate_models`.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import evaluate as E
+from experiments import evaluation as ev
+from experiments.profiles import PROFILES
+from flowplan_jax.samplers.learned import SamplerParams
+
+
+class Interrupted(Exception):
+    pass
+
+
+@pytest.fixture()
+def fakes(monkeypatch: pytest.MonkeyPatch):
+    calls: list[str] = []
+    fail_at: set[str] = set()
+
+    def fake(name):
+        def fn(*args, **kwargs):
+            label = name if name != "best_of_n" else f"best_of_n/{args[2]}"
+            calls.append(label)
+            if label in fail_at:
+                raise Interrupted(label)
+            return {"value": np.float32(len(calls)), "per": np.arange(2)}
+        return fn
+
+    for name in ("motion_planning_table", "best_of_n", "cem_on_density", "cem_on_cost",
+                 "partition_estimates"):
+        monkeypatch.setattr(ev, name, fake(name))
+    return calls, fail_at
+
+
+def _inputs(weight: float = 1.0, scene_value: float = 0.0):
+    params = SamplerParams(vae=np.full(3, weight, np.float32),
+                           flowplan=np.zeros(2, np.float32))
+    scenes = {"actor_mask": np.zeros((4, 2), bool), "x": np.full((4, 3), scene_value)}
+    return params, scenes
+
+
+@pytest.fixture()
+def scenes_api(monkeypatch: pytest.MonkeyPatch):
+    # `ev.num_scenes` / `ev.take` read `.actor_mask` of a Scene; the fake scenes are dicts.
+    monkeypatch.setattr(ev, "num_scenes", lambda s: int(s["actor_mask"].shape[0]))
+    monkeypatch.setattr(ev, "take", lambda s, n: {k: v[:n] for k, v in s.items()})
+
+
+def test_interrupted_evaluation_resumes_from_finished_sections(fakes, scenes_api, tmp_path):
+    calls, fail_at = fakes
+    profile = PROFILES["quick"]
+    params, scenes = _inputs()
+    folder = tmp_path / E.SECTIONS_DIR
+    fail_at.add("cem_on_density")
+    with pytest.raises(Interrupted):
+        E.evaluate_models(params, scenes, profile, progress=False, sections_dir=folder)
+    first = list(calls)
+    assert first[0] == "motion_planning_table" and first[-1] == "cem_on_density"
+    done = {p.stem for p in folder.glob("*.json")}
+    assert "table" in done and "cem_density" not in done
+
+    fail_at.clear()
+    calls.clear()
+    results = E.evaluate_models(params, scenes, profile, progress=False, sections_dir=folder)
+    assert calls == ["cem_on_density", "cem_on_cost", "partition_estimates"]  # only the rest
+    assert "table" in results["resumed_sections"]
+    assert results["table"] == json.loads((folder / "table.json").read_text())["value"]
+
+    calls.clear()
+    again = E.evaluate_models(params, scenes, profile, progress=False, sections_dir=folder)
+    assert calls == [] and {k: again[k] for k in results if k != "resumed_sections"} == {
+        k: results[k] for k in results if k != "resumed_sections"}
+
+
+@pytest.mark.parametrize("change", ["weights", "scenes", "profile"])
+def test_stale_sections_are_recomputed(fakes, scenes_api, tmp_path, change):
+    calls, _ = fakes
+    profile = PROFILES["quick"]
+    params, scenes = _inputs()
+    folder = tmp_path / E.SECTIONS_DIR
+    E.evaluate_models(params, scenes, profile, progress=False, sections_dir=folder)
+    n_sections = len(calls)
+    calls.clear()
+    if change == "weights":
+        params, _ = _inputs(weight=2.0)
+    elif change == "scenes":
+        _, scenes = _inputs(scene_value=1.0)
+    else:
+        import dataclasses
+
+        profile = dataclasses.replace(profile, seed=profile.seed + 1)
+    results = E.evaluate_models(params, scenes, profile, progress=False, sections_dir=folder)
+    assert len(calls) == n_sections and results["resumed_sections"] == []
+
+
+def test_damaged_section_file_is_recomputed(fakes, scenes_api, tmp_path, capsys):
+    calls, _ = fakes
+    params, scenes = _inputs()
+    folder = tmp_path / E.SECTIONS_DIR
+    E.evaluate_models(params, scenes, PROFILES["quick"], progress=False, sections_dir=folder)
+    (folder / "table.json").write_text('{"key": "tru')
+    calls.clear()
+    E.evaluate_models(params, scenes, PROFILES["quick"], progress=False, sections_dir=folder)
+    assert calls == ["motion_planning_table"]
+    assert "table.json" in capsys.readouterr().err
