@@ -4,6 +4,12 @@ CEM on flow density / planner cost, and partition-function diagnostics.
 All functions take batched scenes (a `Scene` with a leading axis, numpy) and plan through
 `planner.plan` (the same entry point a user calls), in fixed-size chunks so each
 (sampler, config) compiles once.
+
+The paper's protocol (`table_per_scene`, `best_of_n_per_scene`, `summarise_protocol`):
+every sampler plans WITHOUT the safety fallbacks and with the same N (the Frenet grid is
+sized to N), over S seeds; per-scene values are kept (seeds x scenes) and every mean gets a
+95 % paired-bootstrap interval over scenes (`flowplan_jax.stats`). The evaluated scenes of a
+split are a seeded stratified sample over (location, file) (`sample_scenes`).
 """
 
 from __future__ import annotations
@@ -16,12 +22,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flowplan_jax import stats
 from flowplan_jax.cem import CEMConfig, run_cem
 from flowplan_jax.costs import batched_planner_cost
 from flowplan_jax.dynamics import initial_state_from, rollout_bicycle
 from flowplan_jax.metrics import DEFAULT_COLLISION_TIMES, best_of_n_curve, planning_metrics
 from flowplan_jax.planner import PlannerConfig, plan
+from flowplan_jax.samplers import frenet as frenet_lib
 from flowplan_jax.samplers import learned
+from flowplan_jax.samplers.frenet import FrenetConfig
 from flowplan_jax.types import Scene
 
 # Table rows (paper naming) -> planner sampler.
@@ -158,6 +167,340 @@ def best_of_n(
     return {"n": list(ns), "cost": np.mean(curves, 0).astype(float).tolist()}
 
 
+# ----------------------------------------------------------------------------- scene choice
+
+
+def sample_scenes(meta: list[dict], k: int, seed: int) -> np.ndarray:
+    """Indices (sorted) of `k` scenes spread over locations and files, seeded.
+
+    Stratified round-robin: the locations in a seeded order; each round takes one scene from
+    every location that has scenes left, from that location's next file (its files in a
+    seeded order, cycled), that file's next scene (in a seeded order). So locations get
+    equal shares while they last, and within a location every file gives a scene before any
+    gives a second. All scenes when `k` >= len(meta). Meta dicts without "location" / "file"
+    count as one location / file (a plain seeded sample then).
+    """
+    n = len(meta)
+    if k >= n:
+        return np.arange(n)
+    rng = np.random.default_rng(seed)
+    groups: dict[str, dict[str, list[int]]] = {}
+    for i, m in enumerate(meta):
+        loc = str(m.get("location", "?"))
+        groups.setdefault(loc, {}).setdefault(str(m.get("file", "?")), []).append(i)
+    locations = sorted(groups)
+    locations = [locations[j] for j in rng.permutation(len(locations))]
+    queues: dict[str, list[list[int]]] = {}
+    for loc in locations:
+        files = sorted(groups[loc])
+        queues[loc] = [
+            [groups[loc][f][j] for j in rng.permutation(len(groups[loc][f]))]
+            for f in (files[j] for j in rng.permutation(len(files)))
+        ]
+    next_file = dict.fromkeys(locations, 0)
+    picked: list[int] = []
+    while len(picked) < k:
+        for loc in locations:
+            files = [q for q in queues[loc] if q]
+            if not files or len(picked) >= k:
+                continue
+            queue = files[next_file[loc] % len(files)]
+            next_file[loc] += 1
+            picked.append(queue.pop(0))
+    return np.sort(np.asarray(picked, np.int64))
+
+
+def subset(scenes: Scene, idx: np.ndarray) -> Scene:
+    return jax.tree_util.tree_map(lambda a: a[np.asarray(idx)], scenes)
+
+
+# ----------------------------------------------------------------------------- the protocol
+
+# Scalar per-scene metric -> table row key (collisions are nested under "collision").
+_ROW_KEYS = {"jerk": "jerk", "lateral_acceleration": "lat_accel", "progress": "progress",
+             "cost": "cost", "is_fallback": "fallback_rate", "num_infeasible": "infeasible"}
+DETERMINISTIC = ("frenet_grid",)  # one plan per scene whatever the key
+
+
+def frenet_grid_config(n: int, base: FrenetConfig = FrenetConfig()) -> FrenetConfig:
+    """The Frenet grid of at most `n` samples (the sampler's own sizing function when it has
+    one, else the benchmark's)."""
+    sizing = getattr(frenet_lib, "frenet_grid_config_for", None)
+    if sizing is None:
+        from benchmarks.samples_per_budget import grid_config_for as sizing
+    return sizing(n, base)
+
+
+def sampler_config(
+    sampler: str, n: int, base: PlannerConfig = PlannerConfig(), *,
+    include_fallbacks: bool = False, size_grid: bool = True, **kw: Any,
+) -> PlannerConfig:
+    """`base` for `sampler` with N = `n` (the grid sized to `n` unless `size_grid` is off)."""
+    cfg = dataclasses.replace(base, sampler=sampler, num_samples=n,
+                              include_fallbacks=include_fallbacks, **kw)
+    if sampler == "frenet_grid" and size_grid:
+        cfg = dataclasses.replace(cfg, frenet=frenet_grid_config(n, base.frenet))
+    return cfg
+
+
+def samples_of(config: PlannerConfig) -> int:
+    """Candidates a plan samples (the grid's size for the grid)."""
+    return config.frenet.grid_size if config.sampler == "frenet_grid" else config.num_samples
+
+
+def seed_keys(key: jax.Array, num_seeds: int) -> list[jax.Array]:
+    """Seed 0 is `key` itself (so S = 1 gives the single-seed numbers), seed s fold_in(key, s)."""
+    return [key if s == 0 else jax.random.fold_in(key, s) for s in range(num_seeds)]
+
+
+def _over_seeds(fn, scenes: Scene, keys: list[jax.Array], deterministic: bool) -> Any:
+    """`map_chunks(fn, scenes, key)` for each key, stacked on a leading seed axis."""
+    outs = [map_chunks(fn, scenes, k) for k in (keys[:1] if deterministic else keys)]
+    out = jax.tree_util.tree_map(lambda *a: np.stack(a, 0), *outs)
+    if deterministic and len(keys) > 1:
+        out = jax.tree_util.tree_map(lambda a: np.repeat(a, len(keys), 0), out)
+    return out
+
+
+def planner_per_scene(
+    params: Any, scenes: Scene, config: PlannerConfig, keys: list[jax.Array]
+) -> dict[str, np.ndarray]:
+    """Per-scene metrics of `plan()`'s chosen trajectory: {metric: (S, N scenes)}.
+
+    Metrics: those of `metrics.planning_metrics`, "cost", "is_fallback" and, where the
+    planner reports it (`Plan.num_infeasible`), "num_infeasible" (Frenet candidates
+    rejected as not drivable by the bicycle).
+    """
+
+    def one(scene: Scene, k: jax.Array) -> dict[str, jnp.ndarray]:
+        p = plan(params, scene, k, config)
+        m = _metrics_of(p.trajectory, scene, config)
+        m["is_fallback"] = p.is_fallback
+        infeasible = getattr(p, "num_infeasible", None)
+        if infeasible is not None:
+            m["num_infeasible"] = jnp.asarray(infeasible, jnp.float32)
+        return m
+
+    return _over_seeds(jax.jit(jax.vmap(one)), scenes, keys,
+                       config.sampler in DETERMINISTIC)
+
+
+def human_per_scene(scenes: Scene, config: PlannerConfig = PlannerConfig()) -> dict:
+    """The logged expert's per-scene metrics, {metric: (1, N scenes)}."""
+    fn = jax.jit(jax.vmap(lambda s: _metrics_of(s.expert, s, config)))
+    return jax.tree_util.tree_map(lambda a: a[None],
+                                  map_chunks(lambda b, _k: fn(b), scenes, jax.random.key(0)))
+
+
+def _lists(d: dict[str, np.ndarray]) -> dict[str, list]:
+    return {k: np.asarray(v, np.float64).tolist() for k, v in d.items()}
+
+
+def table_per_scene(
+    params: Any,
+    scenes: Scene,
+    *,
+    num_samples: int,
+    keys: list[jax.Array],
+    rows: dict[str, str] = TABLE_ROWS,
+    base: PlannerConfig = PlannerConfig(),
+    include_fallbacks: bool = False,
+    size_grid: bool = True,
+) -> dict[str, dict[str, Any]]:
+    """Per-scene values of the metrics table (JSON-able lists): {row: {"sampler",
+    "num_samples", "values": {metric: S x N}}}; "Human" has one seed.
+
+    The paper's protocol is the default: no fallbacks, the grid sized to `num_samples`.
+    `include_fallbacks=True, size_grid=False` gives the planner's deployed setting (the two
+    fallbacks in every candidate set, the default 100-point grid)."""
+    out = {"Human": {"sampler": "expert", "num_samples": 0,
+                     "values": _lists(human_per_scene(scenes, base))}}
+    for name, sampler in rows.items():
+        cfg = sampler_config(sampler, num_samples, base, include_fallbacks=include_fallbacks,
+                             size_grid=size_grid)
+        out[name] = {"sampler": sampler, "num_samples": samples_of(cfg),
+                     "include_fallbacks": include_fallbacks,
+                     "values": _lists(planner_per_scene(params, scenes, cfg, keys))}
+    return out
+
+
+def best_of_n_per_scene(
+    params: Any,
+    scenes: Scene,
+    sampler: str,
+    ns: tuple[int, ...],
+    *,
+    keys: list[jax.Array],
+    base: PlannerConfig = PlannerConfig(),
+) -> dict[str, Any]:
+    """Per-scene best-of-n sample cost (no fallbacks) for n in `ns`: {"n" (samples used),
+    "requested_n", "cost": S x N scenes x len(ns)} (JSON-able), plus "num_infeasible"
+    (S x N x 1 at max n, or per n for the grid) where the planner reports it.
+
+    Sampled: the first n of one set of max(ns) samples. The grid: the grid sized to each n
+    (a different, deterministic set per n).
+    """
+    out: dict[str, Any] = {"requested_n": list(ns)}
+    if sampler == "frenet_grid":
+        costs, infeasible, used = [], [], []
+        for n in ns:
+            cfg = sampler_config(sampler, n, base)
+            per = planner_per_scene(params, scenes, cfg, keys)
+            costs.append(per["cost"])
+            if "num_infeasible" in per:
+                infeasible.append(per["num_infeasible"])
+            used.append(samples_of(cfg))
+        out["n"] = used
+        out["cost"] = np.stack(costs, -1).tolist()
+        if infeasible:
+            out["num_infeasible"] = np.stack(infeasible, -1).tolist()
+        return out
+    cfg = sampler_config(sampler, max(ns), base, return_candidates=True)
+
+    def one(scene: Scene, k: jax.Array) -> dict[str, jnp.ndarray]:
+        p = plan(params, scene, k, cfg)
+        res = {"cost": best_of_n_curve(p.candidate_costs, ns)}
+        infeasible = getattr(p, "num_infeasible", None)
+        if infeasible is not None:
+            res["num_infeasible"] = jnp.asarray(infeasible, jnp.float32)[None]
+        return res
+
+    per = _over_seeds(jax.jit(jax.vmap(one)), scenes, keys, False)
+    out["n"] = list(ns)
+    out |= {k: np.asarray(v, np.float64).tolist() for k, v in per.items()}
+    return out
+
+
+def _row_summary(values: dict[str, Any], idx: np.ndarray | None, resamples: int,
+                 seed: int) -> dict[str, Any]:
+    """Means and paired-bootstrap intervals of one row's per-scene values."""
+    row: dict[str, Any] = {"collision": {}}
+    ci: dict[str, Any] = {"collision": {}}
+    for metric, v in values.items():
+        a = np.asarray(v, np.float64)
+        if idx is not None:
+            a = a[:, idx]
+        mean, interval = stats.mean_and_ci(a, resamples, seed)
+        if metric.startswith("collision_"):
+            t = metric[len("collision_"):-1]
+            row["collision"][t], ci["collision"][t] = mean, interval
+        elif metric in _ROW_KEYS:
+            row[_ROW_KEYS[metric]], ci[_ROW_KEYS[metric]] = mean, interval
+    row["ci95"] = ci
+    return row
+
+
+def _table(per_rows: dict[str, Any], idx, resamples: int, seed: int) -> dict[str, Any]:
+    table = {}
+    for name, entry in per_rows.items():
+        table[name] = _row_summary(entry["values"], idx, resamples, seed)
+        if name != "Human":
+            table[name]["sampler"] = entry["sampler"]
+            table[name]["num_samples"] = entry["num_samples"]
+            if "num_infeasible" in entry["values"] and entry["num_samples"]:
+                table[name]["infeasible_fraction"] = (
+                    table[name]["infeasible"] / entry["num_samples"]
+                )
+    return table
+
+
+def _curves(per_bon: dict[str, Any], idx, resamples: int, seed: int) -> dict[str, Any]:
+    out = {}
+    for sampler, entry in per_bon.items():
+        c = np.asarray(entry["cost"], np.float64)  # (S, N, K)
+        if idx is not None:
+            c = c[:, idx]
+        vals = np.moveaxis(c, -1, 1)  # (S, K, N)
+        ci = stats.paired_bootstrap_ci(vals, resamples, seed)
+        out[sampler] = {"n": list(entry["n"]), "requested_n": list(entry["requested_n"]),
+                        "cost": vals.mean(0).mean(-1).tolist(), "ci95": ci.tolist()}
+        if "num_infeasible" in entry:
+            inf = np.asarray(entry["num_infeasible"], np.float64)
+            out[sampler]["num_infeasible"] = inf.mean((0, 1)).tolist()
+    return out
+
+
+def _differences(per: dict[str, Any], resamples: int, seed: int) -> dict[str, Any]:
+    """FlowPlan minus every other sampler (paired: the same scene resamples), best-of-N at
+    each requested n both have, and the table's cost."""
+    out: dict[str, Any] = {"best_of_n": {}, "table": {}}
+    bon = per.get("best_of_n", {})
+    if "flowplan" in bon:
+        fp = bon["flowplan"]
+        fp_c = np.moveaxis(np.asarray(fp["cost"], np.float64), -1, 1).mean(0)  # (K, N)
+        for other, entry in bon.items():
+            if other == "flowplan":
+                continue
+            oc = np.moveaxis(np.asarray(entry["cost"], np.float64), -1, 1).mean(0)
+            common = [n for n in fp["requested_n"] if n in entry["requested_n"]]
+            if not common:
+                continue
+            a = fp_c[[fp["requested_n"].index(n) for n in common]]
+            b = oc[[entry["requested_n"].index(n) for n in common]]
+            out["best_of_n"][f"flowplan - {other}"] = {
+                "requested_n": common, "diff": (a - b).mean(-1).tolist(),
+                "ci95": stats.paired_difference_ci(a, b, resamples, seed).tolist(),
+            }
+    rows = per.get("table", {})
+    if "FlowPlan" in rows:
+        fp_cost = np.asarray(rows["FlowPlan"]["values"]["cost"], np.float64).mean(0)
+        for name, entry in rows.items():
+            if name == "FlowPlan":
+                continue
+            oc = np.asarray(entry["values"]["cost"], np.float64).mean(0)
+            out["table"][f"FlowPlan - {name}"] = {
+                "cost": float((fp_cost - oc).mean()),
+                "ci95": stats.paired_difference_ci(fp_cost, oc, resamples, seed).tolist(),
+            }
+    return out
+
+
+def _groups(meta: list[dict] | None, n: int) -> dict[str, dict[str, np.ndarray]]:
+    if not meta:
+        return {}
+    locs: dict[str, list[int]] = {}
+    lanes: dict[str, list[int]] = {}
+    for i, m in enumerate(meta[:n]):
+        locs.setdefault(str(m.get("location", "?")), []).append(i)
+        if "lane_change" in m:
+            lanes.setdefault("lane_change" if m["lane_change"] else "keep_lane", []).append(i)
+    return {"by_location": {k: np.asarray(v) for k, v in sorted(locs.items())},
+            "by_lane_change": {k: np.asarray(v) for k, v in sorted(lanes.items())}}
+
+
+def summarise_protocol(
+    per: dict[str, Any], meta: list[dict] | None = None, *, num_resamples: int = 2000,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """results.json's protocol sections from the per-scene values (`table_per_scene`,
+    `best_of_n_per_scene` outputs under "table", "table_with_fallbacks", "best_of_n").
+
+    Returns "table", "table_with_fallbacks" (rows: means, "ci95" per metric), "best_of_n"
+    ({sampler: {"n", "requested_n", "cost", "ci95"}}), "paired_differences" (FlowPlan
+    minus each other sampler) and, with `meta` (the LABELS of the evaluated scenes, in
+    order: used for reporting only), "by_location" and "by_lane_change": {group:
+    {"num_scenes", "table", "best_of_n"}} over that group's scenes.
+    """
+    out: dict[str, Any] = {}
+    for section in ("table", "table_with_fallbacks"):
+        if section in per:
+            out[section] = _table(per[section], None, num_resamples, seed)
+    if "best_of_n" in per:
+        out["best_of_n"] = _curves(per["best_of_n"], None, num_resamples, seed)
+    out["paired_differences"] = _differences(per, num_resamples, seed)
+    first = next(iter(per.get("table", {}).values()), None)
+    n = len(first["values"]["cost"][0]) if first else 0
+    for name, groups in _groups(meta, n).items():
+        out[name] = {}
+        for group, idx in groups.items():
+            out[name][group] = {
+                "num_scenes": len(idx),
+                "table": _table(per.get("table", {}), idx, num_resamples, seed),
+                "best_of_n": _curves(per.get("best_of_n", {}), idx, num_resamples, seed),
+            }
+    return out
+
+
 def _decode_cost(ops: learned.LatentOps, scene: Scene, z: jnp.ndarray, config: PlannerConfig):
     controls = ops.decode(z)
     state = initial_state_from(scene.history, -1)
@@ -275,3 +618,34 @@ def partition_estimates(
             "temperature": temperature,
         }
     return out
+
+
+def select_scenes(
+    scenes: Scene, meta: list[dict] | None, k: int, seed: int
+) -> tuple[Scene, list[dict] | None, np.ndarray]:
+    """The `k` evaluated scenes of a split: `sample_scenes` over `meta` (the first `k` when
+    there is no meta). Returns (scenes, their meta, their indices in the split)."""
+    n = num_scenes(scenes)
+    if meta is not None and len(meta) != n:
+        raise ValueError(f"select_scenes: {len(meta)} meta dicts for {n} scenes")
+    idx = sample_scenes(meta, k, seed) if meta is not None else np.arange(min(k, n))
+    return subset(scenes, idx), ([meta[int(i)] for i in idx] if meta else None), idx
+
+
+def split_meta(dataset: Any, split: str) -> list[dict] | None:
+    """The meta dicts of a dataset split ("all": train + val + test), None if it has none."""
+    names = ("train", "val", "test") if split == "all" else (split,)
+    out: list[dict] = []
+    for name in names:
+        batch = getattr(dataset, name)
+        if len(batch) and getattr(batch, "meta", None) is None:
+            return None
+        out += list(batch.meta) if len(batch) else []
+    return out
+
+
+def scene_labels(meta: list[dict] | None, idx: np.ndarray) -> list[dict]:
+    """What results record of each evaluated scene (its split index and identity)."""
+    keys = ("file", "location", "vehicle_id", "t0", "lane_change")
+    return [{"index": int(i)} | {k: m[k] for k in keys if k in m}
+            for i, m in zip(idx, meta or [{}] * len(idx), strict=True)]

@@ -22,14 +22,18 @@ class Profile:
       max_files: real-data subset (None = every file); synthetic_sizes: scenes per split
         when running without data.
       vae, flowplan, naf, il: training configs.
-      eval_scenes: test scenes evaluated (the first ones of the test split).
-      table_samples: N per plan for the metrics table.
+      eval_scenes: test scenes evaluated: a seeded sample spread over locations and files
+        (`experiments.evaluation.sample_scenes`), all of them when the split is smaller.
+      table_samples: N per plan for the metrics table (every sampler, the grid sized to it).
       best_of_ns: N values of the best-of-N curves.
       cem_density_iterations, cem_samples, cem_elites: figure (b).
       cem_cost_iterations: the appendix refinement (1, 2, 5 iterations).
       latent_sweep: sigma-VAE + FlowPlan latent sizes; sweep_vae_epochs, sweep_flow_epochs.
       diag_samples: samples per scene of the partition-function estimates.
       seed: the root seed (recorded).
+      num_seeds: S, planning seeds per evaluated scene (table and best-of-N; a scene's
+        value is its mean over the seeds).
+      bootstrap_resamples: resamples of the paired bootstrap behind every 95 % interval.
     """
 
     name: str
@@ -51,6 +55,8 @@ class Profile:
     sweep_flow_epochs: int
     diag_samples: int
     seed: int = 0
+    num_seeds: int = 1
+    bootstrap_resamples: int = 2000
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -82,6 +88,7 @@ QUICK = Profile(
     sweep_vae_epochs=2,
     sweep_flow_epochs=1,
     diag_samples=64,
+    num_seeds=2,  # the paper's protocol has 3; 2 keeps CI fast
 )
 
 PAPER = Profile(
@@ -103,6 +110,7 @@ PAPER = Profile(
     sweep_vae_epochs=8,
     sweep_flow_epochs=1,
     diag_samples=256,
+    num_seeds=3,
 )
 
 PROFILES = {"quick": QUICK, "paper": PAPER}

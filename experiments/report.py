@@ -79,10 +79,15 @@ def figures(results: dict[str, Any], folder: Path) -> dict[str, str]:
         fig, ax = plt.subplots(figsize=(6, 4))
         for sampler, curve in bon.items():
             label = SAMPLER_LABELS.get(sampler, sampler)
-            if len(curve["n"]) == 1:
-                ax.plot(curve["n"], curve["cost"], "s", ms=8, label=label)
+            style = "s" if len(curve["n"]) == 1 else "o-"
+            cis = curve.get("ci95")
+            if cis and all(c is not None and None not in c for c in cis)\
+                    and None not in curve["cost"]:
+                err = np.abs(np.array(cis, float).T - np.array(curve["cost"], float)[None])
+                ax.errorbar(curve["n"], curve["cost"], yerr=err, fmt=style, capsize=3,
+                            ms=5, label=label)
             else:
-                ax.plot(curve["n"], curve["cost"], "o-", label=label)
+                ax.plot(curve["n"], curve["cost"], style, label=label)
         # A single random sample can be absurd (N = 1 Frenet); keep the axis on the bulk and
         # mark what lies above it instead of letting one point flatten every curve.
         bulk = [c for curve in bon.values() for n, c in zip(curve["n"], curve["cost"], strict=True)
@@ -100,7 +105,7 @@ def figures(results: dict[str, Any], folder: Path) -> dict[str, str]:
                         ha="right", va="top", fontsize=7)
         ax.set_xscale("log", base=2)
         ax.set_xlabel("number of samples N")
-        ax.set_ylabel("mean best-of-N planner cost")
+        ax.set_ylabel("mean best-of-N planner cost (95 % interval)")
         ax.set_title("(a) best-of-N planner cost")
         _finish(fig, ax, folder / "best_of_n.png", legend=True)
         made["best_of_n"] = "best_of_n.png"
@@ -171,28 +176,32 @@ def markdown(results: dict[str, Any]) -> str:
     lines += [
         f"- data: `{data.get('source')}` (hash `{data.get('hash')}`), {data.get('files')} files; "
         f"snippets train/val/test = {data.get('snippets')}; evaluated split: "
-        f"{data.get('split')}, first {results.get('num_eval_scenes')} scenes",
-        f"- profile: `{profile.get('name')}`, seed {profile.get('seed')}; table plans use "
-        f"N = {profile.get('table_samples')} samples + the 2 safety fallbacks",
+        f"{data.get('split')}, {results.get('num_eval_scenes')} scenes",
+        f"- profile: `{profile.get('name')}`, seed {profile.get('seed')}, "
+        f"{results.get('num_seeds', 1)} planning seed(s) per scene; evaluated scenes: "
+        f"{results.get('scene_selection', 'first scenes')}",
+        "- protocol (the paper's): every sampler plans WITHOUT the safety fallbacks and with "
+        f"the same N = {profile.get('table_samples')} samples (the Frenet grid sized to N); "
+        "[lo, hi] = 95 % paired-bootstrap interval over scenes (seed-averaged per scene); a "
+        "claim that one sampler is below another is made only where the intervals do not "
+        "overlap",
     ]
     if "versions" in results:
         lines.append("- versions: " + ", ".join(f"{k} {v}" for k, v in results["versions"].items()))
     if "timing_s" in results:
         lines.append("- wall time (s): " + ", ".join(
             f"{k} {v}" for k, v in results["timing_s"].items()))
-    lines += ["", "## Motion planning metrics (ours)", ""]
-    head = ("| Model | Avg. jerk (m/s^3) | Avg. lat. accel (m/s^2) | Avg. progress (m) | "
-            "Coll. 0.5 s | Coll. 1.0 s | Coll. 1.5 s | Coll. 2.0 s | Avg. planner cost | "
-            "Fallback chosen |")
-    lines += [head, "|" + "---|" * 10]
-    for name, row in results.get("table", {}).items():
-        col = row.get("collision", {})
-        lines.append(
-            f"| {name} | {_fmt(row.get('jerk'))} | {_fmt(row.get('lat_accel'))} | "
-            f"{_fmt(row.get('progress'))} | {_fmt(col.get('0.5'))} | {_fmt(col.get('1.0'))} | "
-            f"{_fmt(col.get('1.5'))} | {_fmt(col.get('2.0'))} | {_fmt(row.get('cost'))} | "
-            f"{_fmt(row.get('fallback_rate'))} |"
-        )
+    lines += ["", "## Motion planning metrics (ours: no fallbacks, same N)", ""]
+    lines += _metrics_table(results.get("table", {}), intervals=True)
+    table = results.get("table", {})
+    if "FlowPlan" in table:
+        lines += [""] + _table_claims(table)
+    twf = results.get("table_with_fallbacks")
+    if twf:
+        lines += ["", "## With the two safety fallbacks (the planner as deployed: default "
+                  "100-point grid, one seed)", ""]
+        lines += _metrics_table(twf, intervals=False, fallbacks=True)
+    head = _HEAD
     lines += ["", "## The paper's published table (HES-4D, different data: for comparison only)",
               "", head.rsplit("| Avg. planner cost", 1)[0] + "|", "|" + "---|" * 8]
     for name, vals in PAPER_TABLE.items():
@@ -200,14 +209,31 @@ def markdown(results: dict[str, Any]) -> str:
     bon = results.get("best_of_n", {})
     if bon:
         lines += ["", "## Best-of-N planner cost (samples only, no fallbacks)", ""]
-        ns = sorted({n for c in bon.values() for n in c["n"]})
-        lines += ["| sampler | " + " | ".join(f"N={n}" for n in ns) + " |",
-                  "|" + "---|" * (len(ns) + 1)]
-        for sampler, c in bon.items():
-            by_n = dict(zip(c["n"], c["cost"], strict=True))
-            lines.append(f"| {SAMPLER_LABELS.get(sampler, sampler)} | "
-                         + " | ".join(_fmt(by_n.get(n)) for n in ns) + " |")
-        lines += ["", _where_flowplan_stands(bon)]
+        lines += _best_of_n_table(bon)
+        lines += ["", "Grid: the grid sized to each N (its actual size is given where it is "
+                  "smaller than N)." if "frenet_grid" in bon else ""]
+        lines += [""] + [f"- {t}" for t in comparison_sentences(bon)]
+    for group_key, title in (("by_location", "location"),
+                             ("by_lane_change", "whether the expert changed lanes (a label)")):
+        groups = results.get(group_key)
+        if groups:
+            lines += ["", f"## Results by {title}", ""]
+            for group, g in groups.items():
+                lines += [f"### {group} ({g['num_scenes']} scenes)", ""]
+                lines += _metrics_table(g.get("table", {}), intervals=True, compact=True)
+                if g.get("best_of_n"):
+                    lines += ["", *_best_of_n_table(g["best_of_n"]), ""]
+                    lines += [f"- {t}" for t in comparison_sentences(g["best_of_n"])]
+                lines.append("")
+    prov = results.get("provenance")
+    if prov:
+        lines += ["", "## Provenance of the models", "",
+                  "| stage | trained / reused | config hash | upstream hash | model hash |",
+                  "|---|---|---|---|---|"]
+        for stage, p in prov.items():
+            why = f" ({p['reason']})" if p.get("reason") else ""
+            lines.append(f"| {stage} | {p.get('action')}{why} | `{p.get('config_hash')}` | "
+                         f"`{p.get('upstream_hash')}` | `{p.get('model_hash')}` |")
     cem = results.get("cem_density")
     if cem:
         lines += ["", "## CEM on the FlowPlan density (figure b)", "",
@@ -255,16 +281,124 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _where_flowplan_stands(bon: dict[str, Any]) -> str:
-    """One sentence per N comparing FlowPlan with the random Frenet sampler (from results)."""
-    if "flowplan" not in bon or "frenet_random" not in bon:
+_HEAD = ("| Model | Avg. jerk (m/s^3) | Avg. lat. accel (m/s^2) | Avg. progress (m) | "
+         "Coll. 0.5 s | Coll. 1.0 s | Coll. 1.5 s | Coll. 2.0 s | Avg. planner cost | "
+         "Fallback chosen |")
+
+
+def _ci(x: Any, digits: int = 2) -> str:
+    if not x or x[0] is None or x[1] is None:
         return ""
-    fp = dict(zip(bon["flowplan"]["n"], bon["flowplan"]["cost"], strict=True))
-    fr = dict(zip(bon["frenet_random"]["n"], bon["frenet_random"]["cost"], strict=True))
-    wins = [n for n in fp if n in fr and fp[n] < fr[n]]
-    losses = [n for n in fp if n in fr and fp[n] >= fr[n]]
-    return (f"FlowPlan has the lower best-of-N cost than random Frenet sampling at N = "
-            f"{wins or 'none'}; Frenet is as good or better at N = {losses or 'none'}.")
+    return f" [{x[0]:.{digits}f}, {x[1]:.{digits}f}]"
+
+
+def _metrics_table(table: dict[str, Any], *, intervals: bool, fallbacks: bool = False,
+                   compact: bool = False) -> list[str]:
+    """Markdown rows of a metrics table (with intervals where the rows carry them)."""
+    if compact:
+        lines = ["| Model | N | Avg. planner cost | Coll. 2.0 s | Avg. progress (m) |",
+                 "|---|---|---|---|---|"]
+        for name, row in table.items():
+            ci = row.get("ci95", {}) if intervals else {}
+            lines.append(
+                f"| {name} | {row.get('num_samples', '')} | {_fmt(row.get('cost'))}"
+                f"{_ci(ci.get('cost'))} | {_fmt(row.get('collision', {}).get('2.0'))}"
+                f"{_ci(ci.get('collision', {}).get('2.0'))} | {_fmt(row.get('progress'))}"
+                f"{_ci(ci.get('progress'))} |")
+        return lines
+    infeasible = any("infeasible" in row for row in table.values())
+    head = "| Model | N " + _HEAD[len("| Model "):]
+    if not fallbacks:
+        head = head.rsplit(" Fallback chosen |", 1)[0]
+    head += " Infeasible Frenet candidates / plan |" if infeasible else ""
+    cols = head.count("|") - 1
+    lines = [head, "|" + "---|" * cols]
+    for name, row in table.items():
+        ci = row.get("ci95", {}) if intervals else {}
+        col, cci = row.get("collision", {}), ci.get("collision", {})
+        cells = [name, str(row.get("num_samples", ""))]
+        cells += [_fmt(row.get(k)) + _ci(ci.get(k)) for k in ("jerk", "lat_accel", "progress")]
+        cells += [_fmt(col.get(t)) + _ci(cci.get(t)) for t in ("0.5", "1.0", "1.5", "2.0")]
+        cells.append(_fmt(row.get("cost")) + _ci(ci.get("cost")))
+        if fallbacks:
+            cells.append(_fmt(row.get("fallback_rate")))
+        if infeasible:
+            cells.append(_fmt(row.get("infeasible"), 1) if "infeasible" in row else "")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _best_of_n_table(bon: dict[str, Any]) -> list[str]:
+    ns = sorted({n for c in bon.values() for n in c.get("requested_n", c["n"])})
+    lines = ["| sampler | " + " | ".join(f"N={n}" for n in ns) + " |",
+             "|" + "---|" * (len(ns) + 1)]
+    for sampler, c in bon.items():
+        req = c.get("requested_n", c["n"])
+        cis = c.get("ci95") or [None] * len(req)
+        cells = {}
+        for i, n in enumerate(req):
+            used = f" (N={c['n'][i]})" if c["n"][i] != n else ""
+            cells[n] = f"{_fmt(c['cost'][i])}{_ci(cis[i])}{used}"
+        lines.append(f"| {SAMPLER_LABELS.get(sampler, sampler)} | "
+                     + " | ".join(cells.get(n, "") for n in ns) + " |")
+    return lines
+
+
+def comparison_sentences(bon: dict[str, Any]) -> list[str]:
+    """FlowPlan against every other sampler, at each N both have: "below" / "above" only
+    where the 95 % intervals do not overlap, "not separated" otherwise."""
+    from flowplan_jax.stats import intervals_separate
+
+    if "flowplan" not in bon:
+        return []
+    fp = bon["flowplan"]
+    fp_req = fp.get("requested_n", fp["n"])
+    out = []
+    for other, c in bon.items():
+        if other == "flowplan" or not c.get("ci95") or not fp.get("ci95"):
+            continue
+        req = c.get("requested_n", c["n"])
+        below, above, tied = [], [], []
+        for i, n in enumerate(fp_req):
+            if n not in req:
+                continue
+            a, b = fp["ci95"][i], c["ci95"][req.index(n)]
+            if not intervals_separate(a, b):
+                tied.append(n)
+            elif a[1] < b[0]:
+                below.append(n)
+            else:
+                above.append(n)
+        label = SAMPLER_LABELS.get(other, other)
+        parts = []
+        if below:
+            parts.append(f"FlowPlan below {label} at N = {below}")
+        if above:
+            parts.append(f"FlowPlan above {label} at N = {above}")
+        if tied:
+            parts.append(f"FlowPlan vs {label}: not separated at N = {tied}")
+        if parts:
+            out.append("; ".join(parts) + ".")
+    return out
+
+
+def _table_claims(table: dict[str, Any]) -> list[str]:
+    """The table's planner cost: FlowPlan against every other row, by interval overlap."""
+    from flowplan_jax.stats import intervals_separate
+
+    fp = table["FlowPlan"].get("ci95", {}).get("cost")
+    out = []
+    for name, row in table.items():
+        other = row.get("ci95", {}).get("cost")
+        if name == "FlowPlan" or fp is None or other is None:
+            continue
+        if not intervals_separate(fp, other):
+            out.append(f"- planner cost, FlowPlan vs {name}: not separated.")
+        elif fp[1] < other[0]:
+            out.append(f"- planner cost: FlowPlan below {name}.")
+        else:
+            out.append(f"- planner cost: FlowPlan above {name}.")
+    return out
 
 
 def write_outputs(
@@ -277,6 +411,10 @@ def write_outputs(
     if vae is not None and scenes is not None:
         figs |= vae_figures(vae, scenes, out / "figures")
     results["figures"] = figs
+    per_scene = results.pop("per_scene", None)
+    if per_scene is not None:  # compact, next to results.json (it is large)
+        (out / "per_scene.json").write_text(json.dumps(_finite(per_scene)) + "\n")
+        results["per_scene_file"] = "per_scene.json"
     clean = _finite(results)
     (out / "results.json").write_text(json.dumps(clean, indent=1) + "\n")
     (out / "report.md").write_text(markdown(clean))

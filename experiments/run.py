@@ -4,8 +4,10 @@
     python -m experiments.run --data ../shared/data/ngsim-commonroad --profile paper \\
         --out outputs/paper
 
-Stages (each skipped when its model exists in OUT/models, resumed from its last orbax
-checkpoint when it was interrupted):
+Stages (each reused when OUT/models holds its model with a `provenance.json` recording the
+same config hash, upstream model hash and data hash, retrained otherwise with one log line
+saying why; resumed from its last orbax checkpoint when it was interrupted under the same
+hashes; results.json["provenance"] says per stage whether it was trained or reused):
 
 1. data      `data.dataset.load_dataset` (cached), split by file
 2. vae       sigma-VAE, D = 5                      -> OUT/models/vae
@@ -34,9 +36,11 @@ import jax
 
 from experiments.evaluate import data_summary, evaluate_models, load_split, sweep_cost
 from experiments.profiles import PROFILES, Profile
+from flowplan_jax import provenance as prov
 from flowplan_jax.checkpoints import model_dir
 from flowplan_jax.models.flow import load_flow_model
 from flowplan_jax.models.vae import load_vae
+from flowplan_jax.paths import atomic_write_json
 from flowplan_jax.samplers.learned import SamplerParams
 from flowplan_jax.train.flow import train_flow
 from flowplan_jax.train.vae import train_vae
@@ -55,15 +59,28 @@ def versions() -> dict[str, str]:
 
 
 class Stages:
-    """Runs or skips the training stages of one run folder and records their wall time."""
+    """Trains or reuses the training stages of one run folder; records wall time and
+    provenance.
 
-    def __init__(self, models: Path, dataset: Any, example: Any, resume: bool):
+    A stage is reused only when its model folder's `provenance.json` (see
+    `flowplan_jax.provenance`) records the same config hash, the same upstream model hash
+    (the VAE a flow is trained on) and the same data hash; otherwise it is retrained from
+    scratch, with one log line saying why. An interrupted stage resumes from its checkpoints
+    only when it was started with the same hashes (`provenance_pending.json`).
+    `self.provenance[name]` = {"action": "trained" | "reused", "config_hash",
+    "upstream_hash", "model_hash", "reason" (why it was trained)}.
+    """
+
+    def __init__(self, models: Path, dataset: Any, example: Any, resume: bool,
+                 data_hash: str | None = None):
         self.models = models
         self.dataset = dataset
         self.example = example
         self.resume = resume
+        self.data_hash = data_hash
         self.timing: dict[str, float] = {}
         self.skipped: list[str] = []
+        self.provenance: dict[str, dict[str, Any]] = {}
 
     def _timed(self, name: str, fn):
         start = time.perf_counter()
@@ -72,22 +89,67 @@ class Stages:
         print(f"[run] {name}: {self.timing[name]:.1f} s", flush=True)
         return out
 
-    def vae(self, name: str, folder: Path, config) -> Any:
-        if (folder / "model" / "vae_config.json").is_file():
+    def _stage(self, name: str, folder: Path, config, upstream: Path | None, marker: str,
+               load, train) -> Any:
+        cfg_hash = prov.config_hash(config)
+        up_hash = prov.model_hash(upstream) if upstream is not None else None
+        decision = prov.decide(folder / "model", cfg_hash, up_hash, self.data_hash,
+                               marker=marker)
+        entry = {"config_hash": cfg_hash, "upstream_hash": up_hash}
+        if decision.reuse:
             self.skipped.append(name)
-            return load_vae(folder / "model")
-        return self._timed(
-            name, lambda: train_vae(self.dataset, config, folder, resume=self.resume)[0]
+            self.provenance[name] = {"action": "reused", **entry,
+                                     "model_hash": decision.record["model_hash"]}
+            print(f"[run] {name}: reused (config {cfg_hash}, upstream {up_hash})", flush=True)
+            return load()
+        if (folder / "model" / marker).is_file():
+            print(f"[run] {name}: retraining: {decision.reason}", flush=True)
+        pending = folder / prov.PENDING_FILE
+        intent = {"config_hash": cfg_hash, "upstream_hash": up_hash, "data_hash": self.data_hash}
+        try:
+            same_run = json.loads(pending.read_text()) == intent
+        except (OSError, ValueError):
+            same_run = False
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(pending, intent)
+        model = self._timed(name, lambda: train(self.resume and same_run))
+        rec = prov.write(folder / "model", name, cfg_hash, up_hash, self.data_hash)
+        pending.unlink(missing_ok=True)
+        self.provenance[name] = {"action": "trained", **entry, "model_hash": rec["model_hash"],
+                                 "reason": decision.reason}
+        return model
+
+    def vae(self, name: str, folder: Path, config) -> Any:
+        return self._stage(
+            name, folder, config, None, "vae_config.json",
+            lambda: load_vae(folder / "model"),
+            lambda resume: train_vae(self.dataset, config, folder, resume=resume)[0],
         )
 
-    def flow(self, name: str, folder: Path, config, vae: Any) -> Any:
-        if (folder / "model" / "flow_config.json").is_file():
-            self.skipped.append(name)
-            return load_flow_model(folder / "model", self.example)
-        return self._timed(
-            name,
-            lambda: train_flow(self.dataset, config, folder, vae=vae, resume=self.resume)[0],
+    def flow(self, name: str, folder: Path, config, vae: Any,
+             vae_folder: Path | None = None) -> Any:
+        """A flow stage; `vae_folder` is the stage folder of the VAE it is trained on (its
+        model hash is the upstream hash)."""
+        upstream = vae_folder / "model" if vae_folder is not None else None
+        return self._stage(
+            name, folder, config, upstream, "flow_config.json",
+            lambda: load_flow_model(folder / "model", self.example),
+            lambda resume: train_flow(self.dataset, config, folder, vae=vae, resume=resume)[0],
         )
+
+
+def train_models(
+    stages: Stages, profile: Profile, variants: tuple[str, ...] = ("flowplan", "naf", "il")
+) -> SamplerParams:
+    """The main training stages of a profile: sigma-VAE, then the flows `variants` on it."""
+    vae_folder = model_dir(stages.models, "vae").parent
+    vae = stages.vae("vae", vae_folder, profile.vae)
+    flows = {}
+    for variant in variants:
+        cfg = getattr(profile, variant)
+        flows[variant] = stages.flow(variant, model_dir(stages.models, variant).parent, cfg,
+                                     vae, vae_folder)
+    return SamplerParams(vae=vae, **flows)
 
 
 def run(data: Path | None, out: Path, profile: Profile, *, resume: bool = True) -> dict:
@@ -114,15 +176,11 @@ def run(data: Path | None, out: Path, profile: Profile, *, resume: bool = True) 
         )
     example = jax.tree_util.tree_map(lambda a: a[0], test)
     models = out / "models"
-    stages = Stages(models, dataset, example, resume)
+    stages = Stages(models, dataset, example, resume, data_hash=dataset.data_hash)
     stages.timing["data"] = round(time.perf_counter() - start, 1)
 
-    vae = stages.vae("vae", model_dir(models, "vae").parent, profile.vae)
-    flows = {}
-    for variant in ("flowplan", "naf", "il"):
-        cfg = getattr(profile, variant)
-        flows[variant] = stages.flow(variant, model_dir(models, variant).parent, cfg, vae)
-    params = SamplerParams(vae=vae, **flows)
+    params = train_models(stages, profile)
+    vae = params.vae
 
     sweep: dict[str, Any] = {"latent_dim": [], "flowplan_cost": [], "vae_cost": [],
                              "vae_pos_err_2s_median": []}
@@ -134,16 +192,17 @@ def run(data: Path | None, out: Path, profile: Profile, *, resume: bool = True) 
             vcfg = dataclasses.replace(profile.vae, latent_dim=d, epochs=profile.sweep_vae_epochs)
             fcfg = dataclasses.replace(profile.flowplan, epochs=profile.sweep_flow_epochs)
             v_d = stages.vae(f"sweep/D{d}/vae", folder / "vae", vcfg)
-            f_d = stages.flow(f"sweep/D{d}/flowplan", folder / "flowplan", fcfg, v_d)
+            f_d = stages.flow(f"sweep/D{d}/flowplan", folder / "flowplan", fcfg, v_d,
+                              folder / "vae")
             p_d = SamplerParams(vae=v_d, flowplan=f_d)
-        costs = sweep_cost(p_d, test, profile)
+        costs = sweep_cost(p_d, test, profile, dataset.test.meta)
         sweep["latent_dim"].append(d)
         sweep["flowplan_cost"].append(costs["flowplan"])
         sweep["vae_cost"].append(costs["vae"])
         sweep["vae_pos_err_2s_median"].append(_vae_val_metric(models, d, profile))
 
     eval_start = time.perf_counter()
-    results = evaluate_models(params, test, profile)
+    results = evaluate_models(params, test, profile, meta=dataset.test.meta)
     stages.timing["evaluate"] = round(time.perf_counter() - eval_start, 1)
     results["latent_sweep"] = sweep
     results["vae"] = _vae_summary(model_dir(models, "vae").parent)
@@ -156,6 +215,7 @@ def run(data: Path | None, out: Path, profile: Profile, *, resume: bool = True) 
     results["versions"] = versions()
     results["timing_s"] = stages.timing | {"total": round(time.perf_counter() - start, 1)}
     results["skipped_stages"] = stages.skipped
+    results["provenance"] = stages.provenance
     write_outputs(results, out, vae=vae, scenes=test)
     return results
 

@@ -41,10 +41,34 @@ def test_report_files_exist_with_the_documented_layout(quick_run):
         assert set(entry["collision"]) == {"0.5", "1.0", "1.5", "2.0"}
         assert _all_finite(entry), row
         assert f"| {row} |" in report
+        assert set(entry["ci95"]) >= {"jerk", "lat_accel", "progress", "collision", "cost"}
+        lo, hi = entry["ci95"]["cost"]
+        assert lo <= entry["cost"] <= hi
+        assert "fallback_rate" in results["table_with_fallbacks"][row] or row == "Human"
+    # the paper's protocol: no fallbacks, the same N for every sampler (the grid sized to it)
+    for row in ROWS[1:]:
+        assert results["table"][row]["fallback_rate"] == 0.0
+        assert results["table"][row]["num_samples"] <= QUICK.table_samples
+    assert results["table"]["Polynomial Frenet (grid)"]["num_samples"] >= QUICK.table_samples // 2
+    assert results["num_seeds"] == QUICK.num_seeds
     for sampler in ("flowplan", "vae", "naf", "il", "frenet_random", "frenet_grid"):
         curve = results["best_of_n"][sampler]
-        assert len(curve["n"]) == len(curve["cost"]) >= 1
+        assert len(curve["n"]) == len(curve["cost"]) == len(curve["ci95"]) >= 1
+        assert curve["requested_n"] == list(QUICK.best_of_ns)
         assert _all_finite(curve["cost"])
+    assert "flowplan - frenet_random" in results["paired_differences"]["best_of_n"]
+    assert sum(g["num_scenes"] for g in results["by_location"].values()) == \
+        results["num_eval_scenes"]
+    assert sum(g["num_scenes"] for g in results["by_lane_change"].values()) == \
+        results["num_eval_scenes"]
+    assert set(results["provenance"]) >= {"vae", "flowplan", "naf", "il"}
+    assert all(p["action"] == "trained" for p in results["provenance"].values())
+    assert results["provenance"]["flowplan"]["upstream_hash"] == \
+        results["provenance"]["vae"]["model_hash"]
+    per_scene = json.loads((out / results["per_scene_file"]).read_text())
+    assert len(per_scene["scenes"]) == results["num_eval_scenes"]
+    assert "Results by location" in report and "Provenance" in report
+    assert any(w in report for w in ("not separated", "FlowPlan below", "FlowPlan above"))
     # best-of-N is non-increasing in N by construction of the same sample set
     fp = results["best_of_n"]["flowplan"]["cost"]
     assert all(b <= a + 1e-6 for a, b in zip(fp, fp[1:], strict=False))
@@ -90,3 +114,97 @@ def test_a_run_folder_of_another_profile_is_refused(quick_run, data_dir):
 
     with pytest.raises(ValueError, match="profile 'quick'"):
         run(data_dir, out, PAPER)
+
+
+# ----------------------------------------------------------------------------- fast helpers
+
+
+def _meta():
+    # 3 locations with unequal file / scene counts, scenes listed in file order
+    meta = []
+    for loc, files in (("A", {"a1": 30, "a2": 2}), ("B", {"b1": 5}), ("C", {"c1": 3, "c2": 3})):
+        for f, n in files.items():
+            meta += [{"location": loc, "file": f, "lane_change": i % 4 == 0} for i in range(n)]
+    return meta
+
+
+def test_evaluated_scenes_are_a_seeded_sample_spread_over_locations_and_files():
+    from experiments.evaluation import sample_scenes
+
+    meta = _meta()
+    idx = sample_scenes(meta, 9, seed=0)
+    assert len(set(idx.tolist())) == 9 and list(idx) == sorted(idx)
+    locs = [meta[i]["location"] for i in idx]
+    assert locs.count("A") == locs.count("B") == locs.count("C") == 3  # equal shares
+    files = [meta[i]["file"] for i in idx]
+    assert {"a1", "a2", "c1", "c2"} <= set(files)  # every file before a second from one
+    assert list(sample_scenes(meta, 9, seed=0)) == list(idx)  # seeded
+    assert any(list(sample_scenes(meta, 9, seed=s)) != list(idx) for s in range(1, 5))
+    # B runs out (5 scenes): the rest comes from A and C
+    big = sample_scenes(meta, 20, seed=1)
+    assert sum(meta[i]["location"] == "B" for i in big) == 5
+    assert list(sample_scenes(meta, 100, seed=0)) == list(range(len(meta)))
+    # not the first K in file order (all of them from file a1)
+    assert list(sample_scenes(meta, 9, seed=0)) != list(range(9))
+    assert len(sample_scenes([{}] * 10, 4, seed=0)) == 4  # no location / file: plain sample
+
+
+def test_protocol_summary_means_intervals_groups_and_differences():
+    import numpy as np
+
+    from experiments.evaluation import summarise_protocol
+
+    rng = np.random.default_rng(0)
+    n, seeds = 40, 2
+    meta = [{"location": "A" if i < 30 else "B", "lane_change": i % 5 == 0} for i in range(n)]
+    scene = rng.normal(10.0, 3.0, size=n)
+
+    def values(offset, s=seeds):
+        cost = scene + offset + rng.normal(0, 0.05, size=(s, n))
+        vals = {"jerk": cost * 0.1, "lateral_acceleration": cost * 0.2, "progress": cost,
+                "cost": cost, "is_fallback": np.zeros((s, n))}
+        vals |= {f"collision_{t:.1f}s": np.zeros((s, n)) for t in (0.5, 1.0, 1.5, 2.0)}
+        return {k: v.tolist() for k, v in vals.items()}
+
+    table = {"Human": {"sampler": "expert", "num_samples": 0, "values": values(0.0, 1)},
+             "FlowPlan": {"sampler": "flowplan", "num_samples": 8, "values": values(-1.0)},
+             "Polynomial Frenet": {"sampler": "frenet_random", "num_samples": 8,
+                                   "values": values(0.0)}}
+    ns = [1, 4]
+    bon = {s: {"n": ns, "requested_n": ns,
+               "cost": np.stack([scene[None] + off + rng.normal(0, 0.05, (seeds, n)),
+                                 scene[None] + off - 0.5 + np.zeros((seeds, n))], -1).tolist()}
+           for s, off in (("flowplan", -1.0), ("frenet_random", 0.0))}
+    out = summarise_protocol({"table": table, "best_of_n": bon}, meta, num_resamples=500)
+    fp = out["table"]["FlowPlan"]
+    assert fp["cost"] == pytest.approx(np.mean(table["FlowPlan"]["values"]["cost"]))
+    lo, hi = fp["ci95"]["cost"]
+    assert lo < fp["cost"] < hi
+    assert set(fp["ci95"]["collision"]) == {"0.5", "1.0", "1.5", "2.0"}
+    assert fp["num_samples"] == 8 and fp["fallback_rate"] == 0.0
+    curve = out["best_of_n"]["flowplan"]
+    assert curve["n"] == ns and len(curve["ci95"]) == len(curve["cost"]) == 2
+    # scenes vary (sd 3) much more than samplers differ (1): the paired difference is sharp
+    diff = out["paired_differences"]["best_of_n"]["flowplan - frenet_random"]
+    assert diff["requested_n"] == ns
+    assert all(-1.1 < lo < -0.9 and -1.1 < hi < -0.9 for lo, hi in diff["ci95"])
+    d_table = out["paired_differences"]["table"]["FlowPlan - Polynomial Frenet"]
+    assert d_table["ci95"][1] < 0
+    assert out["by_location"]["A"]["num_scenes"] == 30
+    assert out["by_location"]["B"]["num_scenes"] == 10
+    assert set(out["by_lane_change"]) == {"lane_change", "keep_lane"}
+    b_cost = np.mean(np.asarray(table["FlowPlan"]["values"]["cost"])[:, 30:])
+    assert out["by_location"]["B"]["table"]["FlowPlan"]["cost"] == pytest.approx(b_cost)
+    assert "frenet_random" in out["by_lane_change"]["keep_lane"]["best_of_n"]
+
+
+def test_report_claims_only_where_intervals_separate():
+    from experiments.report import comparison_sentences
+
+    bon = {"flowplan": {"n": [1, 4], "requested_n": [1, 4], "cost": [5.0, 3.0],
+                        "ci95": [[4.0, 6.0], [2.5, 3.5]]},
+           "frenet_random": {"n": [1, 4], "requested_n": [1, 4], "cost": [5.5, 4.5],
+                             "ci95": [[4.5, 6.5], [4.0, 5.0]]}}
+    text = " ".join(comparison_sentences(bon))
+    assert "FlowPlan below Polynomial Frenet (random) at N = [4]" in text
+    assert "not separated at N = [1]" in text
