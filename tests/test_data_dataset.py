@@ -122,12 +122,19 @@ def test_slice_scenes_valid_and_ego_frame(sliced):
 
 def test_quality_figures_on_slice(sliced):
     stats = dataset_stats(sliced)
-    assert stats["centerline_within_1m"] >= 0.9
+    # Lanes come from the map, not from the expert's track (the old oracle route was fit to
+    # the track and had 90 % within 1 m): NGSIM tracks sit a median 0.3 m (p90 0.85 m) off
+    # the mapped lane centre at t0, and a lane change passes 1.75 m from both lanes. On this
+    # slice 87 % stay within 1 m of a lane option, 95 % within 1.5 m.
+    assert stats["lane_option_within_1m"] >= 0.8
+    assert stats["lane_option_within_1m"] >= stats["centerline_within_1m"]
     assert stats["reconstruction_error_m"]["median"] < 0.05
     assert stats["reconstruction_error_m"]["p95"] < 0.5
     # The figures are what snippet_metrics measures, split by split.
-    err, off = snippet_metrics(sliced.train)
+    err, off, lane_off = snippet_metrics(sliced.train)
     assert err.shape == (len(sliced.train),) and np.all(np.isfinite(off))
+    assert np.all(lane_off <= off + 1e-6)  # the nearest lane is never further than the current
+    assert np.mean(lane_off <= 1.5) >= 0.9 and np.median(lane_off) < 0.6
     assert stats["snippets"] == {s: len(sliced.split(s)) for s in SPLITS}
 
 

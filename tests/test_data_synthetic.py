@@ -46,7 +46,7 @@ def test_mix_of_roads_and_manoeuvres(batch):
 
 
 def test_expert_follows_route_and_reconstructs(batch):
-    err, off = snippet_metrics(batch)
+    err, off, _ = snippet_metrics(batch)
     assert np.median(err) < 0.02 and np.max(err) < 0.2
     keep = np.array([not m["lane_change"] for m in batch.meta])
     # Lane keeping: the expert stays within 0.5 m of its lane centre line.
@@ -66,13 +66,25 @@ def test_expert_never_touches_an_actor(batch):
     assert not np.any(np.asarray(boxes_overlap(ego, actors)) & mask)
 
 
-def test_lane_change_route_blends_at_the_crossing():
+def test_lanes_are_the_map_lanes_and_a_lane_change_ends_in_a_side_lane():
     big = synthetic_scenes(96, seed=1)
-    changes = [i for i, m in enumerate(big.meta) if m["lane_change"]]
-    assert changes
-    _, off = snippet_metrics(big)
-    # The route follows the ego's lane change (blend centred where it crosses the boundary).
-    assert np.all(off <= 1.0)
+    changes = np.array([m["lane_change"] for m in big.meta])
+    assert changes.any() and not changes.all()
+    _, off, lane_off = snippet_metrics(big)
+    sc = big.scenes
+    # The current lane is the lane the ego is in at t0: it never bends into the target lane,
+    # so a lane change leaves it by about a lane width; the expert stays near a lane option.
+    assert np.all(off[changes] > 1.0)
+    assert np.all(lane_off[changes] < 0.5 * LANE_WIDTH + 0.2)
+    # Side lanes exist where the road has them, one lane width beside the current lane.
+    for i, m in enumerate(big.meta):
+        num_sides = int(sc.side_lanes_mask[i].any(-1).sum())
+        assert 1 <= num_sides <= min(m["num_lanes"] - 1, 2)
+        for side, sign in ((0, 1.0), (1, -1.0)):
+            if sc.side_lanes_mask[i, side].any():
+                delta = sc.side_lanes[i, side, 0] - sc.centerline[i, 0]
+                np.testing.assert_allclose(np.hypot(*delta), LANE_WIDTH, rtol=1e-3)
+                assert sign * delta[1] > 0  # left is +y in the ego frame, right is -y
 
 
 def test_reference_arc_geometry():

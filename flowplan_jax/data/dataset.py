@@ -511,52 +511,64 @@ def load_dataset(
 
 @functools.lru_cache(maxsize=4)
 def _jitted_metrics(bicycle: BicycleConfig):
-    def metrics(stacked, controls, centerline, mask):
+    def metrics(stacked, controls, lanes, lanes_mask):
         expert = Trajectory.from_stacked(stacked)
         roll = rollout_bicycle(initial_state_from(expert, 0), controls, bicycle)
         err = jnp.hypot(roll.x[:, -1] - expert.x[:, -1], roll.y[:, -1] - expert.y[:, -1])
-        _, d = jax.vmap(project_to_centerline)(expert.xy, centerline, mask)
-        return err, jnp.max(jnp.abs(d), axis=-1)
+        # |d| of every expert position to each lane option (B, L, T+1); absent lanes: inf.
+        per_lane = jax.vmap(jax.vmap(project_to_centerline, (None, 0, 0)))
+        _, d = per_lane(expert.xy, lanes, lanes_mask)
+        valid = jnp.sum(lanes_mask, axis=-1) >= 2
+        d = jnp.where(valid[..., None], jnp.abs(d), jnp.inf)
+        current = jnp.max(d[:, 0], axis=-1)
+        nearest = jnp.max(jnp.min(d, axis=1), axis=-1)
+        return err, current, nearest
 
     return jax.jit(metrics)
 
 
 def snippet_metrics(
     batch: SceneBatch, bicycle: BicycleConfig = BicycleConfig(), *, chunk: int = 1024
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-snippet data-quality figures.
 
     Returns:
       reconstruction_error `(N,)` (m): distance at step T between the logged expert
         position and `rollout_bicycle` of the recovered `expert_controls` from the
         expert's step-0 state.
-      max_offset `(N,)` (m): max over the expert's T+1 logged positions of |d| to the route
-        centerline (`geometry.project_to_centerline`).
+      max_offset `(N,)` (m): max over the expert's T+1 logged positions of |d| to the
+        current lane's centerline (`geometry.project_to_centerline`).
+      max_lane_offset `(N,)` (m): max over the positions of |d| to the NEAREST lane option
+        (current or side lane): small also for an expert that changes lanes.
     """
     if len(batch) == 0:
-        return np.zeros((0,), np.float32), np.zeros((0,), np.float32)
+        empty = np.zeros((0,), np.float32)
+        return empty, empty, empty
     sc = batch.scenes
     stacked = np.stack([getattr(sc.expert, f) for f in TRAJECTORY_FIELDS], -1)
-    err, off = chunked(
-        _jitted_metrics(bicycle),
-        [stacked, sc.expert_controls, sc.centerline, sc.centerline_mask],
-        chunk,
+    lanes = np.concatenate([sc.centerline[:, None], sc.side_lanes], 1)
+    lanes_mask = np.concatenate([sc.centerline_mask[:, None], sc.side_lanes_mask], 1)
+    err, off, lane_off = chunked(
+        _jitted_metrics(bicycle), [stacked, sc.expert_controls, lanes, lanes_mask], chunk
     )
-    return err, off
+    return err, off, lane_off
 
 
 def dataset_stats(dataset: Dataset, bicycle: BicycleConfig = BicycleConfig()) -> dict[str, Any]:
     """The figures of `python -m flowplan_jax.data stats` (see the module docstring).
 
     `centerline_within_1m`: share of snippets whose logged expert positions (steps 0..T) all
-    stay within 1 m of the route centerline; `reconstruction_error_m`: median / p95 of
-    `snippet_metrics`' reconstruction error, over all splits.
+    stay within 1 m of the current lane's centerline (an expert that changes lanes leaves
+    it); `lane_option_within_1m`: the same within 1 m of the nearest lane option;
+    `reconstruction_error_m`: median / p95 of `snippet_metrics`' reconstruction error, over
+    all splits.
     """
-    errs, offs, locs = [], [], []
+    errs, offs, lane_offs, locs = [], [], [], []
     by_location: dict[str, dict[str, Any]] = {}
     for split in SPLITS:
         batch = dataset.split(split)
-        err, off = snippet_metrics(batch, bicycle)
+        err, off, lane_off = snippet_metrics(batch, bicycle)
+        lane_offs.append(lane_off)
         errs.append(err)
         offs.append(off)
         for m in batch.meta:
@@ -571,12 +583,14 @@ def dataset_stats(dataset: Dataset, bicycle: BicycleConfig = BicycleConfig()) ->
     err = np.concatenate(errs)
     off = np.concatenate(offs)
     within = off <= 1.0
+    within_lane = np.concatenate(lane_offs) <= 1.0
     loc_arr = np.asarray(locs)
     for name, loc in by_location.items():
         loc["files"] = len(loc["files"])
         loc["splits"] = {s: len(v) for s, v in sorted(loc.get("splits", {}).items())}
         sel = loc_arr == name
         loc["centerline_within_1m"] = float(within[sel].mean()) if sel.any() else None
+        loc["lane_option_within_1m"] = float(within_lane[sel].mean()) if sel.any() else None
     num_files = len(dataset.split_of) if dataset.split_of else len({m["file"] for m in
                                                                      dataset.train.meta})
     return {
@@ -588,6 +602,7 @@ def dataset_stats(dataset: Dataset, bicycle: BicycleConfig = BicycleConfig()) ->
             "p95": float(np.percentile(err, 95)) if err.size else None,
         },
         "centerline_within_1m": float(within.mean()) if within.size else None,
+        "lane_option_within_1m": float(within_lane.mean()) if within_lane.size else None,
         "filtered": dataset.filtered,
         "skipped": dataset.skipped,
         "data_hash": dataset.data_hash,
