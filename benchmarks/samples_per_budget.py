@@ -10,8 +10,14 @@ with the same cost and the same two safety fallbacks. The Frenet grid at budget 
 grid a user would pick for that budget: as many lateral offsets (odd, so 0 is included) and
 target speeds as fit, 1-3 durations, over the same ranges as the random mode.
 
-Wall-clock budgets: the median latency of one jitted single-scene `plan()` call is measured
-for every (sampler, N); for a budget of B ms a sampler gets the largest N it can run in B.
+Wall-clock budgets: the median latency of one jitted single-scene `plan()` call (batch 1,
+this machine) is measured for every (sampler, N); for a budget of B ms a sampler gets the
+largest measured N whose median fits in B (`best_within_budget`: the largest, not the
+cheapest, so no selection on noisy costs). `wall_clock` in the JSON holds, for B in 1, 2, 5
+and 10 ms, each sampler's N and mean plan cost with its 95 % paired-bootstrap interval over
+the scenes (`flowplan_jax.stats`; the same resamples for every sampler and N):
+`{"budget_ms": [...], SAMPLER: {"n": [...], "cost": [...], "ci95": [[lo, hi], ...]}}`, None
+where no measured N fits. `by_budget_ms` has the older per-budget rows (up to 100 ms).
 The sample-efficiency ratio is the smallest Frenet N whose mean best cost is at most
 FlowPlan's at N = 16, divided by 16 (None when no measured N matches it).
 """
@@ -31,12 +37,15 @@ import numpy as np
 
 from benchmarks.common import device_info, measure_matmul_gflops, median_time, write_json
 from experiments import evaluation as ev
+from flowplan_jax import stats
 from flowplan_jax.checkpoints import init_planner_params, load_planner_params
+from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.planner import PlannerConfig, plan
 from flowplan_jax.samplers.frenet import FrenetConfig
 
 NS = tuple(2**k for k in range(11))
 BUDGETS_MS = (1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
+WALL_CLOCK_BUDGETS_MS = (1.0, 2.0, 5.0, 10.0)
 SAMPLERS = ("flowplan", "vae", "frenet_random", "frenet_grid")
 REFERENCE_N = 16
 
@@ -77,11 +86,34 @@ def latency_ms(params: Any, scene: Any, config: PlannerConfig, repeats: int) -> 
     return 1e3 * median_time(fn, params, scene, jax.random.key(0), repeats=repeats)
 
 
+def best_within_budget(rows: list[dict], sampler: str, budget_ms: float) -> dict | None:
+    """The row of `sampler` with the largest N whose median latency fits `budget_ms`."""
+    fits = [r for r in rows if r["sampler"] == sampler and r["latency_ms"] <= budget_ms]
+    return max(fits, key=lambda r: r["n"]) if fits else None
+
+
+def wall_clock_table(
+    rows: list[dict], samplers: tuple[str, ...], budgets_ms: tuple[float, ...]
+) -> dict[str, Any]:
+    """{"budget_ms": [...], SAMPLER: {"n", "cost", "ci95"}} from rows with "latency_ms",
+    "cost" and "ci95" (None entries where no N fits the budget)."""
+    out: dict[str, Any] = {"budget_ms": list(budgets_ms)}
+    for sampler in samplers:
+        best = [best_within_budget(rows, sampler, b) for b in budgets_ms]
+        out[sampler] = {
+            "n": [r["n"] if r else None for r in best],
+            "cost": [r["cost"] if r else None for r in best],
+            "ci95": [r["ci95"] if r else None for r in best],
+        }
+    return out
+
+
 def efficiency_ratio(rows: list[dict], frenet: str, reference: float) -> float | None:
     ok = [r["n"] for r in rows if r["sampler"] == frenet and r["cost"] <= reference]
     return min(ok) / REFERENCE_N if ok else None
 
 
+@main_guard
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", type=Path, default=None,
@@ -93,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--samplers", type=str, default=",".join(SAMPLERS))
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
+    add_debug_flag(parser)
     args = parser.parse_args(argv)
     ns = tuple(int(v) for v in args.ns.split(","))
     samplers = tuple(args.samplers.split(","))
@@ -103,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     from experiments.profiles import PAPER
 
     dataset, scenes = load_split(args.data, PAPER, "test")
-    scenes = ev.take(scenes, args.scenes)
+    # a seeded sample spread over locations and files (not the first scenes of one map)
+    scenes = ev.select_scenes(scenes, ev.split_meta(dataset, "test"), args.scenes, args.seed)[0]
     example = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), scenes)
     if args.checkpoint is not None:
         params = load_planner_params(args.checkpoint, example)
@@ -115,28 +149,29 @@ def main(argv: list[str] | None = None) -> int:
     for sampler in samplers:
         for n in ns:
             cfg = config_for(sampler, n)
-            row = ev.planner_row(params, scenes, cfg, key=key)
+            per = ev.planner_per_scene(params, scenes, cfg, [key])  # {metric: (1, scenes)}
             out = {
                 "sampler": sampler,
                 "n": samples_of(cfg),
                 "requested_n": n,
-                "cost": row["cost"],
-                "collision_2s": row["collision"]["2.0"],
-                "progress": row["progress"],
-                "fallback_rate": row["fallback_rate"],
+                "cost": float(np.mean(per["cost"])),
+                "ci95": stats.paired_bootstrap_ci(per["cost"][0], seed=args.seed).tolist(),
+                "collision_2s": float(np.mean(per["collision_2.0s"])),
+                "progress": float(np.mean(per["progress"])),
+                "fallback_rate": float(np.mean(per["is_fallback"])),
                 "latency_ms": latency_ms(params, example, cfg, args.repeats),
             }
+            if "num_infeasible" in per:
+                out["num_infeasible"] = float(np.mean(per["num_infeasible"]))
             rows.append(out)
             print(f"{sampler:14s} N={out['n']:5d} cost={out['cost']:8.3f} "
                   f"coll2s={out['collision_2s']:.3f} progress={out['progress']:6.2f} "
                   f"fallback={out['fallback_rate']:.2f} {out['latency_ms']:8.2f} ms", flush=True)
     by_budget = {}
     for sampler in samplers:
-        mine = [r for r in rows if r["sampler"] == sampler]
         by_budget[sampler] = []
         for budget in BUDGETS_MS:
-            fits = [r for r in mine if r["latency_ms"] <= budget]
-            best = max(fits, key=lambda r: r["n"]) if fits else None
+            best = best_within_budget(rows, sampler, budget)
             by_budget[sampler].append({
                 "budget_ms": budget,
                 "n": best["n"] if best else None,
@@ -152,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     payload = {
         "rows": rows,
         "by_budget_ms": by_budget,
+        "wall_clock": wall_clock_table(rows, samplers, WALL_CLOCK_BUDGETS_MS),
         "sample_efficiency_vs_flowplan_at_16": ratios,
         "matmul_gflops": matmul,
         "device": device_info(),

@@ -7,10 +7,13 @@ import pytest
 from benchmarks.latency import xla_flops
 from benchmarks.samples_per_budget import (
     NS,
+    WALL_CLOCK_BUDGETS_MS,
+    best_within_budget,
     config_for,
     efficiency_ratio,
     grid_config_for,
     samples_of,
+    wall_clock_table,
 )
 
 
@@ -43,3 +46,31 @@ def test_xla_flops_reads_the_cost_analysis():
     compiled = jax.jit(jnp.matmul).lower(a, a).compile()
     flops = xla_flops(compiled)
     assert flops == pytest.approx(2 * 64**3, rel=0.1)
+
+
+def _timed_rows():
+    # latency grows with N, with one noisy inversion (64 measured faster than 32)
+    lat = {"flowplan": {16: 0.8, 32: 3.0, 64: 2.5, 1024: 9.5},
+           "frenet_grid": {16: 1.5, 64: 4.0}}
+    return [{"sampler": s, "n": n, "latency_ms": ms, "cost": 100.0 / n,
+             "ci95": [90.0 / n, 110.0 / n]} for s, d in lat.items() for n, ms in d.items()]
+
+
+def test_best_within_budget_is_the_largest_n_that_fits():
+    rows = _timed_rows()
+    assert best_within_budget(rows, "flowplan", 1.0)["n"] == 16
+    assert best_within_budget(rows, "flowplan", 2.0)["n"] == 16
+    assert best_within_budget(rows, "flowplan", 3.0)["n"] == 64  # largest fitting, not first
+    assert best_within_budget(rows, "flowplan", 10.0)["n"] == 1024
+    assert best_within_budget(rows, "frenet_grid", 1.0) is None
+
+
+def test_wall_clock_table_layout():
+    table = wall_clock_table(_timed_rows(), ("flowplan", "frenet_grid"), WALL_CLOCK_BUDGETS_MS)
+    assert table["budget_ms"] == [1.0, 2.0, 5.0, 10.0]
+    fp, grid = table["flowplan"], table["frenet_grid"]
+    assert fp["n"] == [16, 16, 64, 1024]
+    assert fp["cost"] == [100 / 16, 100 / 16, 100 / 64, 100 / 1024]
+    assert fp["ci95"][3] == [90 / 1024, 110 / 1024]
+    assert grid["n"] == [None, 16, 64, 64] and grid["cost"][0] is None
+    assert grid["ci95"][0] is None
