@@ -118,8 +118,8 @@ def test_route_progress_smoothness_and_fallback_metrics():
     out = jax.tree_util.tree_map(float, M.episode_metrics(make_rollout(states, fb), ep))
     assert out["off_route"] == 1.0
     np.testing.assert_allclose(out["max_abs_offset"], 0.25 * length, rtol=1e-5)
-    # steps 8..16 have |d| = 2.0 .. 4.0 > 1.8 (step 7: 1.75): 9 of 16 steps.
-    np.testing.assert_allclose(out["off_route_fraction"], 9 / 16, rtol=1e-6)
+    # Threshold 1.8 + 0.5 m: steps 10..16 have |d| = 2.5 .. 4.0 > 2.3 (step 9: 2.25): 7 of 16.
+    np.testing.assert_allclose(out["off_route_fraction"], 7 / 16, rtol=1e-6)
     np.testing.assert_allclose(out["progress"], 10.0 * length * DT, rtol=1e-5)
     np.testing.assert_allclose(out["expert_progress"], 12.0 * length * DT, rtol=1e-5)
     np.testing.assert_allclose(out["progress_ratio"], 10.0 / 12.0, rtol=1e-5)
@@ -158,3 +158,66 @@ def test_batch_and_aggregate_match_per_episode():
 def test_aggregate_rejects_empty():
     with pytest.raises(ValueError, match="no episodes"):
         M.aggregate({"collision": np.zeros((0,), bool)})
+
+
+def with_side_lanes(ep: Episode, left: bool = True, right: bool = False) -> Episode:
+    """Straight side lanes 3.6 m to the left / right of the route (as the map gives them)."""
+    side = np.stack([ep.route + np.array([0.0, 3.6], np.float32),
+                     ep.route - np.array([0.0, 3.6], np.float32)])
+    mask = np.stack([np.full(ep.route_mask.shape, left), np.full(ep.route_mask.shape, right)])
+    return ep.replace(side_routes=np.where(mask[..., None], side, 0.0).astype(np.float32),
+                      side_routes_mask=mask)
+
+
+def lane_change_states(y_target: float, start: int, over: int) -> np.ndarray:
+    """10 m/s along +x, moving linearly from y = 0 to `y_target` over steps start..start+over."""
+    y = np.clip((np.arange(S + 1) - start) / over, 0.0, 1.0) * y_target
+    return straight_states(10.0, S, y=y)
+
+
+def test_lane_change_into_a_side_lane_is_counted_and_stays_on_route():
+    ep = with_side_lanes(make_episode())
+    out = M.episode_metrics(make_rollout(lane_change_states(3.6, 2, 6)), ep)
+    # Nearest lane flips to the left lane at y > 1.8 (step 6) and is held to step 20.
+    assert int(out["lane_changes"]) == 1
+    assert not bool(out["off_route"])
+    np.testing.assert_allclose(float(out["max_abs_offset"]), 1.8, atol=1e-5)
+    # Without the side lane the same drive is off route (3.6 > 2.3 m from the route).
+    plain = M.episode_metrics(make_rollout(lane_change_states(3.6, 2, 6)), make_episode())
+    assert bool(plain["off_route"]) and int(plain["lane_changes"]) == 0
+    # Towards the right with only a left lane known: off route too.
+    out = M.episode_metrics(make_rollout(lane_change_states(-3.6, 2, 6)), ep)
+    assert bool(out["off_route"])
+
+
+def test_lane_change_needs_to_be_held_for_one_second():
+    ep = with_side_lanes(make_episode(), right=True)
+    # Over to the left at step 5 (y > 1.8 from step 5), back at step 12: held 7 steps < 10.
+    y = np.where((np.arange(S + 1) >= 5) & (np.arange(S + 1) < 12), 3.6, 0.0)
+    out = M.episode_metrics(make_rollout(straight_states(10.0, S, y=y)), ep)
+    assert int(out["lane_changes"]) == 0
+    # Held from step 5 to the end (16 steps): one change; left then right: two.
+    y = np.where(np.arange(S + 1) >= 5, 3.6, 0.0)
+    assert int(M.episode_metrics(make_rollout(straight_states(10.0, S, y=y)), ep)
+               ["lane_changes"]) == 1
+    np.testing.assert_array_equal(
+        np.asarray(M.lane_changes(np.array([0] * 3 + [1] * 10 + [0] * 10),
+                                  np.ones(23, bool), 10)), 2)
+    # A change held only past the end of the log does not count.
+    valid = np.arange(23) < 15
+    np.testing.assert_array_equal(
+        np.asarray(M.lane_changes(np.array([0] * 8 + [1] * 15), valid, 10)), 0)
+
+
+def test_collisions_use_the_rollouts_vehicles_when_given():
+    ep = make_episode(actors=[(30.1, 0.0, np.pi, 10.0)])
+    roll = make_rollout(straight_states(10.0, S))
+    assert bool(M.episode_metrics(roll, ep)["collision"])
+    moved = ep.actor_xyh.copy()
+    moved[..., 1] += 5.0  # the simulated vehicle went elsewhere
+    roll = roll.replace(actor_xyh=moved, actor_speed=ep.actor_speed,
+                        actor_present=ep.actor_present)
+    out = M.episode_metrics(roll, ep)
+    assert not bool(out["collision"])
+    # The noise floor stays the logged ego against the log (it meets the logged car).
+    assert bool(out["expert_collision"])

@@ -7,10 +7,18 @@ Per episode (pure jnp, vmap over episodes), over the L logged steps (`step_valid
   k = 1..L, at the same time (column Y-1+k), and the time k * dt of the first overlap
   (-1 when none). `expert_collision` is the same test for the logged ego track: the
   log-noise floor (video-tracked boxes sometimes overlap in the log itself).
-- `off_route` / `max_abs_offset` / `off_route_fraction`: the lateral distance |d| to the
-  route centerline (`geometry.project_to_centerline` on the episode route) exceeds
-  `lane_half_width` (default 1.8 m, half of a 3.6 m lane) at some step 0..L; the largest
-  |d| (m); the fraction of steps 1..L off the route.
+  The other vehicles are the rollout's (`Rollout.actor_xyh`: reactive agents move) when
+  it carries them, else the episode's log.
+- `off_route` / `max_abs_offset` / `off_route_fraction`: the ego is off its route's road
+  when its distance to the nearest *lane option* of the episode (the route's lane and the
+  left / right lanes beside it at t0, `Episode.side_routes`) exceeds `lane_half_width` +
+  `off_route_margin` (1.8 + 0.5 m: the centre of the car has left every lane option by
+  more than a quarter of a car's width) at some step 0..L; the largest such distance (m);
+  the fraction of steps 1..L off the route. A planner may change lanes without being off
+  route; two lane changes away (beyond the options known at t0) count as off route.
+- `lane_changes`: completed lane changes: the index of the ego's nearest lane option
+  (current, left, right) is debounced (a new index counts once it has been held for
+  `lane_change_hold` s, 1 s) and every change of the debounced index counts one.
 - `progress`: route arc length s(L) - s(0) (m) driven; `expert_progress`: the same for the
   logged ego; `progress_ratio` = progress / expert_progress, defined (`progress_ratio_valid`)
   only where the expert moved at least `min_expert_progress` m.
@@ -37,7 +45,10 @@ import numpy as np
 from flowplan_jax import geometry
 from flowplan_jax.sim.replay import YAW_STEPS, Episode, Rollout
 
-__all__ = ["MetricsConfig", "aggregate", "batch_metrics", "collisions", "episode_metrics"]
+__all__ = [
+    "MetricsConfig", "aggregate", "batch_metrics", "collisions", "episode_metrics",
+    "lane_changes", "lane_distances",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,24 +57,30 @@ class MetricsConfig:
 
     Attributes:
       dt: step (s).
-      lane_half_width: |d| above this (m) counts as off-route.
+      lane_half_width, off_route_margin: a distance to the nearest lane option above their
+        sum (m) counts as off-route.
+      lane_change_hold: a new nearest lane counts as a completed lane change once held for
+        this long (s).
       min_expert_progress: the progress ratio is defined where the logged ego moved at
         least this far (m) along the route.
     """
 
     dt: float = 0.1
     lane_half_width: float = 1.8
+    off_route_margin: float = 0.5
+    lane_change_hold: float = 1.0
     min_expert_progress: float = 1.0
 
 
 def collisions(
-    ego_states: jnp.ndarray, episode: Episode, valid: jnp.ndarray
+    ego_states: jnp.ndarray, episode: Episode, valid: jnp.ndarray, rollout: Rollout | None = None
 ) -> jnp.ndarray:
     """Per-step overlap of the ego box with any logged vehicle box.
 
     Args:
       ego_states: `(S+1, 6)` ego states (episode frame), step 0 = t0 (not tested).
       episode: one unbatched Episode; valid: `(S,)` bool, steps 1..S to test.
+      rollout: where given and carrying `actor_xyh`, the simulated vehicles (reactive).
 
     Returns:
       `(S,)` bool, True at step k+1 (index k) where the boxes overlap.
@@ -73,8 +90,9 @@ def collisions(
         ego_states[1:, :2], ego_states[1:, 2], episode.ego_size[0], episode.ego_size[1]
     )  # (S, 4, 2)
     cols = slice(YAW_STEPS, YAW_STEPS + num_s)
-    xyh = episode.actor_xyh[:, cols]  # (M, S, 3)
-    present = episode.actor_present[:, cols]
+    src = rollout if rollout is not None and rollout.actor_xyh is not None else episode
+    xyh = src.actor_xyh[:, cols]  # (M, S, 3)
+    present = src.actor_present[:, cols]
     actors = geometry.box_corners(
         xyh[..., :2], xyh[..., 2], episode.actor_size[:, None, 0], episode.actor_size[:, None, 1]
     )  # (M, S, 4, 2)
@@ -107,14 +125,16 @@ def episode_metrics(
     n = jnp.maximum(length, 1).astype(jnp.float32)
     expert = jnp.asarray(episode.expert_states, jnp.float32)[: num_s + 1]
 
-    hit = collisions(states, episode, step_valid)
+    hit = collisions(states, episode, step_valid, rollout)
     expert_hit = collisions(expert, episode, step_valid)
 
-    s, d = geometry.project_to_centerline(states[:, :2], episode.route, episode.route_mask)
+    s, _ = geometry.project_to_centerline(states[:, :2], episode.route, episode.route_mask)
     s_exp, _ = geometry.project_to_centerline(expert[:, :2], episode.route, episode.route_mask)
     upto = jnp.concatenate([jnp.ones((1,), bool), step_valid])  # steps 0..L
-    absd = jnp.where(upto, jnp.abs(d), 0.0)
-    off = absd > config.lane_half_width
+    dist, lane = lane_distances(states[:, :2], episode)
+    absd = jnp.where(upto, dist, 0.0)
+    off = absd > config.lane_half_width + config.off_route_margin
+    changes = lane_changes(lane, upto, max(1, int(round(config.lane_change_hold / config.dt))))
     prog = s[length] - s[0]
     exp_prog = s_exp[length] - s_exp[0]
     ratio_ok = exp_prog >= config.min_expert_progress
@@ -139,11 +159,54 @@ def episode_metrics(
         "jerk": jnp.sum(jerk_terms) / n,
         "lateral_acceleration": jnp.sum(lat) / n,
         "mean_speed": jnp.sum(jnp.where(upto, v, 0.0)) / (n + 1.0),
+        "lane_changes": changes,
         "num_fallbacks": num_fb,
         "fallback_fraction": num_fb / n,
         "duration": length.astype(jnp.float32) * config.dt,
         "num_steps": length,
     }
+
+
+def lane_distances(xy: jnp.ndarray, episode: Episode) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Distance `(N,)` (m) of points `(N, 2)` to the nearest lane option of the episode and
+    that option's index `(N,)` int32 (0 the route's lane, 1 left, 2 right)."""
+    lines = [jnp.asarray(episode.route, jnp.float32)]
+    masks = [jnp.asarray(episode.route_mask, bool)]
+    if episode.side_routes is not None:
+        side = jnp.asarray(episode.side_routes, jnp.float32)
+        smask = jnp.asarray(episode.side_routes_mask, bool)
+        has = jnp.sum(smask.astype(jnp.int32), -1) >= 2
+        side = jnp.where(has[:, None, None], side, lines[0][None])
+        smask = jnp.where(has[:, None], smask, masks[0][None])
+        lines += [side[0], side[1]]
+        masks += [smask[0], smask[1]]
+        valid = jnp.concatenate([jnp.ones((1,), bool), has])
+    else:
+        valid = jnp.ones((1,), bool)
+    d = jnp.stack([jnp.abs(geometry.project_to_centerline(xy, ln, mk)[1])
+                   for ln, mk in zip(lines, masks, strict=True)], -1)  # (N, L)
+    d = jnp.where(valid, d, jnp.inf)
+    return jnp.min(d, -1), jnp.argmin(d, -1).astype(jnp.int32)
+
+
+def lane_changes(lane: jnp.ndarray, valid: jnp.ndarray, hold: int) -> jnp.ndarray:
+    """Completed lane changes in a nearest-lane sequence `(N,)` (valid prefix `valid`): the
+    settled lane starts as `lane[0]` and switches to a lane held for `hold` consecutive
+    valid steps; every switch counts (int32)."""
+
+    def body(carry, x):
+        settled, cand, run, count = carry
+        ln, ok = x
+        run = jnp.where(ln == cand, run + 1, 1)
+        cand = ln
+        switch = ok & (run >= hold) & (cand != settled)
+        count = count + switch.astype(jnp.int32)
+        settled = jnp.where(switch, cand, settled)
+        return (settled, cand, run, count), None
+
+    init = (lane[0], lane[0], jnp.int32(0), jnp.int32(0))
+    (_, _, _, count), _ = jax.lax.scan(body, init, (lane, valid))
+    return count
 
 
 @functools.lru_cache(maxsize=8)
@@ -173,8 +236,8 @@ def aggregate(metrics: dict[str, np.ndarray]) -> dict[str, float]:
     for k in ("collision", "expert_collision", "off_route"):
         out[f"{k}_rate"] = float(np.mean(m[k]))
     for k in ("max_abs_offset", "off_route_fraction", "progress", "expert_progress", "jerk",
-              "lateral_acceleration", "mean_speed", "num_fallbacks", "fallback_fraction",
-              "duration"):
+              "lateral_acceleration", "mean_speed", "lane_changes", "num_fallbacks",
+              "fallback_fraction", "duration"):
         out[f"{k}_mean"] = float(np.mean(m[k]))
     ok = m["progress_ratio_valid"].astype(bool)
     out["progress_ratio_episodes"] = float(ok.sum())

@@ -62,6 +62,9 @@ from flowplan_jax.data.scenes import (
 from flowplan_jax.dynamics import BicycleConfig, InverseConfig, invert_bicycle, rollout_bicycle
 from flowplan_jax.geometry import project_to_centerline, resample_polyline
 from flowplan_jax.predict import predict_actors
+from flowplan_jax.sim import reactive as reactive_agents
+from flowplan_jax.sim.control import ControlConfig, executed_control
+from flowplan_jax.sim.reactive import IDMConfig
 from flowplan_jax.types import Scene, Trajectory
 
 __all__ = [
@@ -79,6 +82,7 @@ __all__ = [
     "scene_at",
     "simulate",
     "stack_episodes",
+    "with_actor_paths",
 ]
 
 YAW_STEPS = YAW_HISTORY_STEPS  # Y: actor heading samples t0 - 1 s .. t0
@@ -103,6 +107,14 @@ class SimConfig:
       inverse_iterations: Levenberg-Marquardt iterations of the dynamics inverse of the
         logged future (S+T steps need more than the data scenes' 2 s windows; the history
         uses the data default so that step 0's scene equals the data scene).
+      reactive: the other vehicles are reactive (`sim.reactive`: each keeps its logged
+        path, an IDM sets its pace w.r.t. the vehicle ahead on it, the ego included; it
+        replays its log exactly while no leader is closer than in the log). False: every
+        vehicle replays its log.
+      idm: the IDM parameters of the reactive vehicles.
+      path_points: Q, points of each vehicle's logged path polyline (reactive mode).
+      control: how a plan's first control is executed (`sim.control`: "plan" as is,
+        "track" with the bounded lane-tracking correction).
     """
 
     scene: SceneConfig = SceneConfig()
@@ -115,6 +127,10 @@ class SimConfig:
     route_behind: float = 20.0
     max_route_offset: float = 2.0
     inverse_iterations: int = 30
+    reactive: bool = False
+    idm: IDMConfig = IDMConfig()
+    path_points: int = 128
+    control: ControlConfig = ControlConfig()
 
     def __post_init__(self) -> None:
         if self.max_steps < 1:
@@ -154,6 +170,15 @@ class Episode:
     - `actor_xyh`: `(M, G, 3)` logged x, y (m), heading (rad, continuous per track);
       `actor_speed`: `(M, G)` (m/s); `actor_present`: `(M, G)` bool; `actor_size`: `(M, 2)`.
       Column Y-1 is t0, column Y-1+k is step k.
+    - `side_routes`: `(2, R, 2)` the left and right lane options at t0 (`lane_options`),
+      resampled like `route`; `side_routes_mask`: `(2, R)` (all False: no such lane).
+      `speed_limit`: `()` m/s of the ego's lanelet at t0 (0 = unknown).
+    - `actor_path`: `(M, Q, 3)` each vehicle's logged path (x, y, heading) uniform in arc
+      length, `actor_spacing` `(M,)` its spacing, `actor_path_s` `(M, G)` the logged arc
+      length per column, `actor_vmax` `(M,)` the largest logged speed (reactive mode).
+
+    The optional fields (default None: hand-built episodes) mean no side lanes, unknown
+    speed limit and no reactive paths (`with_actor_paths` adds them).
     """
 
     history_states: Any
@@ -169,6 +194,13 @@ class Episode:
     actor_speed: Any
     actor_present: Any
     actor_size: Any
+    side_routes: Any = None
+    side_routes_mask: Any = None
+    speed_limit: Any = None
+    actor_path: Any = None
+    actor_spacing: Any = None
+    actor_path_s: Any = None
+    actor_vmax: Any = None
 
     @property
     def num_steps(self) -> Any:
@@ -177,12 +209,14 @@ class Episode:
 
 
 class Decision(NamedTuple):
-    """What a planner returns at one step: controls `(T, 2)`, is_fallback (bool) and the
-    plan's cost (scalar, 0 when undefined)."""
+    """What a planner returns at one step: controls `(T, 2)`, is_fallback (bool), the
+    plan's cost (scalar, 0 when undefined) and optionally every candidate's path
+    `(N, T+1, 2)` in the scene frame (for the animation)."""
 
     controls: Any
     is_fallback: Any
     cost: Any
+    candidates: Any = None
 
 
 @flax.struct.dataclass
@@ -193,6 +227,10 @@ class Rollout:
       after the last valid step.
     - `controls`: `(S, 2)` executed controls; `is_fallback`: `(S,)` bool; `cost`: `(S,)`.
     - `plans`: `(S, T+1, 2)` each step's planned path (x, y) in the episode frame.
+    - `actor_xyh`, `actor_speed`, `actor_present`: `(M, G, ...)` the other vehicles as
+      simulated (the log in non-reactive mode); None: the episode's log.
+    - `candidates`: `(S, N, T+1, 2)` every candidate path per step (episode frame) when the
+      planner returns them, else None.
     """
 
     states: Any
@@ -200,6 +238,10 @@ class Rollout:
     is_fallback: Any
     cost: Any
     plans: Any
+    actor_xyh: Any = None
+    actor_speed: Any = None
+    actor_present: Any = None
+    candidates: Any = None
 
 
 PlanFn = Callable[[Scene, jax.Array, jnp.ndarray], Decision]
@@ -302,6 +344,17 @@ def _raw_episode(prep: PreparedRecording, vehicle_id: int, t0: int, config: SimC
     route_xy, route_mask = resample_polyline(
         np.stack([cx, cy], -1), config.route_points, spacing=config.route_spacing
     )
+    side_xy = np.zeros((2, config.route_points, 2), np.float32)
+    side_mask = np.zeros((2, config.route_points), bool)
+    for i, line in enumerate((options.left, options.right)):
+        if line is None:
+            continue
+        lx, ly = to_frame(line[:, 0], line[:, 1], origin, theta0)
+        pts, msk = resample_polyline(
+            np.stack([lx, ly], -1), config.route_points, spacing=config.route_spacing
+        )
+        if msk.sum() >= 2:
+            side_xy[i], side_mask[i] = pts, msk
 
     # Candidate vehicles over columns t0 - (Y-1) .. t0 + S + T.
     col0 = t0 - int(prep.times[0])
@@ -344,6 +397,9 @@ def _raw_episode(prep: PreparedRecording, vehicle_id: int, t0: int, config: SimC
         "ego_size": np.array([track.length, track.width]),
         "route": route_xy,
         "route_mask": route_mask,
+        "side_routes": side_xy,
+        "side_routes_mask": side_mask,
+        "speed_limit": np.float64(prep.speed_limit[lanelet]),
         "actor_xyh": actor_xyh,
         "actor_speed": actor_speed,
         "actor_present": actor_present,
@@ -431,8 +487,32 @@ def build_episodes(
         actor_speed=f32("actor_speed"),
         actor_present=b("actor_present"),
         actor_size=f32("actor_size"),
+        side_routes=f32("side_routes"),
+        side_routes_mask=b("side_routes_mask"),
+        speed_limit=f32("speed_limit"),
     )
-    return episodes, metas
+    return with_actor_paths(episodes, config.path_points), metas
+
+
+def with_actor_paths(episodes: Episode, num_points: int = 128) -> Episode:
+    """The episodes (numpy, batched `(N, ...)` or one) with the reactive agents' logged
+    paths (`reactive.actor_paths`) and largest logged speeds filled in."""
+    xyh = np.asarray(episodes.actor_xyh)
+    present = np.asarray(episodes.actor_present)
+    speed = np.asarray(episodes.actor_speed)
+    if xyh.ndim == 3:
+        paths = reactive_agents.actor_paths(xyh, present, num_points)
+        vmax = np.where(present, speed, 0.0).max(-1).astype(np.float32)
+        return episodes.replace(actor_path=paths["path"], actor_spacing=paths["spacing"],
+                                actor_path_s=paths["path_s"], actor_vmax=vmax)
+    parts = [reactive_agents.actor_paths(xyh[i], present[i], num_points)
+             for i in range(xyh.shape[0])]
+    return episodes.replace(
+        actor_path=np.stack([p["path"] for p in parts]),
+        actor_spacing=np.stack([p["spacing"] for p in parts]),
+        actor_path_s=np.stack([p["path_s"] for p in parts]),
+        actor_vmax=np.where(present, speed, 0.0).max(-1).astype(np.float32),
+    )
 
 
 def stack_episodes(batches: Sequence[Episode]) -> Episode:
@@ -476,6 +556,36 @@ def _route_window(
     return jnp.where(mask[:, None], pts, 0.0), mask
 
 
+def _side_windows(
+    episode: Episode, origin: jnp.ndarray, theta: jnp.ndarray, speed: jnp.ndarray,
+    config: SimConfig,
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The left / right lane windows `(2, P, 2)` in the current frame and masks `(2, P)`:
+    each from `route_behind` m behind the ego's projection on that lane, like the route. A
+    lane that is absent, or that ends before the ego's projection, is masked out."""
+    num_p = config.scene.num_centerline_points
+    if episode.side_routes is None:
+        return jnp.zeros((2, num_p, 2), jnp.float32), jnp.zeros((2, num_p), bool)
+    sides = jnp.asarray(episode.side_routes, jnp.float32)
+    smask = jnp.asarray(episode.side_routes_mask, bool)
+    has = jnp.sum(smask.astype(jnp.int32), -1) >= 2
+    route = jnp.asarray(episode.route, jnp.float32)
+    sides = jnp.where(has[:, None, None], sides, route[None])
+    smask = jnp.where(has[:, None], smask, jnp.asarray(episode.route_mask, bool)[None])
+
+    def one(line, mask):
+        pts, m = _route_window(line, mask, origin, speed, config)
+        s_ego, _ = project_to_centerline(origin, line, mask)
+        length = (jnp.sum(mask.astype(jnp.int32)) - 1).astype(jnp.float32) * config.route_spacing
+        return pts, m, s_ego <= length
+
+    pts, m, inside = jax.vmap(one)(sides, smask)
+    ok = has & inside
+    m = m & ok[:, None]
+    local = jax.vmap(lambda p: _rotate(p, origin, theta))(pts)
+    return jnp.where(m[..., None], local, 0.0), m
+
+
 def scene_at(
     episode: Episode,
     states_buf: jnp.ndarray,
@@ -508,6 +618,9 @@ def scene_at(
 
     route, rmask = _route_window(episode.route, episode.route_mask, origin, ego[3], config)
     centerline = jnp.where(rmask[:, None], _rotate(route, origin, theta), 0.0)
+    side_lanes, side_mask = _side_windows(episode, origin, theta, ego[3], config)
+    speed_limit = (jnp.zeros((), jnp.float32) if episode.speed_limit is None
+                   else jnp.asarray(episode.speed_limit, jnp.float32))
 
     # Actors: the A nearest present at t0 + k within actor_radius.
     col = YAW_STEPS - 1 + step
@@ -559,6 +672,9 @@ def scene_at(
         ego_size=episode.ego_size,
         centerline=centerline,
         centerline_mask=rmask,
+        side_lanes=side_lanes,
+        side_lanes_mask=side_mask,
+        speed_limit=speed_limit,
         actor_state=actor_state,
         actor_size=size,
         actor_mask=amask,
@@ -599,31 +715,65 @@ def simulate(episode: Episode, plan_fn: PlanFn, *, key: jax.Array, config: SimCo
     h = config.scene.history_steps
     bic = config.scene.bicycle
     states0, controls0 = initial_buffers(episode, config)
+    if config.reactive and episode.actor_path is None:
+        raise ValueError("simulate: reactive replay needs the episode's actor paths "
+                         "(build_episodes or with_actor_paths)")
+    agents0 = (reactive_agents.initial_state(episode, YAW_STEPS - 1) if config.reactive
+               else None)
 
     def body(carry, step):
-        states_buf, controls_buf, k = carry
+        states_buf, controls_buf, agents, k = carry
         k, sub = jax.random.split(k)
-        scene = scene_at(episode, states_buf, controls_buf, step, config)
+        ep = episode
+        if agents is not None:
+            ep = episode.replace(actor_xyh=agents["xyh"], actor_speed=agents["speed_buf"],
+                                 actor_present=agents["present"])
+        scene = scene_at(ep, states_buf, controls_buf, step, config)
         dec = plan_fn(scene, sub, step)
         current = states_buf[h + step]
-        u = jnp.asarray(dec.controls, jnp.float32)[0]
+        u = executed_control(scene, dec.controls, config.control)
         nxt = rollout_bicycle(current, u[None], bic).stack()[1]
         valid = episode.step_valid[step]
         nxt = jnp.where(valid, nxt, current)
         u = jnp.where(valid, u, 0.0)
         states_buf = jax.lax.dynamic_update_index_in_dim(states_buf, nxt, h + step + 1, 0)
         controls_buf = jax.lax.dynamic_update_index_in_dim(controls_buf, u, h + step, 0)
-        # Planned path back to the episode frame.
+        if agents is not None:
+            agents = reactive_agents.reactive_step(
+                agents, episode, YAW_STEPS - 1 + step, current, episode.expert_states[step],
+                config.idm, config.scene.dt,
+            )
+        # Planned path (and candidates) back to the episode frame.
         plan_traj = rollout_bicycle(current, jnp.asarray(dec.controls, jnp.float32), bic)
         out = (u, jnp.asarray(dec.is_fallback, bool) & valid,
                jnp.asarray(dec.cost, jnp.float32), plan_traj.xy)
-        return (states_buf, controls_buf, k), out
+        if dec.candidates is not None:
+            out = out + (_to_episode_frame(jnp.asarray(dec.candidates, jnp.float32), current),)
+        return (states_buf, controls_buf, agents, k), out
 
     steps = jnp.arange(config.max_steps, dtype=jnp.int32)
-    (states_buf, _, _), (u, fb, cost, plans) = jax.lax.scan(
-        body, (states0, controls0, key), steps
+    (states_buf, _, agents, _), outs = jax.lax.scan(
+        body, (states0, controls0, agents0, key), steps
     )
-    return Rollout(states=states_buf[h:], controls=u, is_fallback=fb, cost=cost, plans=plans)
+    u, fb, cost, plans = outs[:4]
+    src = agents if agents is not None else {
+        "xyh": episode.actor_xyh, "speed_buf": episode.actor_speed,
+        "present": episode.actor_present,
+    }
+    return Rollout(
+        states=states_buf[h:], controls=u, is_fallback=fb, cost=cost, plans=plans,
+        actor_xyh=jnp.asarray(src["xyh"], jnp.float32),
+        actor_speed=jnp.asarray(src["speed_buf"], jnp.float32),
+        actor_present=jnp.asarray(src["present"], bool),
+        candidates=outs[4] if len(outs) > 4 else None,
+    )
+
+
+def _to_episode_frame(xy: jnp.ndarray, state: jnp.ndarray) -> jnp.ndarray:
+    """Points `(..., 2)` of the scene frame of `state` (x, y, heading, ...) -> episode frame."""
+    c, s = jnp.cos(state[2]), jnp.sin(state[2])
+    return jnp.stack([state[0] + c * xy[..., 0] - s * xy[..., 1],
+                      state[1] + s * xy[..., 0] + c * xy[..., 1]], -1)
 
 
 def make_simulator(
@@ -642,13 +792,15 @@ def make_simulator(
 
 
 def planner_fn(params: Any, planner_config: Any) -> PlanFn:
-    """Wrap `planner.plan(params, scene, key, planner_config)` as a `PlanFn`."""
+    """Wrap `planner.plan(params, scene, key, planner_config)` as a `PlanFn` (with every
+    candidate's path in the Decision when `planner_config.return_candidates`)."""
     from flowplan_jax.planner import plan
 
     def fn(scene: Scene, key: jax.Array, step: jnp.ndarray) -> Decision:
         del step
         p = plan(params, scene, key, planner_config)
-        return Decision(p.controls, p.is_fallback, p.cost)
+        cands = p.candidates.xy if p.candidates is not None else None
+        return Decision(p.controls, p.is_fallback, p.cost, cands)
 
     return fn
 
