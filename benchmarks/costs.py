@@ -12,6 +12,7 @@ rate in the same run. Writes
 from __future__ import annotations
 
 import argparse
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +27,7 @@ from benchmarks.common import (
     write_json,
 )
 from flowplan_jax import costs
+from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.dynamics import rollout_bicycle
 from flowplan_jax.geometry import project_to_centerline, resample_polyline
 from flowplan_jax.types import (
@@ -99,11 +101,15 @@ def candidates(num: int, seed: int = 0) -> Trajectory:
     return jax.block_until_ready(rollout_bicycle(state, controls))
 
 
-def main() -> None:
+@main_guard
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", required=True, help="output JSON path")
     parser.add_argument("--repeats", type=int, default=30)
-    args = parser.parse_args()
+    add_debug_flag(parser)
+    args = parser.parse_args(argv)
+    if args.repeats < 1:
+        raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
 
     scene = benchmark_scene()
     config = costs.CostConfig()
@@ -143,7 +149,8 @@ def main() -> None:
         "projection_ms_1024x20": proj_ms,
         "device": device_info(),
     })
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

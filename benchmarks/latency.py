@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from benchmarks.common import device_info, measure_matmul_gflops, median_time, write_json
 from flowplan_jax.checkpoints import init_planner_params, load_planner_params
+from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.data.synthetic import synthetic_scenes
 from flowplan_jax.planner import PlannerConfig, plan, plan_batch
 
@@ -67,6 +68,7 @@ def bench_one(params: Any, scenes: Any, sampler: str, n: int, batch: int, repeat
     }
 
 
+@main_guard
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", type=Path, default=Path("outputs/bench/latency.json"))
@@ -80,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="random-weight flows with this many DSF layers")
     parser.add_argument("--flow-hidden", type=int, default=None,
                         help="random-weight flows with this conditioner width")
+    add_debug_flag(parser)
     args = parser.parse_args(argv)
     flow_config = {}
     if args.flow_layers is not None:

@@ -18,6 +18,10 @@ With `--highway-seeds K` (needs the `[sim]` extra) the same planners also drive 
 and merge-v0 for seeds 0..K-1 (`--highway-steps` policy steps each, reactive IDM/MOBIL
 traffic): `highway_env.json` and a second table in `report.md`.
 `--no-replay` skips the NGSIM part.
+
+A scene file that cannot be read is skipped with one warning line and listed under
+"skipped" in `closed_loop.json`; `--strict` refuses instead. User errors print one
+`error:` line and exit 2 (`--debug` shows the traceback).
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from flowplan_jax.data.commonroad import read_recording
+from flowplan_jax.cli import add_debug_flag, main_guard
+from flowplan_jax.data.commonroad import read_recording, skip_file
 from flowplan_jax.data.dataset import SPLITS, assign_splits
 from flowplan_jax.data.scenes import prepare_recording
 from flowplan_jax.paths import default_data_dir
@@ -53,9 +58,18 @@ TABLE_COLUMNS = (
 
 
 def select_episodes(
-    data_dir: Path, split: str, max_episodes: int | None, config: replay.SimConfig
+    data_dir: Path,
+    split: str,
+    max_episodes: int | None,
+    config: replay.SimConfig,
+    *,
+    skipped: list[dict[str, str]] | None = None,
+    strict: bool = False,
 ) -> tuple[replay.Episode, list[dict]]:
-    """Episodes of one split, round-robin over its files (sorted), at most `max_episodes`."""
+    """Episodes of one split, round-robin over its files (sorted), at most `max_episodes`.
+
+    A file that cannot be read is appended to `skipped` (`{"file", "error"}`, one warning
+    line) and left out; `strict` raises instead."""
     paths = sorted(data_dir.glob("*.xml"))
     if not paths:
         raise ValueError(f"data folder {data_dir} holds no *.xml CommonRoad files")
@@ -65,8 +79,15 @@ def select_episodes(
         raise ValueError(f"split {split!r} has no files in {data_dir}")
     preps, cands = [], []
     seen: set[tuple] = set()
+    skipped = [] if skipped is None else skipped
     for p in files:
-        prep = prepare_recording(read_recording(p), config.scene)
+        try:
+            prep = prepare_recording(read_recording(p), config.scene)
+        except (ValueError, OSError) as err:  # CommonRoadError, SceneError, unreadable
+            if strict:
+                raise
+            skipped.append(skip_file(p, err))
+            continue
         preps.append(prep)
         # Files of one map id replay the same traffic (each lacks only its planning-problem
         # vehicle): keep one episode per (map id, vehicle, t0, start position).
@@ -79,7 +100,7 @@ def select_episodes(
                 seen.add(key)
                 keep.append((vid, t0))
         cands.append(keep)
-    picked: list[list[tuple[int, int]]] = [[] for _ in files]
+    picked: list[list[tuple[int, int]]] = [[] for _ in preps]
     total, depth = 0, 0
     limit = max_episodes if max_episodes else sum(len(c) for c in cands)
     while total < limit and any(depth < len(c) for c in cands):
@@ -238,6 +259,7 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
     return out
 
 
+@main_guard
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", type=Path, default=None, help="trained run folder")
@@ -252,9 +274,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--highway-seeds", type=int, default=0, help="highway-env seeds (0: skip)")
     ap.add_argument("--highway-steps", type=int, default=200, help="0.1 s policy steps")
     ap.add_argument("--no-replay", action="store_true", help="skip the NGSIM log replay")
+    ap.add_argument("--strict", action="store_true",
+                    help="refuse a data folder with an unreadable file (default: skip it)")
+    add_debug_flag(ap)
     args = ap.parse_args(argv)
     args.argv = list(argv) if argv is not None else sys.argv[1:]
     data_dir = args.data or default_data_dir()
+    if not args.no_replay and not data_dir.is_dir():
+        raise ValueError(f"--data: no folder {data_dir}")
+    if args.checkpoint is not None and not args.checkpoint.is_dir():
+        raise ValueError(f"--checkpoint: no folder {args.checkpoint}")
     config = replay.SimConfig(max_steps=args.max_steps)
     args.out.mkdir(parents=True, exist_ok=True)
 
@@ -303,7 +332,9 @@ def _replay(args: argparse.Namespace, data_dir: Path, config: replay.SimConfig,
             lines: list[str]):
     """The NGSIM log-replay part; appends its table to `lines`, returns the params."""
     t0 = time.perf_counter()
-    episodes, metas = select_episodes(data_dir, args.split, args.max_episodes, config)
+    skipped: list[dict[str, str]] = []
+    episodes, metas = select_episodes(data_dir, args.split, args.max_episodes, config,
+                                      skipped=skipped, strict=args.strict)
     prep_s = time.perf_counter() - t0
     print(f"{len(metas)} episodes from {len({m['file'] for m in metas})} files "
           f"({prep_s:.0f} s)", flush=True)
@@ -325,6 +356,7 @@ def _replay(args: argparse.Namespace, data_dir: Path, config: replay.SimConfig,
         "split": args.split,
         "num_episodes": len(metas),
         "files": sorted({m["file"] for m in metas}),
+        "skipped": skipped,
         "sim_config": {"max_steps": config.max_steps, "dt": config.scene.dt,
                        "lane_half_width_m": sim_metrics.MetricsConfig().lane_half_width},
         "num_samples": args.num_samples,

@@ -5,8 +5,12 @@ protobuf pin breaks orbax-checkpoint). Positions are in metres in the file's map
 angles in radians, time as integer steps of `Recording.dt` seconds (0.1 s for NGSIM).
 
 A malformed file never yields silently wrong data: truncated XML, a missing required
-element and a non-numeric value raise `CommonRoadError` (a `ValueError`) whose message
-names the file and the element (with the lanelet / obstacle id and state index).
+element, a non-numeric, non-finite or out-of-range value (see `LIMITS`), a duplicate
+lanelet or obstacle id and non-increasing time steps raise `CommonRoadError` (a
+`ValueError`) whose message names the file and the element (with the lanelet / obstacle
+id and state index). What is read is therefore finite and of a physically sane size (no
+overflow downstream). References to lanelets that are not in the file are kept (maps cut
+out of a larger one have them); the scene builder ignores them.
 """
 
 from __future__ import annotations
@@ -28,11 +32,30 @@ __all__ = [
     "map_id_of",
     "location_of",
     "read_recording",
+    "skip_file",
 ]
 
 
 class CommonRoadError(ValueError):
     """A CommonRoad file is malformed; the message names the file and the element."""
+
+
+# Largest accepted magnitude of each value (a file beyond them is malformed, not a scene):
+# positions (m), box sizes (m), orientation (rad, unwrapped tracks allowed), velocity
+# (m/s), acceleration (m/s^2), time steps (integer, 0 .. 10^5: 2.8 h at 0.1 s; the scene
+# builder keeps dense per-step tables), ids and refs (int64 range), timeStepSize (s).
+LIMITS = {
+    "x": 1e7,
+    "y": 1e7,
+    "length": 1e3,
+    "width": 1e3,
+    "orientation": 1e4,
+    "velocity": 1e3,
+    "acceleration": 1e4,
+    "time": 1e5,
+    "id": 2.0**62,
+    "timeStepSize": 1e3,
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,7 +222,8 @@ class _Reader:
             raise self.fail(where, f"missing required element <{tag}>")
         return found
 
-    def number(self, elem: ET.Element, tag: str, where: str) -> float:
+    def number(self, elem: ET.Element, tag: str, where: str, limit: str | None = None) -> float:
+        """The finite number in `<tag>` (`|value| <= LIMITS[limit]` when given)."""
         found = elem.find(tag)
         if found is None:
             raise self.fail(where, f"missing required element <{tag}>")
@@ -207,24 +231,31 @@ class _Reader:
         try:
             value = float(text)
         except ValueError:
-            raise self.fail(where, f"<{tag}> is not a number: {text!r}") from None
+            raise self.fail(where, f"<{tag}> is not a number: {text[:40]!r}") from None
         if not math.isfinite(value):
-            raise self.fail(where, f"<{tag}> is not finite: {text!r}")
+            raise self.fail(where, f"<{tag}> is not finite: {text[:40]!r}")
+        if limit is not None and abs(value) > LIMITS[limit]:
+            raise self.fail(where, f"<{tag}> is out of range (|value| <= {LIMITS[limit]:g}): "
+                                   f"{text[:40]!r}")
+        return value
+
+    def integer_attr(self, elem: ET.Element, attr: str, where: str) -> int:
+        text = elem.get(attr)
+        try:
+            value = int(text)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise self.fail(
+                where, f"<{elem.tag}> has no integer {attr} attribute: {str(text)[:40]!r}"
+            ) from None
+        if abs(value) > LIMITS["id"]:
+            raise self.fail(where, f"<{elem.tag}> {attr} is out of range: {text[:40]!r}")
         return value
 
     def ref(self, elem: ET.Element, where: str) -> int:
-        text = elem.get("ref")
-        try:
-            return int(text)  # type: ignore[arg-type]
-        except (TypeError, ValueError):
-            raise self.fail(where, f"<{elem.tag}> has no integer ref attribute: {text!r}") from None
+        return self.integer_attr(elem, "ref", where)
 
     def elem_id(self, elem: ET.Element, where: str) -> int:
-        text = elem.get("id")
-        try:
-            return int(text)  # type: ignore[arg-type]
-        except (TypeError, ValueError):
-            raise self.fail(where, f"<{elem.tag}> has no integer id attribute: {text!r}") from None
+        return self.integer_attr(elem, "id", where)
 
     def polyline(self, bound: ET.Element, where: str) -> np.ndarray:
         points = bound.findall("point")
@@ -232,8 +263,8 @@ class _Reader:
             raise self.fail(where, f"<{bound.tag}> needs at least 2 <point> elements")
         xy = np.empty((len(points), 2), np.float64)
         for i, p in enumerate(points):
-            xy[i, 0] = self.number(p, "x", f"{where} <{bound.tag}> point {i}")
-            xy[i, 1] = self.number(p, "y", f"{where} <{bound.tag}> point {i}")
+            xy[i, 0] = self.number(p, "x", f"{where} <{bound.tag}> point {i}", "x")
+            xy[i, 1] = self.number(p, "y", f"{where} <{bound.tag}> point {i}", "y")
         return xy
 
     def lanelet(self, elem: ET.Element) -> Lanelet:
@@ -288,18 +319,23 @@ class _Reader:
             values = [float(texts[k]) for k in _STATE_FIELDS]  # type: ignore[arg-type]
         except (KeyError, TypeError, ValueError):
             return self.state_checked(elem, where)
-        x, y, theta, v, _, t = values
-        if not math.isfinite(x + y + theta + v + t):  # a nan / inf anywhere (or overflow)
+        x, y, theta, v, a, t = values
+        if not (  # nan / inf / out of range anywhere: the checked path names the field
+            abs(x) <= LIMITS["x"] and abs(y) <= LIMITS["y"]
+            and abs(theta) <= LIMITS["orientation"] and abs(v) <= LIMITS["velocity"]
+            and (math.isnan(a) or abs(a) <= LIMITS["acceleration"])
+            and 0 <= t <= LIMITS["time"]
+        ):
             return self.state_checked(elem, where)
-        if values[5] != int(values[5]):
-            raise self.fail(f"{where} <time>", f"time step must be an integer, got {values[5]}")
+        if t != int(t):
+            raise self.fail(f"{where} <time>", f"time step must be an integer, got {t}")
         return tuple(values)
 
     def state_checked(self, elem: ET.Element, where: str) -> tuple[float, ...]:
         """Element-by-element parse of a state, raising a precise error."""
         point = self.child(self.child(elem, "position", where), "point", f"{where} <position>")
-        x = self.number(point, "x", f"{where} <position>")
-        y = self.number(point, "y", f"{where} <position>")
+        x = self.number(point, "x", f"{where} <position>", "x")
+        y = self.number(point, "y", f"{where} <position>", "y")
         values = [x, y]
         for tag in ("orientation", "velocity", "acceleration", "time"):
             sub = elem.find(tag)
@@ -308,10 +344,12 @@ class _Reader:
                 continue
             if sub is None:
                 raise self.fail(where, f"missing required element <{tag}>")
-            values.append(self.number(sub, "exact", f"{where} <{tag}>"))
+            values.append(self.number(sub, "exact", f"{where} <{tag}>", tag))
         t = values[-1]
         if t != int(t):
             raise self.fail(f"{where} <time>", f"time step must be an integer, got {t}")
+        if t < 0:
+            raise self.fail(f"{where} <time>", f"time step must be >= 0, got {t:g}")
         return tuple(values)
 
     def obstacle(self, elem: ET.Element) -> Track:
@@ -319,8 +357,8 @@ class _Reader:
         where = f"<dynamicObstacle id={oid}>"
         kind = (self.child(elem, "type", where).text or "").strip()
         rect = self.child(self.child(elem, "shape", where), "rectangle", f"{where} <shape>")
-        length = self.number(rect, "length", f"{where} <rectangle>")
-        width = self.number(rect, "width", f"{where} <rectangle>")
+        length = self.number(rect, "length", f"{where} <rectangle>", "length")
+        width = self.number(rect, "width", f"{where} <rectangle>", "width")
         if length <= 0 or width <= 0:
             raise self.fail(f"{where} <rectangle>", "length and width must be positive")
         rows = [self.state(self.child(elem, "initialState", where), f"{where} <initialState>")]
@@ -393,6 +431,21 @@ def _speed_limit_signs(root: ET.Element) -> dict[int, float]:
     return out
 
 
+def skip_file(path: str | Path, err: BaseException) -> dict[str, str]:
+    """Report a file a folder loader leaves out: one `warning: skipping PATH: REASON` line
+    on stderr; returns the record `{"file": NAME, "error": REASON}` (REASON without the
+    leading `PATH: ` of a `CommonRoadError` message)."""
+    from flowplan_jax.cli import warn
+
+    path = Path(path)
+    text = " ".join(str(err).split())
+    for prefix in (f"{path}: ", f"{path.name}: "):
+        text = text.removeprefix(prefix)
+    text = text or type(err).__name__
+    warn(f"skipping {path}: {text}")
+    return {"file": path.name, "error": text}
+
+
 def read_recording(path: str | Path) -> Recording:
     """Parse one CommonRoad 2020a XML file into a `Recording`.
 
@@ -416,7 +469,7 @@ def read_recording(path: str | Path) -> Recording:
         dt = float(dt_text)  # type: ignore[arg-type]
     except (TypeError, ValueError):
         raise reader.fail("<commonRoad>", f"timeStepSize is not a number: {dt_text!r}") from None
-    if not (dt > 0 and math.isfinite(dt)):
+    if not (0 < dt <= LIMITS["timeStepSize"]):
         raise reader.fail("<commonRoad>", f"timeStepSize must be positive: {dt_text!r}")
     reader.dt = dt
     reader.speed_limits = _speed_limit_signs(root)
@@ -424,12 +477,16 @@ def read_recording(path: str | Path) -> Recording:
     lanelets = {}
     for elem in root.findall("lanelet"):
         lanelet = reader.lanelet(elem)
+        if lanelet.id in lanelets:
+            raise reader.fail(f"<lanelet id={lanelet.id}>", "duplicate lanelet id")
         lanelets[lanelet.id] = lanelet
     if not lanelets:
         raise reader.fail("<commonRoad>", "missing required element <lanelet>")
     vehicles = {}
     for elem in root.findall("dynamicObstacle"):
         track = reader.obstacle(elem)
+        if track.id in vehicles:
+            raise reader.fail(f"<dynamicObstacle id={track.id}>", "duplicate obstacle id")
         vehicles[track.id] = track
     return Recording(
         path=path,

@@ -46,7 +46,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from flowplan_jax.cli import warn
-from flowplan_jax.data.commonroad import CommonRoadError, location_of, map_id_of, read_recording
+from flowplan_jax.data.commonroad import (
+    CommonRoadError,
+    location_of,
+    map_id_of,
+    read_recording,
+    skip_file,
+)
 from flowplan_jax.data.scenes import (
     YAW_HISTORY_STEPS,
     SceneBatch,
@@ -345,14 +351,6 @@ def _progress(items: list, enabled: bool, desc: str):
     return tqdm(items, desc=desc, unit="file")
 
 
-def _skip_reason(path: Path, err: BaseException) -> str:
-    """The error message without its leading `PATH: ` (the record names the file)."""
-    text = " ".join(str(err).split())
-    for prefix in (f"{path}: ", f"{path.name}: "):
-        text = text.removeprefix(prefix)
-    return text or type(err).__name__
-
-
 def _build(
     paths: list[Path],
     split_of: dict[str, str],
@@ -374,8 +372,7 @@ def _build(
         except (ValueError, OSError) as err:  # CommonRoadError, SceneError, unreadable
             if strict:
                 raise
-            skipped.append({"file": path.name, "error": _skip_reason(path, err)})
-            warn(f"skipping {path}: {skipped[-1]['error']}")
+            skipped.append(skip_file(path, err))
             continue
         split = split_of[path.name]
         for vid, track in rec.vehicles.items():

@@ -65,7 +65,7 @@ def load_tree(path: str | Path, template: Any, who: str) -> Any:
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
     vals = []
     try:
-        with np.load(path) as data:
+        with open(path, "rb") as f, np.load(f) as data:  # a bad file leaks no handle
             for p, v in flat:
                 k = jax.tree_util.keystr(p)
                 if k not in data.files:
