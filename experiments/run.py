@@ -34,10 +34,17 @@ from typing import Any
 
 import jax
 
-from experiments.evaluate import data_summary, evaluate_models, load_split, sweep_cost
+from experiments.evaluate import (
+    SECTIONS_DIR,
+    data_summary,
+    evaluate_models,
+    load_split,
+    sweep_cost,
+)
 from experiments.profiles import PROFILES, Profile
 from flowplan_jax import provenance as prov
 from flowplan_jax.checkpoints import model_dir
+from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.models.flow import load_flow_model
 from flowplan_jax.models.vae import load_vae
 from flowplan_jax.paths import atomic_write_json
@@ -152,8 +159,15 @@ def train_models(
     return SamplerParams(vae=vae, **flows)
 
 
-def run(data: Path | None, out: Path, profile: Profile, *, resume: bool = True) -> dict:
-    """Train (or reuse) every model, evaluate on the test split, write the report."""
+def run(
+    data: Path | None, out: Path, profile: Profile, *, resume: bool = True, strict: bool = False
+) -> dict:
+    """Train (or reuse) every model, evaluate on the test split, write the report.
+
+    The evaluation keeps its finished sections in `out/eval-sections` and reuses them
+    after an interruption (`experiments.evaluate.Sections`; `resume=False` recomputes
+    them). Unreadable data files are skipped (`results["data"]["skipped"]`) unless
+    `strict`."""
     from experiments.report import write_outputs
 
     out.mkdir(parents=True, exist_ok=True)
@@ -169,7 +183,7 @@ def run(data: Path | None, out: Path, profile: Profile, *, resume: bool = True) 
     marker.write_text(json.dumps({"profile": profile.name, "data": str(data)}))
 
     start = time.perf_counter()
-    dataset, test = load_split(data, profile, "test")
+    dataset, test = load_split(data, profile, "test", strict=strict)
     if len(dataset.train) == 0 or len(dataset.test) == 0:
         raise ValueError(
             f"the data at {data} gives no train or test snippets: {data_summary(dataset)}"
@@ -202,7 +216,12 @@ def run(data: Path | None, out: Path, profile: Profile, *, resume: bool = True) 
         sweep["vae_pos_err_2s_median"].append(_vae_val_metric(models, d, profile))
 
     eval_start = time.perf_counter()
-    results = evaluate_models(params, test, profile, meta=dataset.test.meta)
+    sections = out / SECTIONS_DIR
+    if not resume:
+        for old in sections.glob("*.json"):
+            old.unlink()
+    results = evaluate_models(params, test, profile, meta=dataset.test.meta,
+                              sections_dir=sections)
     stages.timing["evaluate"] = round(time.perf_counter() - eval_start, 1)
     results["latent_sweep"] = sweep
     results["vae"] = _vae_summary(model_dir(models, "vae").parent)
@@ -249,6 +268,7 @@ def _flow_summary(folder: Path) -> dict[str, Any]:
     return {k: v for k, v in last.items() if isinstance(v, int | float)}
 
 
+@main_guard
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.run", description=__doc__.split("\n\n")[0]
@@ -258,14 +278,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="default outputs/run-PROFILE")
     parser.add_argument("--profile", choices=tuple(PROFILES), default="quick")
     parser.add_argument("--no-resume", action="store_true",
-                        help="retrain stages that were interrupted from scratch")
+                        help="retrain interrupted stages and recompute evaluation sections")
+    parser.add_argument("--strict", action="store_true",
+                        help="refuse a data folder with an unreadable file (default: skip it)")
+    add_debug_flag(parser)
     args = parser.parse_args(argv)
     out = args.out or Path("outputs") / f"run-{args.profile}"
-    try:
-        results = run(args.data, out, PROFILES[args.profile], resume=not args.no_resume)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    if args.data is not None and not args.data.is_dir():
+        raise ValueError(f"--data: no folder {args.data}")
+    results = run(args.data, out, PROFILES[args.profile], resume=not args.no_resume,
+                  strict=args.strict)  # user errors: one `error:` line, exit 2 (main_guard)
     print(f"wrote {out / 'results.json'} and {out / 'report.md'} "
           f"({results['timing_s']['total']:.0f} s)")
     return 0

@@ -66,6 +66,8 @@ def _main_of(module: str):
     ("flowplan_jax.data", ["plot", "--data", "/nonexistent/folder", "--out", "/tmp/x.png"]),
     ("experiments.evaluate", ["--checkpoint", "/nonexistent/run", "--out", "/tmp/x"]),
     ("experiments.closed_loop", ["--data", "/nonexistent/folder", "--out", "/tmp/x"]),
+    ("experiments.run", ["--data", "/nonexistent/folder", "--out", "/tmp/x"]),
+    ("flowplan_jax.plan", ["--scene", "a.xml:1", "--out", "/tmp/x.png"]),
     ("benchmarks.latency", ["--ns", "a,b"]),
     ("benchmarks.samples_per_budget", ["--ns", "1,x"]),
     ("benchmarks.costs", ["--json", "/tmp/x.json", "--repeats", "0"]),

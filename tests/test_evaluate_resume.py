@@ -21,6 +21,10 @@ class Interrupted(Exception):
     pass
 
 
+SECTION_FNS = ("table_per_scene", "best_of_n_per_scene", "cem_on_density", "cem_on_cost",
+               "partition_estimates")
+
+
 @pytest.fixture()
 def fakes(monkeypatch: pytest.MonkeyPatch):
     calls: list[str] = []
@@ -28,15 +32,14 @@ def fakes(monkeypatch: pytest.MonkeyPatch):
 
     def fake(name):
         def fn(*args, **kwargs):
-            label = name if name != "best_of_n" else f"best_of_n/{args[2]}"
+            label = name if name != "best_of_n_per_scene" else f"best_of_n/{args[2]}"
             calls.append(label)
             if label in fail_at:
                 raise Interrupted(label)
             return {"value": np.float32(len(calls)), "per": np.arange(2)}
         return fn
 
-    for name in ("motion_planning_table", "best_of_n", "cem_on_density", "cem_on_cost",
-                 "partition_estimates"):
+    for name in SECTION_FNS:
         monkeypatch.setattr(ev, name, fake(name))
     return calls, fail_at
 
@@ -50,9 +53,11 @@ def _inputs(weight: float = 1.0, scene_value: float = 0.0):
 
 @pytest.fixture()
 def scenes_api(monkeypatch: pytest.MonkeyPatch):
-    # `ev.num_scenes` / `ev.take` read `.actor_mask` of a Scene; the fake scenes are dicts.
+    # The fake scenes are dicts; scene selection and the protocol summary are not under test.
     monkeypatch.setattr(ev, "num_scenes", lambda s: int(s["actor_mask"].shape[0]))
-    monkeypatch.setattr(ev, "take", lambda s, n: {k: v[:n] for k, v in s.items()})
+    monkeypatch.setattr(ev, "select_scenes", lambda s, meta, n, seed: (s, meta, None))
+    monkeypatch.setattr(ev, "scene_labels", lambda meta, chosen: None)
+    monkeypatch.setattr(ev, "summarise_protocol", lambda per, meta, **kw: {})
 
 
 def test_interrupted_evaluation_resumes_from_finished_sections(fakes, scenes_api, tmp_path):
@@ -64,7 +69,7 @@ def test_interrupted_evaluation_resumes_from_finished_sections(fakes, scenes_api
     with pytest.raises(Interrupted):
         E.evaluate_models(params, scenes, profile, progress=False, sections_dir=folder)
     first = list(calls)
-    assert first[0] == "motion_planning_table" and first[-1] == "cem_on_density"
+    assert first[0] == "table_per_scene" and first[-1] == "cem_on_density"
     done = {p.stem for p in folder.glob("*.json")}
     assert "table" in done and "cem_density" not in done
 
@@ -73,7 +78,8 @@ def test_interrupted_evaluation_resumes_from_finished_sections(fakes, scenes_api
     results = E.evaluate_models(params, scenes, profile, progress=False, sections_dir=folder)
     assert calls == ["cem_on_density", "cem_on_cost", "partition_estimates"]  # only the rest
     assert "table" in results["resumed_sections"]
-    assert results["table"] == json.loads((folder / "table.json").read_text())["value"]
+    saved = json.loads((folder / "table.json").read_text())["value"]
+    assert results["per_scene"]["table"] == saved
 
     calls.clear()
     again = E.evaluate_models(params, scenes, profile, progress=False, sections_dir=folder)
@@ -110,5 +116,5 @@ def test_damaged_section_file_is_recomputed(fakes, scenes_api, tmp_path, capsys)
     (folder / "table.json").write_text('{"key": "tru')
     calls.clear()
     E.evaluate_models(params, scenes, PROFILES["quick"], progress=False, sections_dir=folder)
-    assert calls == ["motion_planning_table"]
+    assert calls == ["table_per_scene"]
     assert "table.json" in capsys.readouterr().err
