@@ -44,6 +44,7 @@ class CommonRoadError(ValueError):
 # positions (m), box sizes (m), orientation (rad, unwrapped tracks allowed), velocity
 # (m/s), acceleration (m/s^2), time steps (integer, 0 .. 10^5: 2.8 h at 0.1 s; the scene
 # builder keeps dense per-step tables), ids and refs (int64 range), timeStepSize (s).
+MIN_SIZE = 0.01  # smallest accepted box length / width (m)
 LIMITS = {
     "x": 1e7,
     "y": 1e7,
@@ -359,8 +360,9 @@ class _Reader:
         rect = self.child(self.child(elem, "shape", where), "rectangle", f"{where} <shape>")
         length = self.number(rect, "length", f"{where} <rectangle>", "length")
         width = self.number(rect, "width", f"{where} <rectangle>", "width")
-        if length <= 0 or width <= 0:
-            raise self.fail(f"{where} <rectangle>", "length and width must be positive")
+        if length < MIN_SIZE or width < MIN_SIZE:  # (a subnormal size is 0 in float32)
+            raise self.fail(f"{where} <rectangle>",
+                            f"length and width must be at least {MIN_SIZE} m: {length}, {width}")
         rows = [self.state(self.child(elem, "initialState", where), f"{where} <initialState>")]
         traj = elem.find("trajectory")
         if traj is not None:
