@@ -309,3 +309,98 @@ def test_save_load_round_trip(model, data, tmp_path):
     np.testing.assert_array_equal(V.decode(loaded, z, c[:3]), V.decode(model, z, c[:3]))
     with pytest.raises(ValueError, match="missing"):
         V.load_vae(tmp_path / "nothing")
+
+
+# ----------------------------------------------------------------------------- loss options
+
+LAT = {"steer_target": "lateral_accel", "min_steer_speed": 1.0, "per_channel_sigma": True,
+       "position_weight": 1.0}
+
+
+def _state0(n: int, speed: float | np.ndarray = 10.0) -> np.ndarray:
+    s = np.zeros((n, 6), np.float32)
+    s[:, 3] = speed
+    return s
+
+
+def test_default_options_need_no_state0_and_rollout_options_do(norm, data):
+    x, c = data
+    assert not V.VAEConfig().needs_state0
+    cfg = V.VAEConfig(latent_dim=5, **SMALL, **LAT)
+    assert cfg.needs_state0
+    assert V.VAEConfig.from_dict(cfg.to_dict()) == cfg
+    model = V.init_vae(cfg, norm, key=jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="state0"):
+        V.sigma_vae_loss(model.params, model.batch_stats, norm, jnp.asarray(x), jnp.asarray(c),
+                         cfg, key=jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="steer_target"):
+        V.VAEConfig(steer_target="curvature")
+
+
+def test_lateral_position_channel_zero_for_perfect_and_grows_with_steer_offset(norm, data):
+    x, _ = data
+    cfg = V.VAEConfig(**LAT)
+    x = jnp.asarray(x[:8])
+    s0 = jnp.asarray(_state0(8, 12.0))
+    ch = V.reconstruction_channels(x, x, norm, cfg, s0)
+    assert set(ch) == {"accel", "steer", "pos_x", "pos_y"}
+    for name, (sq, w) in ch.items():
+        assert sq.shape == (8, T) and w.shape == (8, T), name
+        np.testing.assert_allclose(sq, 0.0, atol=1e-8, err_msg=name)
+    errs = []
+    for off in (0.002, 0.005, 0.01):
+        x_hat = x.at[..., 1].add(off)
+        errs.append(float(jnp.mean(V.reconstruction_channels(x, x_hat, norm, cfg, s0)
+                                   ["pos_y"][0][:, -1])))
+    assert 0 < errs[0] < errs[1] < errs[2]
+    # Small-angle check: a constant steering offset d at speed v bends y_T by about
+    # v^2 T'^2 d / (2 L) (T' = 2 s), so the squared error grows ~ d^2.
+    assert errs[2] / errs[0] == pytest.approx(25.0, rel=0.1)
+
+
+def test_lateral_accel_channel_scales_with_speed_and_masks_slow_steps(norm, data):
+    x, _ = data
+    cfg = V.VAEConfig(**LAT)
+    x = jnp.asarray(x[:4]).at[..., 0].set(0.0)  # constant speed rollouts
+    x_hat = x.at[..., 1].add(0.01)
+    fast = V.reconstruction_channels(x, x_hat, norm, cfg, jnp.asarray(_state0(4, 20.0)))
+    slow = V.reconstruction_channels(x, x_hat, norm, cfg, jnp.asarray(_state0(4, 10.0)))
+    ratio = np.asarray(fast["steer"][0] / slow["steer"][0])
+    np.testing.assert_allclose(ratio, 16.0, rtol=1e-2)  # (v^2)^2
+    still = V.reconstruction_channels(x, x_hat, norm, cfg, jnp.asarray(_state0(4, 0.0)))
+    np.testing.assert_allclose(still["steer"][1], 0.0)  # below min_steer_speed: weight 0
+    np.testing.assert_allclose(still["steer"][0], 0.0, atol=1e-12)
+
+
+def test_per_channel_sigma_loss_matches_reference_and_gradients_finite(norm, data):
+    x, c = data
+    cfg = V.VAEConfig(latent_dim=5, **SMALL, **LAT)
+    model = V.init_vae(cfg, norm, key=jax.random.PRNGKey(0))
+    s0 = jnp.asarray(_state0(x.shape[0], np.linspace(0.0, 25.0, x.shape[0])))
+    key = jax.random.PRNGKey(3)
+    loss, (_, met) = V.sigma_vae_loss(model.params, model.batch_stats, norm, jnp.asarray(x),
+                                      jnp.asarray(c), cfg, key=key, train=False, state0=s0)
+    # Reference: the channels of the same reconstruction, per-channel optimal sigma.
+    mean, log_std = V.encode(model, x, c)
+    z = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    x_hat = V.decode(model, z, c)
+    xs = V.smooth_controls(jnp.asarray(x), cfg.smoothing_steps)
+    ch = V.reconstruction_channels(xs, x_hat, norm, cfg, s0)
+    nll = 0.0
+    for sq, w in ch.values():
+        sq, w = np.asarray(sq, np.float64), np.asarray(w, np.float64)
+        ls = 0.5 * np.log((w * sq).sum() / w.sum())
+        ls = -6.0 + np.log1p(np.exp(ls + 6.0))
+        nll = nll + np.sum(w * (0.5 * sq / np.exp(2 * ls) + ls + 0.5 * math.log(2 * math.pi)), 1)
+    mu, lsd = np.asarray(mean, np.float64), np.asarray(log_std, np.float64)
+    kl = np.sum(0.5 * (mu**2 + np.exp(2 * lsd) - 1 - 2 * lsd), -1)
+    np.testing.assert_allclose(float(loss), np.mean(nll + kl), rtol=2e-4)
+    assert met["sigma_channels"].shape == (4,)
+
+    def f(params):
+        return V.sigma_vae_loss(params, model.batch_stats, norm, jnp.asarray(x), jnp.asarray(c),
+                                cfg, key=key, state0=s0)[0]
+
+    g = jax.jit(jax.grad(f))(model.params)
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(g))
+    assert any(np.any(np.abs(leaf) > 0) for leaf in jax.tree.leaves(g))

@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flowplan_jax.dynamics import BicycleConfig
+from flowplan_jax.dynamics import BicycleConfig, rollout_bicycle
 from flowplan_jax.models.arrays import load_tree, save_tree
 from flowplan_jax.types import HISTORY_STEPS, HORIZON_STEPS, Scene
 
@@ -70,6 +70,7 @@ __all__ = [
     "reconstruct",
     "sample_controls",
     "save_vae",
+    "reconstruction_channels",
     "sigma_vae_loss",
     "smooth_controls",
     "smoothing_matrix",
@@ -80,6 +81,7 @@ LOG_SIGMA_MIN = -6.0  # soft lower clip on log sigma (normalised units), as Rybk
 LOG_STD_MIN = -10.0  # soft clips on the encoder's log std
 LOG_STD_MAX = 4.0
 _STD_FLOOR = 1e-3
+STEER_TARGETS = ("angle", "lateral_accel")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,6 +108,21 @@ class VAEConfig:
         median error at 2 s); with -3, D = 16 reaches 0.46 m and D = 5 0.40 m.
       min_accel, max_accel, max_steer: control bounds (m/s^2, m/s^2, rad) of the decoder's
         tanh squash; the defaults are `dynamics.BicycleConfig()`'s (`from_bicycle`).
+      wheelbase: L (m) of the bicycle used by the loss terms below (`from_bicycle`).
+      steer_target: what the second reconstruction channel measures: "angle" (the
+        normalised steering angle, the original loss) or "lateral_accel" (the lateral
+        acceleration v^2 tan(delta) / L, with v the target rollout's speed over the step):
+        a steering error then costs in proportion to its effect on the path, and the
+        unobservable steering of slow snippets costs nothing.
+      min_steer_speed: the steering channel's error is weighted by clip(v / this, 0, 1)
+        (m/s; 0 disables), so steering below it (noise at standstill) is not learned.
+      per_channel_sigma: one optimal sigma per channel (acceleration, steering, and the
+        position channels) instead of one shared over all: each channel's NLL is then
+        invariant to its units, and a channel with small errors (the lateral position)
+        weighs as much as one with large ones.
+      position_weight: weight of a position NLL through the differentiable bicycle
+        rollout from the snippet's step-0 state: x and y (m, ego frame: y is the lateral
+        offset) of the reconstruction's rollout against the target's; 0 disables.
     """
 
     latent_dim: int = 5
@@ -120,6 +137,11 @@ class VAEConfig:
     min_accel: float = BicycleConfig().min_accel
     max_accel: float = BicycleConfig().max_accel
     max_steer: float = BicycleConfig().max_steer
+    wheelbase: float = BicycleConfig().wheelbase
+    steer_target: str = "angle"
+    min_steer_speed: float = 0.0
+    per_channel_sigma: bool = False
+    position_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.latent_dim < 1:
@@ -140,6 +162,22 @@ class VAEConfig:
             )
         if not self.max_steer > 0:
             raise ValueError(f"VAEConfig.max_steer must be positive, got {self.max_steer}")
+        if self.steer_target not in STEER_TARGETS:
+            raise ValueError(f"VAEConfig.steer_target must be one of {STEER_TARGETS}, got "
+                             f"{self.steer_target!r}")
+        if self.min_steer_speed < 0 or self.position_weight < 0 or not self.wheelbase > 0:
+            raise ValueError("VAEConfig: min_steer_speed, position_weight must be >= 0 and "
+                             "wheelbase > 0")
+
+    @property
+    def needs_state0(self) -> bool:
+        """Whether `sigma_vae_loss` needs the step-0 state (rollout-based terms)."""
+        return (self.steer_target != "angle" or self.min_steer_speed > 0
+                or self.position_weight > 0)
+
+    def bicycle(self) -> BicycleConfig:
+        return BicycleConfig(wheelbase=self.wheelbase, min_accel=self.min_accel,
+                             max_accel=self.max_accel, max_steer=self.max_steer)
 
     @classmethod
     def from_bicycle(cls, bicycle: BicycleConfig, **kwargs: Any) -> VAEConfig:
@@ -148,6 +186,7 @@ class VAEConfig:
             min_accel=bicycle.min_accel,
             max_accel=bicycle.max_accel,
             max_steer=bicycle.max_steer,
+            wheelbase=bicycle.wheelbase,
             **kwargs,
         )
 
@@ -439,6 +478,82 @@ def init_vae(config: VAEConfig, norm: Normalizer, *, key: jax.Array) -> VAEModel
     return VAEModel(variables["params"], variables["batch_stats"], norm, config)
 
 
+def _step_speed(state0: jnp.ndarray, controls: jnp.ndarray, bicycle: BicycleConfig):
+    """Rollout `(B, T+1)` trajectory of `controls` from `state0` and its mean speed per
+    step `(B, T)`."""
+    traj = rollout_bicycle(state0, controls, bicycle)
+    return traj, 0.5 * (traj.speed[..., 1:] + traj.speed[..., :-1])
+
+
+def reconstruction_channels(
+    x: jnp.ndarray, x_hat: jnp.ndarray, norm: Normalizer, config: VAEConfig,
+    state0: jnp.ndarray | None = None,
+) -> dict[str, tuple[jnp.ndarray, jnp.ndarray]]:
+    """The reconstruction channels of the loss: name -> (squared error `(B, T)`, weight
+    `(B, T)`), for target controls `x` and reconstruction `x_hat` (physical units, `(B, T,
+    2)`) and the step-0 state `(B, 6)` (needed when `config.needs_state0`).
+
+    - "accel": ((a - a_hat) / std_a)^2.
+    - "steer": "angle": ((delta - delta_hat) / std_delta)^2; "lateral_accel": (v^2 (tan delta -
+      tan delta_hat) / L)^2 / (v_mean^2 std_delta / L)^2 = ((v / v_mean)^2 (tan delta - tan
+      delta_hat) / std_delta)^2 with v the target rollout's speed over the step and v_mean
+      the training mean speed (so the scale is that of the angle channel at the mean
+      speed); weight clip(v / min_steer_speed, 0, 1) when min_steer_speed > 0.
+    - "pos_x", "pos_y" (position_weight > 0): squared x / y distance (m) of the rollouts of
+      x_hat and x at steps 1..T; weight position_weight.
+    """
+    d = (x - x_hat) / norm.x_std
+    ones = jnp.ones(d.shape[:-1], d.dtype)
+    out = {"accel": (d[..., 0] ** 2, ones)}
+    if config.needs_state0 and state0 is None:
+        raise ValueError("reconstruction_channels: this VAEConfig's loss needs state0 (B, 6)")
+    bicycle = config.bicycle()
+    ref, v = (None, None)
+    if config.needs_state0:
+        ref, v = _step_speed(state0, x, bicycle)
+        v = jax.lax.stop_gradient(v)
+    if config.steer_target == "lateral_accel":
+        v_mean = jnp.maximum(norm.c_mean[2], 1.0)
+        dtan = jnp.tan(x[..., 1]) - jnp.tan(x_hat[..., 1])
+        steer_sq = ((v / v_mean) ** 2 * dtan / norm.x_std[1]) ** 2
+    else:
+        steer_sq = d[..., 1] ** 2
+    steer_w = ones
+    if config.min_steer_speed > 0:
+        steer_w = jnp.clip(v / config.min_steer_speed, 0.0, 1.0)
+    out["steer"] = (steer_sq, steer_w)
+    if config.position_weight > 0:
+        traj = rollout_bicycle(state0, x_hat, bicycle)
+        w = config.position_weight * ones
+        out["pos_x"] = ((traj.x[..., 1:] - jax.lax.stop_gradient(ref.x[..., 1:])) ** 2, w)
+        out["pos_y"] = ((traj.y[..., 1:] - jax.lax.stop_gradient(ref.y[..., 1:])) ** 2, w)
+    return out
+
+
+def _channel_nll(
+    channels: dict[str, tuple[jnp.ndarray, jnp.ndarray]], per_channel: bool
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Sum over channels of the weighted Gaussian NLL with the optimal sigma (per channel or
+    shared): per example `(B,)` and log sigma per channel `(K,)`."""
+    half_log_2pi = 0.5 * math.log(2 * math.pi)
+
+    def log_sigma_of(pairs):
+        num = sum(jnp.sum(w * sq) for sq, w in pairs)
+        den = sum(jnp.sum(w) for _, w in pairs)
+        return _soft_clip(0.5 * jnp.log(num / jnp.maximum(den, 1e-12) + 1e-12), LOG_SIGMA_MIN)
+
+    pairs = list(channels.values())
+    if per_channel:
+        log_sigmas = [log_sigma_of([p]) for p in pairs]
+    else:
+        shared = log_sigma_of(pairs)
+        log_sigmas = [shared] * len(pairs)
+    nll = 0.0
+    for (sq, w), ls in zip(pairs, log_sigmas, strict=True):
+        nll = nll + jnp.sum(w * (0.5 * sq * jnp.exp(-2.0 * ls) + ls + half_log_2pi), axis=-1)
+    return nll, jnp.stack(log_sigmas)
+
+
 def sigma_vae_loss(
     params: Any,
     batch_stats: Any,
@@ -449,18 +564,23 @@ def sigma_vae_loss(
     *,
     key: jax.Array,
     train: bool = True,
+    state0: jnp.ndarray | None = None,
 ) -> tuple[jnp.ndarray, tuple[Any, dict[str, jnp.ndarray]]]:
-    """The sigma-VAE loss of a batch (formula in the module docstring).
+    """The sigma-VAE loss of a batch (formula in the module docstring; with the options of
+    `VAEConfig` the NLL is summed over the channels of `reconstruction_channels`, each with
+    its optimal sigma when `per_channel_sigma`; the defaults give the original loss).
 
     Args:
       controls: `(B, T, 2)` physical units (raw; smoothed here as in `encode`, and the
         smoothed controls are the reconstruction target); context: `(B, H, 3)`.
       key: PRNG key of the reparameterised sample z = mean + std * eps.
       train: batch-norm mode; True uses batch statistics and returns updated running ones.
+      state0: `(B, 6)` the expert's step-0 state, needed by the rollout-based options.
 
     Returns:
       (loss, (new_batch_stats, metrics)) with metrics: loss, nll, kl (per example, summed
-      over dims), mse (normalised units), log_sigma, sigma, kl_per_dim `(D,)`.
+      over dims), mse (normalised controls), log_sigma, sigma (of the first channel, the
+      shared one without per_channel_sigma), sigma_channels `(K,)`, kl_per_dim `(D,)`.
     """
     x, c = _prepare(controls.astype(jnp.float32), context.astype(jnp.float32), config)
     x_n = _normalize_x(x, norm)
@@ -480,12 +600,12 @@ def sigma_vae_loss(
     else:
         u, mean, log_std = nn.apply(run, module)(variables)
         new_stats = batch_stats
-    x_hat_n = _normalize_x(squash(u, norm, config), norm)
-    sq = (x_n - x_hat_n) ** 2
-    mse = jnp.mean(sq)
-    log_sigma = _soft_clip(0.5 * jnp.log(mse + 1e-12), LOG_SIGMA_MIN)
-    per_dim_nll = 0.5 * sq * jnp.exp(-2.0 * log_sigma) + log_sigma + 0.5 * math.log(2 * math.pi)
-    nll = jnp.sum(per_dim_nll, axis=(1, 2))
+    x_hat = squash(u, norm, config)
+    x_hat_n = _normalize_x(x_hat, norm)
+    mse = jnp.mean((x_n - x_hat_n) ** 2)
+    s0 = None if state0 is None else jnp.asarray(state0, jnp.float32)
+    channels = reconstruction_channels(x, x_hat, norm, config, s0)
+    nll, log_sigmas = _channel_nll(channels, config.per_channel_sigma)
     kl_dims = 0.5 * (mean**2 + jnp.exp(2.0 * log_std) - 1.0 - 2.0 * log_std)
     kl = jnp.sum(kl_dims, axis=-1)
     loss = jnp.mean(nll + kl)
@@ -494,8 +614,9 @@ def sigma_vae_loss(
         "nll": jnp.mean(nll),
         "kl": jnp.mean(kl),
         "mse": mse,
-        "log_sigma": log_sigma,
-        "sigma": jnp.exp(log_sigma),
+        "log_sigma": log_sigmas[0],
+        "sigma": jnp.exp(log_sigmas[0]),
+        "sigma_channels": jnp.exp(log_sigmas),
         "kl_per_dim": jnp.mean(kl_dims, axis=0),
     }
     return loss, (new_stats, metrics)

@@ -66,7 +66,9 @@ class VAETrainConfig:
       learning_rate, weight_decay, warmup_epochs, end_lr_factor, clip_norm: AdamW with a
         warmup-cosine schedule over the whole run and global-norm clipping.
       seed: parameter init, reparameterisation noise and data order.
-      latent_dim, conv_channels, kernel_size, hidden, smoothing_steps: the `VAEConfig`.
+      latent_dim, conv_channels, kernel_size, hidden, smoothing_steps, init_log_std,
+        steer_target, min_steer_speed, per_channel_sigma, position_weight: the `VAEConfig`
+        (the last four choose the reconstruction loss, see `models.vae.VAEConfig`).
       bicycle: dynamics (decoder bounds and validation rollouts).
       eval_batch_size: validation batch; keep_checkpoints: orbax keeps the last k.
       progress: tqdm bar.
@@ -86,6 +88,10 @@ class VAETrainConfig:
     hidden: int = VAEConfig().hidden
     smoothing_steps: float = VAEConfig().smoothing_steps
     init_log_std: float = VAEConfig().init_log_std
+    steer_target: str = VAEConfig().steer_target
+    min_steer_speed: float = VAEConfig().min_steer_speed
+    per_channel_sigma: bool = VAEConfig().per_channel_sigma
+    position_weight: float = VAEConfig().position_weight
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
     keep_checkpoints: int = 3
@@ -100,6 +106,10 @@ class VAETrainConfig:
             hidden=self.hidden,
             smoothing_steps=self.smoothing_steps,
             init_log_std=self.init_log_std,
+            steer_target=self.steer_target,
+            min_steer_speed=self.min_steer_speed,
+            per_channel_sigma=self.per_channel_sigma,
+            position_weight=self.position_weight,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -233,7 +243,8 @@ def train_vae(
 
     def loss_fn(params, model_state, batch, key):
         loss, (stats, metrics) = sigma_vae_loss(
-            params, model_state["batch_stats"], norm, batch["x"], batch["c"], vcfg, key=key
+            params, model_state["batch_stats"], norm, batch["x"], batch["c"], vcfg, key=key,
+            state0=batch.get("state0"),
         )
         return loss, ({"batch_stats": stats}, metrics)
 
@@ -256,6 +267,8 @@ def train_vae(
         progress=config.progress,
     )
     train_data = {"x": train["x"], "c": train["c"]}
+    if vcfg.needs_state0:
+        train_data["state0"] = train["state0"]
     state, history = fit(
         state, step, train_data, loop, out_dir, mesh=mesh, eval_fn=eval_fn, resume=resume,
         meta={"trainer": "vae", "config": config.to_dict()},
@@ -316,6 +329,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int, default=VAETrainConfig.batch_size)
     p.add_argument("--lr", type=float, default=VAETrainConfig.learning_rate)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steer-target", default=VAETrainConfig.steer_target,
+                   choices=("angle", "lateral_accel"))
+    p.add_argument("--min-steer-speed", type=float, default=VAETrainConfig.min_steer_speed)
+    p.add_argument("--per-channel-sigma", type=int, default=int(VAETrainConfig.per_channel_sigma),
+                   help="1: one optimal sigma per reconstruction channel")
+    p.add_argument("--position-weight", type=float, default=VAETrainConfig.position_weight)
     p.add_argument("--max-files", type=int, default=None, help="use only the first N files")
     p.add_argument("--synthetic", action="store_true", help="built-in synthetic scenes")
     p.add_argument("--no-resume", action="store_true", help="start over in --out")
@@ -329,6 +348,10 @@ def main(argv: list[str] | None = None) -> int:
     for d in dims:
         cfg = VAETrainConfig(epochs=args.epochs, batch_size=args.batch_size,
                              learning_rate=args.lr, seed=args.seed, latent_dim=d,
+                             steer_target=args.steer_target,
+                             min_steer_speed=args.min_steer_speed,
+                             per_channel_sigma=bool(args.per_channel_sigma),
+                             position_weight=args.position_weight,
                              progress=not args.no_progress)
         run_dir = out if args.sweep is None else out / f"D{d}"
         t0 = time.perf_counter()
