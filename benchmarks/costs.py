@@ -1,12 +1,14 @@
 """Planner-cost throughput: `python -m benchmarks.costs --json OUT.json`.
 
 Full cost evaluation (`costs.batched_planner_cost`, jitted) of N candidates on one scene
-with 16 actors x 3 prediction modes and a 64-point centerline, for N in {64, 256, 1024,
-4096}: median wall time over repeats after warm-up, reported per candidate. Also times the
-projection of 1024 x 20 points onto the centerline and the straightforward
+with 16 actors x 3 prediction modes and three 64-point lane options (current, left, right),
+for N in {64, 256, 1024, 4096}: median wall time over repeats after warm-up, reported per
+candidate, for the paper's cost (`costs.PAPER_COST`, the default) and the closed-loop
+`costs.DRIVING_COST` (speed, headway, bounds on). Also times the projection of 1024 x 20
+points onto one lane and onto the three lane options, and the straightforward
 `jax.vmap(planner_cost)` reference at N = 1024, and measures this machine's float32 matmul
-rate in the same run. Writes
-`{"n": [...], "us_per_candidate": [...], "matmul_gflops": ..., ...}`.
+rate in the same run. Writes `{"n": [...], "us_per_candidate": [...] (paper),
+"driving_us_per_candidate": [...], "matmul_gflops": ..., ...}`.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from benchmarks.common import (
 from flowplan_jax import costs
 from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.dynamics import rollout_bicycle
-from flowplan_jax.geometry import project_to_centerline, resample_polyline
+from flowplan_jax.geometry import project_to_centerline, project_to_lanes, resample_polyline
 from flowplan_jax.types import (
     EGO_LENGTH,
     EGO_WIDTH,
@@ -46,15 +48,23 @@ SIZES = (64, 256, 1024, 4096)
 
 
 def benchmark_scene(seed: int = 0) -> Scene:
-    """A gently curving 3-lane road (3.6 m lanes), ego in the middle lane at 12 m/s, all 16
-    actors valid in the three lanes from -30 m to +70 m, K = 3 modes each (keep lane,
-    drift left, drift right) with probabilities (0.6, 0.2, 0.2)."""
+    """A gently curving 3-lane road (3.6 m lanes, all three lane options valid, speed limit
+    13.4 m/s), ego in the middle lane at 12 m/s, all 16 actors valid in the three lanes from
+    -30 m to +70 m, K = 3 modes each (keep lane, drift left, drift right) with
+    probabilities (0.6, 0.2, 0.2)."""
     rng = np.random.default_rng(seed)
     t, a, k, h = HORIZON_STEPS, MAX_ACTORS, NUM_MODES, HISTORY_STEPS
     radius = 300.0
     s = np.linspace(-10.0, 90.0, 200)
     raw = np.stack([radius * np.sin(s / radius), radius * (1 - np.cos(s / radius))], -1)
     centerline, cmask = resample_polyline(raw, NUM_CENTERLINE_POINTS)
+    side, side_mask = [], []
+    for off in (3.6, -3.6):  # left, right: arcs of radius - off
+        r = radius - off
+        pts = np.stack([r * np.sin(s / radius), radius - r * np.cos(s / radius)], -1)
+        lane, lmask = resample_polyline(pts, NUM_CENTERLINE_POINTS)
+        side.append(lane)
+        side_mask.append(lmask)
     steps = np.arange(1, t + 1) * 0.1
     preds = np.zeros((a, k, t, 3), np.float32)
     state = np.zeros((a, 4), np.float32)
@@ -81,7 +91,8 @@ def benchmark_scene(seed: int = 0) -> Scene:
     scene = Scene.from_fields(
         history=hist, history_controls=np.zeros((h, 2), np.float32),
         ego_size=np.array([EGO_LENGTH, EGO_WIDTH], np.float32),
-        centerline=centerline, centerline_mask=cmask,
+        centerline=centerline, centerline_mask=cmask, side_lanes=np.stack(side),
+        side_lanes_mask=np.stack(side_mask), speed_limit=np.float32(13.4),
         actor_state=state, actor_size=np.tile(np.array([4.5, 1.8], np.float32), (a, 1)),
         actor_mask=np.ones(a, bool), predictions=preds, prediction_probs=probs,
         actor_future=preds[:, 0], actor_future_mask=np.ones((a, t), bool),
@@ -112,44 +123,53 @@ def main(argv: list[str] | None = None) -> int:
         raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
 
     scene = benchmark_scene()
-    config = costs.CostConfig()
     fast = jax.jit(costs.batched_planner_cost, static_argnums=2)
     load_start = load_average()
-    us, us_min = [], []
-    for n in SIZES:
-        trajs = candidates(n)
-        times = np.asarray(timings(fast, trajs, scene, config, repeats=args.repeats))
-        sec = float(np.median(times))
-        us.append(sec / n * 1e6)
-        us_min.append(float(times.min()) / n * 1e6)
-        print(f"batched_planner_cost  N={n:5d}: {sec * 1e3:8.3f} ms  {us[-1]:7.3f} us/candidate"
-              f"  (min {us_min[-1]:.3f})")
+    rows = {}
+    for label, config in (("paper", costs.PAPER_COST), ("driving", costs.DRIVING_COST)):
+        us, us_min = [], []
+        for n in SIZES:
+            trajs = candidates(n)
+            times = np.asarray(timings(fast, trajs, scene, config, repeats=args.repeats))
+            sec = float(np.median(times))
+            us.append(sec / n * 1e6)
+            us_min.append(float(times.min()) / n * 1e6)
+            print(f"batched_planner_cost {label:7s} N={n:5d}: {sec * 1e3:8.3f} ms  "
+                  f"{us[-1]:7.3f} us/candidate  (min {us_min[-1]:.3f})")
+        rows[label] = (us, us_min)
 
     trajs = candidates(1024)
     ref = jax.jit(jax.vmap(costs.planner_cost, in_axes=(0, None, None)), static_argnums=2)
-    ref_us = median_time(ref, trajs, scene, config, repeats=max(args.repeats // 3, 3)) / 1024
-    print(f"vmap(planner_cost)    N= 1024: {ref_us * 1e6:7.3f} us/candidate (reference)")
+    ref_us = median_time(ref, trajs, scene, costs.PAPER_COST,
+                         repeats=max(args.repeats // 3, 3)) / 1024
+    print(f"vmap(planner_cost)   paper   N= 1024: {ref_us * 1e6:7.3f} us/candidate (reference)")
 
     points = jax.random.uniform(jax.random.key(1), (1024, 20, 2), minval=-10.0, maxval=80.0)
     proj = jax.jit(project_to_centerline)
     proj_ms = median_time(proj, points, scene.centerline, scene.centerline_mask,
                           repeats=args.repeats) * 1e3
-    print(f"project_to_centerline 1024 x 20 points onto 64: {proj_ms:.3f} ms")
+    proj3 = jax.jit(project_to_lanes)
+    proj3_ms = median_time(proj3, points, scene.lanes, scene.lanes_mask,
+                           repeats=args.repeats) * 1e3
+    print(f"project 1024 x 20 points onto 1 lane of 64: {proj_ms:.3f} ms, onto 3 lanes: "
+          f"{proj3_ms:.3f} ms")
 
     gflops = measure_matmul_gflops()
     print(f"float32 matmul (1024^3): {gflops:.1f} GFLOP/s; 1-min load average "
           f"{load_start} -> {load_average()}")
     write_json(args.json, {
         "n": list(SIZES),
-        "us_per_candidate": us,
-        "us_per_candidate_min": us_min,
+        "us_per_candidate": rows["paper"][0],
+        "us_per_candidate_min": rows["paper"][1],
+        "driving_us_per_candidate": rows["driving"][0],
+        "driving_us_per_candidate_min": rows["driving"][1],
         "matmul_gflops": gflops,
         "load_average_1min": [load_start, load_average()],
         "reference_vmap_us_per_candidate_n1024": ref_us * 1e6,
         "projection_ms_1024x20": proj_ms,
+        "projection_3_lanes_ms_1024x20": proj3_ms,
         "device": device_info(),
     })
-    return 0
 
 
 if __name__ == "__main__":

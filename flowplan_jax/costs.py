@@ -137,6 +137,27 @@ class CostConfig:
       so bicycle rollouts never pay them; candidates that were not rolled out (Frenet
       polynomials) do.
 
+    `DRIVING_COST` gains: `w_speed_over = 0.5` (a constant-speed optimum 0.1 m/s above
+    `v_des`), `w_speed_under = 0` (the progress reward already pulls towards `v_des`; an
+    under-speed gain makes slow traffic pay hundreds and rewards accelerating into it),
+    `w_headway = 0.1` with `time_headway = 1.0` s and `min_gap = 2` m (a 5 m violation held
+    for 2 s costs 50 m of progress, more than braking), `w_bounds = 100` (a 10 % violation
+    at one step costs 1) with `max_lateral_accel = 4` m/s^2. Chosen by the reasoning above
+    plus a calibration on real NGSIM snippets (train split of 6 files, 654 snippets; val 72;
+    the scenes as built at the time of writing, routes from the map), each expert rollout
+    (its recovered controls re-rolled) against variants: braking at -6 m/s^2, a +0.04 rad
+    steering offset, +2.5 m/s^2 and +1.5 m/s^2 ("into the lead", "faster"), +-1 m/s^2 and
+    +-0.01 rad jitter. The expert costs less than each variant in (train, paper -> driving):
+    brake 81 -> 67 %, swerve 79 -> 81 %, +2.5 37 -> 81 %, +1.5 41 -> 80 %, jitter 96 -> 96 %
+    (val: 88 -> 71, 99 -> 100, 10 -> 56, 18 -> 60, 100 -> 100 %): the headway term trades
+    some of the expert's lead over hard braking (NGSIM drivers follow at ~1 s) for a large
+    gain against accelerating, which is what closed loop needs. Tried and not chosen:
+    `w_headway` 0.05 / 0.02 (brake 70 / 72 %, +2.5 77 / 72 %), 0.2 (63 %, 84 %);
+    `time_headway` 0.7 s (71 %, 75 %); `max_lateral_accel = 6` (bounds charged on 7 % instead
+    of 18 % of experts, but +2.5 64 %). The expert pays headway in 71 % of train snippets and
+    bounds in 18 % (lateral acceleration of the noisy recovered curvature: max v^2 |kappa|
+    median 1.2, p90 5.0, p99 8.6 m/s^2).
+
     Attributes:
       w_progress, w_centerline, w_obstacle, w_jerk, w_twist: the paper's gains (>= 0).
       w_speed_over, w_speed_under, w_headway, w_bounds: driving gains (>= 0; 0 = off).
@@ -199,12 +220,15 @@ PAPER_COST = CostConfig()
 DEFAULT_COST_CONFIG = PAPER_COST
 
 # The closed-loop preset (issue 13): the paper's terms plus speed, headway and bounds.
-# Gains chosen and calibrated as described in `CostConfig`.
+# Gains chosen and calibrated on NGSIM train/val snippets as described in `CostConfig`.
 DRIVING_COST = CostConfig(
     w_speed_over=0.5,
     w_speed_under=0.0,
     w_headway=0.1,
     w_bounds=100.0,
+    time_headway=1.0,
+    min_gap=2.0,
+    max_lateral_accel=4.0,
 )
 
 
