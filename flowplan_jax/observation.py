@@ -138,8 +138,8 @@ def make_scene(
     esize = _shaped("ego_size", ego_size, (2,))
     limit = _shaped("speed_limit", speed_limit, ())
 
-    inputs = [hist, route_arr, act, sizes, amask, esize, limit] + [a for _, a in lane_list]
     lane_arrs = [a for _, a in lane_list]
+    inputs = [hist, route_arr, act, sizes, amask, esize, limit, *lane_arrs]
     if not any(isinstance(x, jax.core.Tracer) for x in inputs):
         _check_values(hist, route_arr, act, sizes, amask, esize, limit, lane_list)
         hist, route_arr, lane_arrs, act, sizes, amask = _host_inputs(
@@ -171,8 +171,8 @@ def make_scene(
 
 def _shaped(name: str, value: Any, shape: tuple[int | None, ...]) -> Any:
     """`value` as an array (tracers stay tracers) with `shape` (None = any length)."""
-    if isinstance(value, jax.core.Tracer):
-        arr = value
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(value)):
+        arr = jnp.asarray(value)
     else:
         try:
             arr = np.asarray(value)
@@ -181,7 +181,9 @@ def _shaped(name: str, value: Any, shape: tuple[int | None, ...]) -> Any:
         if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
             raise ValueError(f"{name}: expected numbers, got dtype {arr.dtype}")
     got = tuple(np.shape(arr))
-    if len(got) != len(shape) or any(s is not None and g != s for g, s in zip(got, shape)):
+    if len(got) != len(shape) or any(
+        s is not None and g != s for g, s in zip(got, shape, strict=True)
+    ):
         want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + (
             ",)" if len(shape) == 1 else ")"
         )
