@@ -1,8 +1,8 @@
 """One way for every command line to fail: a user error is one `error: ...` line, exit 2.
 
-Every `main(argv)` of the package (`python -m flowplan_jax.data`, `flowplan_jax.plan`,
-`experiments.run|evaluate|closed_loop`, `benchmarks.*`, the trainers) is wrapped with
-`main_guard`:
+The command lines `python -m flowplan_jax.data`, `flowplan_jax.plan`,
+`experiments.run|evaluate|closed_loop` and `benchmarks.costs|latency|samples_per_budget`
+wrap their `main(argv)` with `main_guard`:
 
 - a user error (a bad path or argument, a malformed data file, a missing or damaged model:
   `ValueError` and its subclasses such as `CommonRoadError`, `SceneError`,
@@ -12,6 +12,8 @@ Every `main(argv)` of the package (`python -m flowplan_jax.data`, `flowplan_jax.
   checkpoints, evaluation sections);
 - anything else is a genuine bug and keeps its traceback;
 - `--debug` (or `FLOWPLAN_DEBUG=1`) re-raises user errors too, with their traceback.
+
+Argument-syntax errors stay argparse's own (usage line + `PROG: error: ...`, exit 2).
 
 `add_debug_flag(parser)` documents `--debug` in a parser's `--help`; `warn(message)` is
 the one-line `warning: ...` that loaders print for a file they skip.
