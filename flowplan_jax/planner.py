@@ -213,7 +213,7 @@ def plan(params: PlannerParams, scene: Scene, key: jax.Array, config: PlannerCon
             traj = _roll(scene, u[None], config.bicycle)
             return batched_planner_cost(traj, scene, config.cost)[0][0]
 
-        refined, refined_costs = refine_controls(cost_of, start, config.refine)
+        refined, refined_costs = refine_controls(cost_of, start, config.refine, config.bicycle)
         j = jnp.argmin(refined_costs)
         improved = refined_costs[j] < best_cost
         r_traj = _roll(scene, refined[j], config.bicycle)

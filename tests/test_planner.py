@@ -69,7 +69,7 @@ def test_jit_does_not_recompile_on_a_second_call(scene):
 
     fn = jax.jit(counted)
     fn(None, scene, jax.random.key(0))
-    moved = dataclasses.replace(scene, actor_state=scene.actor_state + 1.0)
+    moved = scene.replace(actor_state=scene.actor_state + 1.0)
     fn(None, moved, jax.random.key(1))
     assert len(traced) == 1
 
@@ -94,19 +94,98 @@ def test_vmap_over_scenes_matches_per_scene_calls(scene):
         )
 
 
-def test_grad_with_respect_to_the_scene_is_finite(scene):
-    def best_cost(actor_state):
-        moved = dataclasses.replace(scene, actor_state=actor_state)
-        return plan(None, moved, jax.random.key(0), PlannerConfig(sampler="fallback")).cost
+def _generic_scene():
+    """Two moving actors with distinct, noisy prediction modes, 7 m beside the ego's path.
 
-    g = jax.grad(best_cost)(jnp.asarray(scene.actor_state))
-    assert np.all(np.isfinite(np.asarray(g)))
+    A generic point (no ties between actors, modes or circle pairs), so the plan cost is
+    smooth around it. The actors stay beyond the obstacle radius of every candidate, so the
+    gradient w.r.t. `actor_state` and `predictions` flows only through the scene encoder ->
+    flow -> VAE decoder -> rollout -> cost: the learned-sampler path.
+    """
+    s = make_scene(num_actors=2, speed=8.0, actor_xy=((10.0, 7.0), (20.0, -7.0)))
+    s = jax.tree_util.tree_map(jnp.asarray, s)
+    k_yaw, k_noise = jax.random.split(jax.random.key(3))
+    state = s.actor_state.at[:2, 2:].set(jnp.array([[0.1, 3.0], [-0.15, 5.0]]))
+    num_modes, horizon = s.predictions.shape[1], s.predictions.shape[2]
+    t = jnp.arange(1, horizon + 1) * 0.1
+    yaw = state[:2, 2][:, None, None] + 0.05 * jax.random.normal(k_yaw, (2, num_modes, 1))
+    dist = jnp.broadcast_to(state[:2, 3][:, None, None] * t, (2, num_modes, horizon))
+    xy = state[:2, None, None, :2] + dist[..., None] * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
+    modes = jnp.concatenate([xy, jnp.broadcast_to(yaw, dist.shape)[..., None]], -1)
+    modes = modes + 0.05 * jax.random.normal(k_noise, modes.shape)
+    return dataclasses.replace(s, actor_state=state, predictions=s.predictions.at[:2].set(modes))
+
+
+def test_grad_of_the_plan_cost_through_the_learned_sampler_matches_finite_differences():
+    from flowplan_jax.checkpoints import init_planner_params
+
+    scene = _generic_scene()
+    params = init_planner_params(
+        scene,
+        key=jax.random.key(0),
+        flow_config={"hidden": 32, "num_layers": 2, "context_dim": 16, "encoder_hidden": 32,
+                     "actor_hidden": 16},
+    )
+    # The flow is the identity at init (zeroed last hidden layer), so its samples would
+    # ignore the encoder's context: perturb the flow weights as training would.
+    model = params.flowplan
+    leaves, treedef = jax.tree_util.tree_flatten(model.flow_params)
+    keys = jax.random.split(jax.random.key(7), len(leaves))
+    noisy = [w + 0.3 * jax.random.normal(k, w.shape) for w, k in zip(leaves, keys, strict=True)]
+    params = dataclasses.replace(
+        params, flowplan=model.replace(flow_params=jax.tree_util.tree_unflatten(treedef, noisy))
+    )
+    # Without fallbacks the winner is a flow sample, so the cost depends on the encoder.
+    cfg = PlannerConfig(sampler="flowplan", num_samples=8, include_fallbacks=False)
+
+    def cost(predictions, actor_state):
+        moved = dataclasses.replace(scene, predictions=predictions, actor_state=actor_state)
+        p = plan(params, moved, jax.random.key(1), cfg)
+        return p.cost, (p.index, p.cost_terms["obstacle"])
+
+    x_pred, x_state = scene.predictions, scene.actor_state
+    (g_pred, g_state), (index, obstacle) = jax.jit(
+        jax.grad(cost, argnums=(0, 1), has_aux=True)
+    )(x_pred, x_state)
+    g_pred, g_state = np.asarray(g_pred), np.asarray(g_state)
+    assert float(obstacle) == 0.0
+    assert np.all(np.isfinite(g_pred)) and np.all(np.isfinite(g_state))
+    # Nonzero through the encoder for both inputs; padded actors never reach it.
+    assert np.linalg.norm(g_state[:2]) > 1e-2 and np.linalg.norm(g_pred[:2]) > 1e-1
+    assert not np.any(g_state[2:]) and not np.any(g_pred[2:])
+
+    # Central differences, all in one vmapped call: the 8 actor-state coordinates of the two
+    # actors (step 0.1) and 4 random directions in prediction space (step 0.01).
+    h_state, h_pred = 0.1, 0.01
+    e_state = np.zeros((8, *x_state.shape), np.float32)
+    for i in range(8):
+        e_state[i, i // 4, i % 4] = 1.0
+    valid = (np.arange(x_pred.shape[0]) < 2)[:, None, None, None]
+    d_pred = np.asarray(jax.random.normal(jax.random.key(11), (4, *x_pred.shape))) * valid
+    dp = np.concatenate([np.zeros((8, *x_pred.shape), np.float32), h_pred * d_pred])
+    ds = np.concatenate([h_state * e_state, np.zeros((4, *x_state.shape), np.float32)])
+    dp, ds = np.concatenate([dp, -dp]), np.concatenate([ds, -ds])
+    c, (idx, obs) = jax.jit(jax.vmap(cost))(x_pred + dp, x_state + ds)
+    c, idx, obs = np.asarray(c, np.float64), np.asarray(idx), np.asarray(obs)
+    # The same candidate wins at every perturbed point and no actor comes into range.
+    assert np.all(idx == int(index)) and np.all(obs == 0.0)
+    fd = (c[:12] - c[12:]) / (2 * np.concatenate([np.full(8, h_state), np.full(4, h_pred)]))
+    fd_state, fd_pred = fd[:8], fd[8:]
+    lin_state = g_state[:2].reshape(-1)
+    lin_pred = (d_pred * g_pred).reshape(4, -1).sum(-1)
+    # Tolerance: float32 rounding of a cost ~1e2 is ~1e-5, i.e. ~1e-4 in a difference
+    # quotient with step 0.1 (~1e-3 with step 0.01), against gradients of norm ~1 (state)
+    # and ~10 (directional, predictions); the O(h^2) truncation measured ~0.2 % (state)
+    # and ~0.05 % (predictions). 2 % of the norm leaves a 10x margin.
+    assert np.linalg.norm(fd_state - lin_state) <= 0.02 * np.linalg.norm(lin_state), (
+        fd_state, lin_state)
+    assert np.linalg.norm(fd_pred - lin_pred) <= 0.02 * np.linalg.norm(lin_pred), (
+        fd_pred, lin_pred)
 
 
 def test_scene_without_actors_and_with_all_actors_masked_both_plan(scene):
     empty = make_scene(num_actors=0, speed=10.0)
-    masked = dataclasses.replace(
-        scene,
+    masked = scene.replace(
         actor_mask=np.zeros_like(scene.actor_mask),
         prediction_probs=np.zeros_like(scene.prediction_probs),
         actor_future_mask=np.zeros_like(scene.actor_future_mask),
@@ -129,6 +208,30 @@ def test_refinement_never_returns_a_worse_plan(scene):
         jax.tree_util.tree_map(lambda x: x[None], refined.trajectory), scene, cfg.cost
     )
     np.testing.assert_allclose(float(again[0]), float(refined.cost), rtol=1e-5, atol=1e-5)
+
+
+def test_refined_controls_stay_inside_the_bounds_and_reproduce_the_trajectory():
+    # An empty road rewards acceleration: with Adam steps of ~1 m/s^2 the unprojected iterate
+    # left the 4 m/s^2 bound (8.4 m/s^2 returned as Plan.controls before the fix) while the
+    # trajectory was rolled out from the clipped controls.
+    from flowplan_jax.dynamics import initial_state_from, rollout_bicycle
+
+    empty = make_scene(num_actors=0, speed=5.0)
+    cfg = PlannerConfig(
+        sampler="frenet_random",
+        num_samples=16,
+        refine=RefineConfig(steps=10, top_m=2, learning_rate=1.0),
+    )
+    base = plan_jit(None, empty, jax.random.key(0), dataclasses.replace(cfg, refine=RefineConfig()))
+    p = plan_jit(None, empty, jax.random.key(0), cfg)
+    assert float(p.cost) < float(base.cost)  # the refined candidate was chosen
+    u, b = np.asarray(p.controls), cfg.bicycle
+    assert np.all((u[:, 0] >= b.min_accel) & (u[:, 0] <= b.max_accel)), u[:, 0]
+    assert np.all(np.abs(u[:, 1]) <= b.max_steer), u[:, 1]
+    again = rollout_bicycle(initial_state_from(empty.history, -1), p.controls, b)
+    chex.assert_trees_all_close(again, p.trajectory, atol=1e-5)
+    # The rolled-out trajectory carries the controls it was rolled out from.
+    np.testing.assert_allclose(np.asarray(p.trajectory.acceleration[1:]), u[:, 0], atol=1e-6)
 
 
 def test_config_errors_are_clear():
