@@ -3,20 +3,31 @@
 The paper names it as a limitation that a learned sampler gives no guarantee that safety
 manoeuvres such as maximum braking are in the candidate set; here they are added from
 outside, as plain control sequences rolled out by the same bicycle model and costed by the
-same cost:
+same cost. They read only the planner's `Observation` (a `Scene` is reduced to it) and the
+configured horizon:
 
 - `max_brake`: the strongest deceleration of the dynamics (`BicycleConfig.min_accel`) while
-  tracking the route centerline, until standstill.
-- `keep_lane`: zero acceleration (constant speed) while tracking the route centerline.
+  tracking the current lane, until standstill.
+- `keep_lane`: zero acceleration (constant speed) while tracking the current lane.
 
-Lane tracking is a curvature feedback law on the Frenet error of the current state,
+The current lane is the route centerline (the lane the ego occupies at t0); the fallbacks
+never choose another lane option. Lane tracking is a cascade on the Frenet error (d, heading
+error e = psi - psi_ref) of the rolled-out state, evaluated at every step (a `lax.scan`):
 
-    kappa = kappa_ref(s) - k_d * d - k_psi * wrap(psi - psi_ref(s)),
-    delta = atan(L * kappa),
+    lateral speed command   w = -clip(d / lateral_time, +-max_lateral_speed)
+    heading command         psi_c = psi_ref(s) + asin(clip(w / v, +-0.5))
+    curvature               kappa = kappa_ref(s) + clip(wrap(psi_c - psi) / (v heading_time),
+                                                        +-max_lateral_accel / v^2)
+    steering                delta = clip(atan(L kappa), +-max_steer),     v = max(v, min_speed)
 
-evaluated on the rolled-out state at every step (a `lax.scan`). Linearised on a straight
-lane (d' = v psi, psi' = v kappa) this gives d'' + v k_psi d' + v^2 k_d d = 0: damping ratio
-k_psi / (2 sqrt(k_d)) = 1.06 at every speed, natural frequency sqrt(k_d) v = 0.14 v rad/s.
+Linearised on a straight lane (d' = v e) the unsaturated loop is
+d'' + d' / t_h + d / (t_h t_l) = 0: critically damped for t_l = 4 t_h, natural frequency
+1 / sqrt(t_h t_l) = 2 rad/s at every speed. The saturations make the return to the lane
+centre gentle at any offset and speed: at most `max_lateral_speed` sideways and
+`max_lateral_accel` of corrective lateral acceleration (the lane's own curvature is always
+followed), so the ego never swings across the centre into the neighbouring lane (the old
+law, k_d = 0.02 / m^2, commanded 21 m/s^2 for a 1.2 m offset at 30 m/s and saturated the
+steering at 40 m/s).
 """
 
 from __future__ import annotations
@@ -28,43 +39,58 @@ import jax.numpy as jnp
 
 from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
 from flowplan_jax.geometry import frenet_to_cartesian, project_to_centerline, wrap_angle
-from flowplan_jax.types import Scene, Trajectory
+from flowplan_jax.types import HORIZON_STEPS, Observation, Scene, Trajectory, observation_of
 
 FALLBACK_NAMES = ("max_brake", "keep_lane")
 
 
 @dataclasses.dataclass(frozen=True)
 class FallbackConfig:
-    """Gains of the lane-tracking law.
+    """Gains and limits of the lane-tracking law (see the module docstring).
 
     Attributes:
-      lateral_gain: k_d (1/m^2), curvature per metre of lateral offset.
-      heading_gain: k_psi (1/m), curvature per radian of heading error.
+      lateral_time: t_l (s), lateral offset per lateral speed commanded.
+      heading_time: t_h (s), time constant of the heading loop.
+      max_lateral_speed: (m/s) bound of the commanded speed towards the lane centre.
+      max_lateral_accel: (m/s^2) bound of the corrective lateral acceleration v^2 (kappa -
+        kappa_ref).
+      min_speed: (m/s) speed floor in the law (at rest steering does not move the car).
     """
 
-    lateral_gain: float = 0.02
-    heading_gain: float = 0.3
+    lateral_time: float = 1.0
+    heading_time: float = 0.25
+    max_lateral_speed: float = 1.0
+    max_lateral_accel: float = 2.0
+    min_speed: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("lateral_time", "heading_time", "max_lateral_speed", "max_lateral_accel",
+                     "min_speed"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"FallbackConfig.{name}: must be positive, "
+                                 f"got {getattr(self, name)}")
 
 
 def _track_lane(
     state: jnp.ndarray,
     accels: jnp.ndarray,
-    scene: Scene,
+    obs: Observation,
     bicycle: BicycleConfig,
     config: FallbackConfig,
 ) -> jnp.ndarray:
-    """Controls `(T, 2)` that follow the centerline with the given accelerations `(T,)`."""
+    """Controls `(T, 2)` that follow the current lane with the given accelerations `(T,)`."""
+    cl, cmask = obs.centerline, obs.centerline_mask
 
     def body(carry: jnp.ndarray, accel: jnp.ndarray):
-        s, d = project_to_centerline(carry[:2], scene.centerline, scene.centerline_mask)
-        _, heading_ref, kappa_ref = frenet_to_cartesian(
-            s, jnp.zeros_like(s), scene.centerline, scene.centerline_mask
-        )
-        kappa = (
-            kappa_ref
-            - config.lateral_gain * d
-            - config.heading_gain * wrap_angle(carry[2] - heading_ref)
-        )
+        s, d = project_to_centerline(carry[:2], cl, cmask)
+        _, heading_ref, kappa_ref = frenet_to_cartesian(s, jnp.zeros_like(s), cl, cmask)
+        v = jnp.maximum(carry[3], config.min_speed)
+        lat = -jnp.clip(d / config.lateral_time, -config.max_lateral_speed,
+                        config.max_lateral_speed)
+        heading_cmd = heading_ref + jnp.arcsin(jnp.clip(lat / v, -0.5, 0.5))
+        corr = wrap_angle(heading_cmd - carry[2]) / (v * config.heading_time)
+        limit = config.max_lateral_accel / (v * v)
+        kappa = kappa_ref + jnp.clip(corr, -limit, limit)
         steer = jnp.arctan(bicycle.wheelbase * kappa)
         steer = jnp.clip(steer, -bicycle.max_steer, bicycle.max_steer)
         control = jnp.stack([accel, steer])
@@ -76,29 +102,32 @@ def _track_lane(
 
 
 def fallback_controls(
-    scene: Scene,
+    scene: Scene | Observation,
     bicycle: BicycleConfig = BicycleConfig(),
     config: FallbackConfig = FallbackConfig(),
+    horizon: int = HORIZON_STEPS,
 ) -> jnp.ndarray:
-    """Controls of the fallbacks, `(F, T, 2)` in `FALLBACK_NAMES` order (F = 2)."""
-    state = initial_state_from(scene.history, -1)
-    horizon = scene.expert_controls.shape[-2]
+    """Controls of the fallbacks, `(F, horizon, 2)` in `FALLBACK_NAMES` order (F = 2)."""
+    obs = observation_of(scene)
+    state = initial_state_from(obs.history, -1)
     accels = jnp.stack(
         [
             jnp.full((horizon,), bicycle.min_accel, jnp.float32),
             jnp.zeros((horizon,), jnp.float32),
         ]
     )
-    return jax.vmap(lambda a: _track_lane(state, a, scene, bicycle, config))(accels)
+    return jax.vmap(lambda a: _track_lane(state, a, obs, bicycle, config))(accels)
 
 
 def fallback_trajectories(
-    scene: Scene,
+    scene: Scene | Observation,
     bicycle: BicycleConfig = BicycleConfig(),
     config: FallbackConfig = FallbackConfig(),
+    horizon: int = HORIZON_STEPS,
 ) -> tuple[Trajectory, jnp.ndarray]:
-    """Fallback Trajectory `(F, T+1)` and their controls `(F, T, 2)`."""
-    controls = fallback_controls(scene, bicycle, config)
-    state = initial_state_from(scene.history, -1)
+    """Fallback Trajectory `(F, horizon+1)` and their controls `(F, horizon, 2)`."""
+    obs = observation_of(scene)
+    controls = fallback_controls(obs, bicycle, config, horizon)
+    state = initial_state_from(obs.history, -1)
     states = jnp.broadcast_to(state, (controls.shape[0], state.shape[-1]))
     return rollout_bicycle(states, controls, bicycle), controls

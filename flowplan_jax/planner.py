@@ -1,11 +1,20 @@
-"""The planner: `plan(params, scene, key, config) -> Plan`, one pure function for every sampler.
+"""The planner: `plan(params, observation, key, config) -> Plan`, one pure function for every
+sampler.
 
-    sample N candidates (FlowPlan / sigma-VAE / NAF / IL latents, or polynomial Frenet)
-      -> decode -> bicycle rollout -> cost      (Frenet trajectories are costed directly)
+    sample N candidates (FlowPlan / sigma-VAE / NAF / IL latents, or polynomial Frenet over
+      the lane options)
+      -> controls (decoded; Frenet: recovered by the bicycle inverse) -> bicycle rollout
+      -> cost                              (every sampler is held to the same dynamics)
     [+ CEM in the latent space on the flow density or on the planner cost]
     [+ gradient refinement of the top-m candidates]
-    + safety fallbacks (max braking, keep-lane), always in the candidate set
+    + safety fallbacks (max braking, keep-lane), in the candidate set unless disabled
     -> argmin of the planner cost
+
+The planner reads only the `Observation` (what the car sees at t0: history, lanes, speed
+limit, actors and their predictions). A `Scene` is accepted and reduced to its observation
+at the API boundary (`types.observation_of`), so the labels (expert future, logged actor
+futures) never reach the samplers, the encoder, the fallbacks or the cost; the horizon is
+`PlannerConfig.horizon`, never a label's length.
 
 `params` is a `PlannerParams` pytree (trained weights; fields a sampler does not use may be
 None); `config` is a frozen, hashable `PlannerConfig` of static choices, so
@@ -16,19 +25,21 @@ None); `config` is a frozen, hashable `PlannerConfig` of static choices, so
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 
 from flowplan_jax import fallbacks as fb
+from flowplan_jax import types
 from flowplan_jax.cem import CEMConfig, fit_gaussian, run_cem
 from flowplan_jax.costs import CostConfig, batched_planner_cost
-from flowplan_jax.dynamics import BicycleConfig, initial_state_from, invert_bicycle, rollout_bicycle
+from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
 from flowplan_jax.refine import RefineConfig, refine_controls
 from flowplan_jax.samplers import learned
-from flowplan_jax.samplers.frenet import FrenetConfig, frenet_grid, frenet_random
-from flowplan_jax.types import Plan, Scene, Trajectory
+from flowplan_jax.samplers.frenet import FrenetConfig, frenet_candidates
+from flowplan_jax.types import HORIZON_STEPS, Observation, Scene, Trajectory, observation_of
 
 LATENT_SAMPLERS = learned.LATENT_SAMPLERS  # ("flowplan", "vae", "naf", "il")
 FRENET_SAMPLERS = ("frenet_grid", "frenet_random")
@@ -38,27 +49,42 @@ CEM_OBJECTIVES = ("cost", "density")
 PlannerParams = learned.SamplerParams
 
 
+@flax.struct.dataclass
+class Plan(types.Plan):
+    """`types.Plan` plus `num_infeasible`: int32 scalar, the Frenet samples whose bicycle
+    re-roll left the polynomial by more than `FrenetConfig.feasibility_tolerance` (costed
+    as re-rolled, i.e. as the car would drive them); 0 for the latent samplers and the
+    fallbacks. (Kept here until `types.Plan` carries the field.)"""
+
+    num_infeasible: Any = 0
+
+
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
     """Static planner choices (hashable: pass as a static argument to `jax.jit`).
 
     Attributes:
       sampler: one of `SAMPLERS`. "frenet_grid" ignores `num_samples` (the grid size is
-        fixed by `frenet`); "fallback" plans with the safety fallbacks alone.
+        fixed by `frenet`; `samplers.frenet.frenet_grid_config_for(n)` sizes a grid to n);
+        "fallback" plans with the safety fallbacks alone.
       num_samples: N initial samples.
+      horizon: T, planning steps (the fallbacks' length; the decoders, the Frenet config
+        and the observation's predictions must agree with it: checked at trace time).
       cem: CEM settings (`cem.iterations = 0` disables it); latent samplers only. CEM starts
         from the Gaussian fitted to the elites of the N initial samples; all its samples and
         its final mean join the candidates.
       cem_objective: "cost" (planner cost of the decoded sample) or "density" (minus the
         sampler's log-density; the paper's "CEM on flow density" experiment).
       refine: gradient-refinement settings (`refine.steps = 0` disables it).
-      include_fallbacks: add the safety fallbacks to the candidate set (default True).
+      include_fallbacks: add the safety fallbacks to the candidate set (default True;
+        False is the paper's protocol, every sampler on its own).
       return_candidates: also return every candidate trajectory and cost.
       cost, bicycle, frenet, fallback: configs of the parts.
     """
 
     sampler: str = "flowplan"
     num_samples: int = 256
+    horizon: int = HORIZON_STEPS
     cem: CEMConfig = CEMConfig()
     cem_objective: str = "cost"
     refine: RefineConfig = RefineConfig()
@@ -76,6 +102,13 @@ class PlannerConfig:
             )
         if self.num_samples < 1:
             raise ValueError(f"PlannerConfig.num_samples: must be >= 1, got {self.num_samples}")
+        if self.horizon < 1:
+            raise ValueError(f"PlannerConfig.horizon: must be >= 1, got {self.horizon}")
+        if self.frenet.horizon != self.horizon:
+            raise ValueError(
+                f"PlannerConfig: frenet.horizon ({self.frenet.horizon}) must equal horizon "
+                f"({self.horizon})"
+            )
         if self.cem_objective not in CEM_OBJECTIVES:
             raise ValueError(
                 f"PlannerConfig.cem_objective: expected one of {CEM_OBJECTIVES}, "
@@ -95,45 +128,42 @@ class PlannerConfig:
 
 class _Candidates(NamedTuple):
     trajectories: Trajectory  # (N, T+1)
-    controls: jnp.ndarray | None  # (N, T, 2), None for Frenet (recovered on demand)
+    controls: jnp.ndarray  # (N, T, 2)
     log_prob: jnp.ndarray  # (N,)
 
 
 def _concat(parts: list[_Candidates]) -> _Candidates:
-    trajs = jax.tree_util.tree_map(
-        lambda *x: jnp.concatenate(x, 0), *[p.trajectories for p in parts]
-    )
-    if all(p.controls is not None for p in parts):
-        controls = jnp.concatenate([p.controls for p in parts], 0)
-    else:
-        controls = None
-    return _Candidates(trajs, controls, jnp.concatenate([p.log_prob for p in parts], 0))
+    if len(parts) == 1:
+        return parts[0]
+    cat = lambda *x: jnp.concatenate(x, 0)  # noqa: E731
+    fields = zip(*parts, strict=True)
+    return _Candidates(*(jax.tree_util.tree_map(cat, *f) for f in fields))
 
 
-def _roll(scene: Scene, controls: jnp.ndarray, bicycle: BicycleConfig) -> Trajectory:
-    state = initial_state_from(scene.history, -1)
+def _roll(obs: Observation, controls: jnp.ndarray, bicycle: BicycleConfig) -> Trajectory:
+    state = initial_state_from(obs.history, -1)
     states = jnp.broadcast_to(state, (*controls.shape[:-2], state.shape[-1]))
     return rollout_bicycle(states, controls, bicycle)
 
 
 def _latent_candidates(
-    params: PlannerParams, scene: Scene, key: jax.Array, config: PlannerConfig
+    params: PlannerParams, obs: Observation, key: jax.Array, config: PlannerConfig
 ) -> tuple[list[_Candidates], int]:
-    ops = learned.latent_ops(config.sampler, params, scene, config.bicycle)
+    ops = learned.latent_ops(config.sampler, params, obs, config.bicycle)
     k_init, k_cem = jax.random.split(key)
     z, log_q = ops.sample(k_init, config.num_samples)
     controls = ops.decode(z)
-    parts = [_Candidates(_roll(scene, controls, config.bicycle), controls, log_q)]
+    parts = [_Candidates(_roll(obs, controls, config.bicycle), controls, log_q)]
     total = config.num_samples
     if config.cem.iterations:
 
         def cost_objective(zz: jnp.ndarray) -> jnp.ndarray:
-            trajs = _roll(scene, ops.decode(zz), config.bicycle)
-            return batched_planner_cost(trajs, scene, config.cost)[0]
+            trajs = _roll(obs, ops.decode(zz), config.bicycle)
+            return batched_planner_cost(trajs, obs, config.cost)[0]
 
         if config.cem_objective == "cost":
             objective = cost_objective
-            init_obj = batched_planner_cost(parts[0].trajectories, scene, config.cost)[0]
+            init_obj = batched_planner_cost(parts[0].trajectories, obs, config.cost)[0]
         else:
             objective = lambda zz: -ops.log_prob(zz)  # noqa: E731
             init_obj = -log_q
@@ -144,58 +174,74 @@ def _latent_candidates(
         # The final CEM mean is a candidate too (the paper's MAP estimate).
         zs = jnp.concatenate([zs, result.mean[None]], 0)
         c = ops.decode(zs)
-        parts.append(_Candidates(_roll(scene, c, config.bicycle), c, ops.log_prob(zs)))
+        parts.append(_Candidates(_roll(obs, c, config.bicycle), c, ops.log_prob(zs)))
         total += config.cem.total_samples + 1
     return parts, total
 
 
 def _frenet_candidates(
-    scene: Scene, key: jax.Array, config: PlannerConfig
-) -> tuple[list[_Candidates], int]:
-    if config.sampler == "frenet_grid":
-        trajs = frenet_grid(scene, config.frenet)
-    else:
-        trajs = frenet_random(scene, config.num_samples, key=key, config=config.frenet)
-    n = trajs.x.shape[0]
-    return [_Candidates(trajs, None, jnp.zeros((n,), jnp.float32))], n
+    obs: Observation, key: jax.Array, config: PlannerConfig
+) -> tuple[list[_Candidates], int, jnp.ndarray]:
+    grid = config.sampler == "frenet_grid"
+    c = frenet_candidates(obs, key, config.num_samples, config.frenet, config.bicycle, grid=grid)
+    n = c.controls.shape[0]
+    # Grid samples of a missing lane duplicate current-lane samples: counted once.
+    num_infeasible = jnp.sum(~c.feasible & c.valid).astype(jnp.int32)
+    return [_Candidates(c.trajectories, c.controls, jnp.zeros((n,), jnp.float32))], n, (
+        num_infeasible
+    )
 
 
-def plan(params: PlannerParams, scene: Scene, key: jax.Array, config: PlannerConfig) -> Plan:
+def _check_horizon(obs: Observation, config: PlannerConfig) -> None:
+    if obs.horizon != config.horizon:
+        raise ValueError(
+            f"plan: the observation's predictions cover {obs.horizon} steps but "
+            f"PlannerConfig.horizon is {config.horizon}"
+        )
+
+
+def plan(
+    params: PlannerParams, scene: Observation | Scene, key: jax.Array, config: PlannerConfig
+) -> Plan:
     """Plan one scene: the lowest-cost candidate among samples (+ CEM, refinement, fallbacks).
 
     Args:
       params: trained weights (`PlannerParams`); unused fields may be None. For the Frenet
         and fallback samplers it may be None altogether.
-      scene: one unbatched `Scene` (vmap for batches).
+      scene: one unbatched `Observation` (vmap for batches); a `Scene` is reduced to its
+        observation here, so the plan never depends on its labels.
       key: PRNG key (the plan is a deterministic function of it).
       config: static `PlannerConfig`.
 
     Returns:
-      A `Plan`: best trajectory `(T+1,)`, its controls `(T, 2)` (for Frenet candidates the
-      controls recovered by `invert_bicycle`), total cost and weighted terms, log-probability
-      under the sampler (0 for Frenet and fallbacks), the candidate index, whether it is a
-      fallback, optionally all candidates, and `num_samples`, the number of sampled
-      candidates costed (CEM iterations included, fallbacks excluded).
+      A `Plan`: best trajectory `(T+1,)` (always the bicycle rollout of its controls), its
+      controls `(T, 2)`, total cost and weighted terms, log-probability under the sampler
+      (0 for Frenet and fallbacks), the candidate index, whether it is a fallback,
+      optionally all candidates, `num_samples`, the number of sampled candidates costed
+      (CEM iterations included, fallbacks excluded), and `num_infeasible` (Frenet samples
+      beyond the bicycle's bounds, costed as re-rolled; 0 otherwise).
     """
+    obs = observation_of(scene)
+    _check_horizon(obs, config)
+    num_infeasible = jnp.zeros((), jnp.int32)
     if config.sampler in LATENT_SAMPLERS:
-        parts, total = _latent_candidates(params, scene, key, config)
+        parts, total = _latent_candidates(params, obs, key, config)
     elif config.sampler in FRENET_SAMPLERS:
-        parts, total = _frenet_candidates(scene, key, config)
+        parts, total, num_infeasible = _frenet_candidates(obs, key, config)
     else:
         parts, total = [], 0
     num_sampled = sum(p.log_prob.shape[0] for p in parts)
     if config.include_fallbacks:
-        f_trajs, f_controls = fb.fallback_trajectories(scene, config.bicycle, config.fallback)
+        f_trajs, f_controls = fb.fallback_trajectories(
+            obs, config.bicycle, config.fallback, config.horizon
+        )
         parts.append(_Candidates(f_trajs, f_controls, jnp.zeros((f_controls.shape[0],))))
     cands = _concat(parts)
-    costs, terms = batched_planner_cost(cands.trajectories, scene, config.cost)
+    costs, terms = batched_planner_cost(cands.trajectories, obs, config.cost)
     costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
     best = jnp.argmin(costs).astype(jnp.int32)
     best_traj = cands.trajectories[best]
-    if cands.controls is not None:
-        best_controls = cands.controls[best]
-    else:
-        best_controls = invert_bicycle(best_traj, config.bicycle)
+    best_controls = cands.controls[best]
     best_cost = costs[best]
     best_terms = {k: v[best] for k, v in terms.items()}
     log_prob = cands.log_prob[best]
@@ -204,21 +250,18 @@ def plan(params: PlannerParams, scene: Scene, key: jax.Array, config: PlannerCon
     if config.refine.steps:
         m = min(config.refine.top_m, costs.shape[0])
         _, top = jax.lax.top_k(-costs, m)
-        if cands.controls is not None:
-            start = cands.controls[top]
-        else:
-            start = invert_bicycle(cands.trajectories[top], config.bicycle)
+        start = cands.controls[top]
 
         def cost_of(u: jnp.ndarray) -> jnp.ndarray:
-            traj = _roll(scene, u[None], config.bicycle)
-            return batched_planner_cost(traj, scene, config.cost)[0][0]
+            traj = _roll(obs, u[None], config.bicycle)
+            return batched_planner_cost(traj, obs, config.cost)[0][0]
 
         refined, refined_costs = refine_controls(cost_of, start, config.refine, config.bicycle)
         j = jnp.argmin(refined_costs)
         improved = refined_costs[j] < best_cost
-        r_traj = _roll(scene, refined[j], config.bicycle)
+        r_traj = _roll(obs, refined[j], config.bicycle)
         r_terms = jax.tree_util.tree_map(
-            lambda v: v[0], batched_planner_cost(r_traj[None], scene, config.cost)[1]
+            lambda v: v[0], batched_planner_cost(r_traj[None], obs, config.cost)[1]
         )
         pick = lambda new, old: jnp.where(improved, new, old)  # noqa: E731
         best_traj = jax.tree_util.tree_map(pick, r_traj, best_traj)
@@ -241,6 +284,7 @@ def plan(params: PlannerParams, scene: Scene, key: jax.Array, config: PlannerCon
         candidates=cands.trajectories if config.return_candidates else None,
         candidate_costs=costs if config.return_candidates else None,
         num_samples=total,
+        num_infeasible=num_infeasible,
     )
 
 
@@ -248,11 +292,12 @@ plan_jit = jax.jit(plan, static_argnames="config")
 
 
 def plan_batch(
-    params: PlannerParams, scenes: Scene, key: jax.Array, config: PlannerConfig
+    params: PlannerParams, scenes: Observation | Scene, key: jax.Array, config: PlannerConfig
 ) -> Plan:
-    """Plan a batch of scenes (leading axis B) with one key split per scene."""
-    keys = jax.random.split(key, scenes.actor_mask.shape[0])
-    return jax.vmap(plan, in_axes=(None, 0, 0, None))(params, scenes, keys, config)
+    """Plan a batch of observations (or scenes; leading axis B), one key split per scene."""
+    obs = observation_of(scenes)
+    keys = jax.random.split(key, obs.actor_mask.shape[0])
+    return jax.vmap(plan, in_axes=(None, 0, 0, None))(params, obs, keys, config)
 
 
 plan_batch_jit = jax.jit(plan_batch, static_argnames="config")

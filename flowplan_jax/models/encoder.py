@@ -1,12 +1,15 @@
-"""Scene encoder: one `Scene` -> a context vector `(C,)` that conditions the flow.
+"""Scene encoder: one `Observation` (or `Scene`) -> a context vector `(C,)` for the flow.
 
 The paper conditions the flow on a detector backbone's feature map; we have object-level
 scenes instead, so the context is built from them (all in the ego frame at t0):
 
 - ego: the history Trajectory `(H+1, 6)`, `history_controls` `(H, 2)` and `ego_size` `(2,)`,
   flattened -> MLP.
-- route: the centerline `(P, 2)` with its mask, flattened (order matters: it is a
-  polyline) after zeroing the padded points -> MLP.
+- lanes: the 3 lane options (`Observation.lanes`: the route centerline, the left and the
+  right adjacent lane, `(3, P, 2)`) with their masks `(3, P)`, flattened (order matters:
+  they are polylines, and which lane is which) after zeroing the padded points (a missing
+  side lane is all zeros with an all-False mask), plus the speed limit / `speed_scale` and
+  a "speed limit known" flag -> MLP.
 - actors: per actor [x, y, cos h, sin h, speed, length, width, its K predicted
   trajectories (x, y, cos h, sin h) `(K, T, 4)` and probabilities `(K,)`] -> a shared
   per-actor MLP -> masked max- and mean-pooling over the valid actors, plus the valid
@@ -17,7 +20,8 @@ scenes instead, so the context is built from them (all in the ego frame at t0):
 - head: concat -> MLP -> context `(C,)`.
 
 Positions are divided by `pos_scale` (m), speeds by `speed_scale` (m/s) so the inputs are
-O(1). The module takes one unbatched Scene; callers `vmap` (e.g.
+O(1). The module takes one unbatched Observation (a Scene is reduced to its observation:
+labels never reach the encoder); callers `vmap` (e.g.
 `jax.vmap(lambda s: model.apply(variables, s))(scenes)`).
 """
 
@@ -29,7 +33,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from flowplan_jax.types import MAX_ACTORS, Scene
+from flowplan_jax.types import MAX_ACTORS, Observation, Scene, observation_of
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,7 +70,7 @@ def _mlp(h: jnp.ndarray, widths: tuple[int, ...], name: str) -> jnp.ndarray:
     return h
 
 
-def _check_scene(scene: Scene) -> None:
+def _check_scene(scene: Observation) -> None:
     if jnp.ndim(scene.actor_mask) != 1:
         raise ValueError(
             f"SceneEncoder: expects one unbatched Scene (actor_mask (A,)), got actor_mask "
@@ -74,6 +78,11 @@ def _check_scene(scene: Scene) -> None:
         )
     if jnp.ndim(scene.centerline) != 2 or jnp.shape(scene.centerline)[-1] != 2:
         raise ValueError(f"Scene.centerline: expected (P, 2), got {jnp.shape(scene.centerline)}")
+    num_pts = jnp.shape(scene.centerline)[0]
+    if jnp.shape(scene.side_lanes) != (2, num_pts, 2):
+        raise ValueError(
+            f"Scene.side_lanes: expected (2, {num_pts}, 2), got {jnp.shape(scene.side_lanes)}"
+        )
     num_act = jnp.shape(scene.actor_mask)[0]
     pr = jnp.shape(scene.predictions)
     if len(pr) != 4 or pr[0] != num_act or pr[3] != 3:
@@ -86,7 +95,8 @@ class SceneEncoder(nn.Module):
     config: EncoderConfig = EncoderConfig()
 
     @nn.compact
-    def __call__(self, scene: Scene) -> jnp.ndarray:
+    def __call__(self, scene: Scene | Observation) -> jnp.ndarray:
+        scene = observation_of(scene)
         _check_scene(scene)
         cfg = self.config
         f32 = jnp.float32
@@ -106,9 +116,15 @@ class SceneEncoder(nn.Module):
         ])
         ego_h = nn.elu(_mlp(ego, (cfg.hidden, cfg.hidden), "ego"))
 
-        cmask = jnp.asarray(scene.centerline_mask, bool)
-        cl = jnp.where(cmask[:, None], jnp.asarray(scene.centerline, f32) / cfg.pos_scale, 0.0)
-        route = jnp.concatenate([cl.reshape(-1), cmask.astype(f32)])
+        lmask = jnp.asarray(scene.lanes_mask, bool)  # (3, P)
+        lanes = jnp.where(lmask[..., None], jnp.asarray(scene.lanes, f32) / cfg.pos_scale, 0.0)
+        limit = jnp.asarray(scene.speed_limit, f32)
+        route = jnp.concatenate([
+            lanes.reshape(-1),
+            lmask.astype(f32).reshape(-1),
+            (limit / cfg.speed_scale)[None],
+            (limit > 0).astype(f32)[None],
+        ])
         route_h = nn.elu(_mlp(route, (cfg.hidden, cfg.hidden), "route"))
 
         amask = jnp.asarray(scene.actor_mask, bool)
@@ -138,11 +154,13 @@ class SceneEncoder(nn.Module):
         return _mlp(h, (cfg.hidden, cfg.hidden, cfg.context_dim), "head")
 
 
-def init_encoder(config: EncoderConfig, scene: Scene, *, key: jax.Array):
+def init_encoder(config: EncoderConfig, scene: Scene | Observation, *, key: jax.Array):
     """Parameters of `SceneEncoder(config)` for scenes shaped like `scene` (one scene)."""
-    return jax.jit(lambda k, s: SceneEncoder(config).init(k, s))(key, scene)["params"]
+    obs = observation_of(scene)
+    return jax.jit(lambda k, s: SceneEncoder(config).init(k, s))(key, obs)["params"]
 
 
-def encode_scene(params, scene: Scene, config: EncoderConfig) -> jnp.ndarray:
-    """Context `(C,)` of one scene (pure function over the Flax params)."""
-    return SceneEncoder(config).apply({"params": params}, scene)
+def encode_scene(params, scene: Scene | Observation, config: EncoderConfig) -> jnp.ndarray:
+    """Context `(C,)` of one observation (a Scene is reduced to its observation); a pure
+    function over the Flax params."""
+    return SceneEncoder(config).apply({"params": params}, observation_of(scene))

@@ -1,6 +1,8 @@
 """Polynomial Frenet trajectory sampler (Werling et al. 2010), the paper's baseline.
 
-Each sample is a triple (d_target, speed_offset, duration) = (D, dV, tau):
+It reads only the planner's `Observation` (a `Scene` is accepted and reduced to it). Each
+sample is a triple (d_target, speed_offset, duration) = (D, dV, tau), with D measured from
+the current lane (the route centerline) in its Frenet frame:
 
 - lateral, quintic in time: d(t) from the current (d0, d'0, d''0) to (D, 0, 0) at t = tau,
   then held at D;
@@ -41,31 +43,64 @@ max(s(tau) - s0, `min_lateral_distance`) metres; heading = theta_r + atan2(dd/ds
 curvature follow from the path, so both stay defined at rest, and a car that stays put
 keeps its pose. The boundary conditions in time (d, d', d'' at 0 and at tau) are the same
 whenever the car covers at least `min_lateral_distance` within tau.
+
+Lane options (as in Werling et al. and fiss-planner, which sample end offsets per lane):
+the observation carries up to 3 lane options (current, left, right). The lateral target of
+a sample in lane l is D = offset_l + delta, offset_l the lateral offset of lane l's centre
+from the current lane's at the ego's station (`frenet_lane_offsets`) and delta a small
+in-lane offset (the grid's `lateral_offsets`, or uniform in `lateral_range`). The grid has
+a fixed shape: lanes x offsets x speeds x durations, a missing lane's samples being copies
+of the current lane's (flagged `valid = False` by `frenet_candidates`); the random mode
+picks a valid lane uniformly per sample.
+
+Same dynamics as every sampler: `frenet_candidates` recovers each sample's bicycle controls
+(`dynamics.invert_bicycle`, clipped to the bounds) and re-rolls them (`rollout_bicycle`);
+the planner costs the re-rolled trajectories and counts the samples whose re-roll leaves
+the polynomial by more than `feasibility_tolerance` (infeasible: beyond the bicycle's
+acceleration or steering bounds).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from flowplan_jax import geometry
-from flowplan_jax.dynamics import BicycleConfig, InverseConfig, invert_bicycle
-from flowplan_jax.types import DT, HORIZON_STEPS, Scene, Trajectory
+from flowplan_jax.dynamics import (
+    BicycleConfig,
+    InverseConfig,
+    initial_state_from,
+    invert_bicycle,
+    rollout_bicycle,
+)
+from flowplan_jax.types import DT, HORIZON_STEPS, Observation, Scene, Trajectory, observation_of
 
 _BICYCLE = BicycleConfig()
 _FRAME_ITERATIONS = 3
 _MOVING_SPEED = 0.1  # m/s, below which heading and curvature are held / zero
 _INVERSE = InverseConfig()
+# The inverse used to recover the controls of every candidate before it is costed
+# (`frenet_candidates`); see FrenetConfig.inverse for how its iteration count was chosen.
+FRENET_INVERSE = InverseConfig(num_iterations=0)
+NUM_LANE_OPTIONS = 3  # current, left, right (`Observation.lanes`)
 
 __all__ = [
+    "FRENET_INVERSE",
+    "FrenetCandidates",
     "FrenetConfig",
+    "frenet_candidates",
     "frenet_controls",
     "frenet_grid",
+    "frenet_grid_config_for",
+    "frenet_grid_lanes",
     "frenet_grid_params",
+    "frenet_lane_offsets",
     "frenet_random",
     "frenet_random_params",
     "frenet_trajectories",
@@ -79,33 +114,58 @@ class FrenetConfig:
     """Static sampler parameters.
 
     Attributes:
-      lateral_offsets: grid of target lateral offsets D from the centerline (m, left > 0).
+      lateral_offsets: grid of lateral end offsets (m, left > 0) RELATIVE to the centre of
+        each lane option: the target is D = offset(lane) + delta (see `frenet_lane_offsets`).
+        The default (-0.5, 0, 0.5) keeps every target inside the lane of a 1.9 m wide car in
+        a 3.7 m lane (whose in-lane slack is +-0.9 m); lane changes come from the lane
+        options, not from large offsets.
       speed_offsets: grid of target speeds RELATIVE to the current speed v0 (m/s):
         V = max(v0 + dV, 0).
       durations: grid of manoeuvre durations tau (s); tau beyond the horizon is allowed
         (the manoeuvre is then still under way at the horizon's end).
       lateral_range, speed_offset_range, duration_range: (low, high) uniform ranges of the
-        random mode (same units).
+        random mode (same units; `lateral_range` relative to the lane option's centre, by
+        default the in-lane slack +-0.9 m).
+      lane_options: how many of the observation's lane options (current, left, right, in
+        `Observation.lanes` order) are sampled: 1 = the current lane only, 3 = all.
+      min_lane_offset: a side lane whose centre is less than this far (m) from the current
+        lane's at the ego's station, or on the wrong side, is not an option.
       low_speed: current speed (m/s) below which the lateral quintic is a function of the
         arc length travelled instead of time (Werling's low-speed mode, see the module
         docstring); 0 disables it.
       min_lateral_distance: in the low-speed mode, the lateral target is reached after
         max(distance travelled in tau, this) metres (m), so a car that (almost) stays put
         (almost) keeps its lateral offset.
+      feasibility_tolerance: a candidate is feasible when the bicycle re-roll of its
+        recovered controls stays within this distance (m) of the polynomial at every step
+        (`frenet_candidates`); 0.5 m is a quarter of a car's width, well below the lane's
+        in-lane slack, and far above the inverse's error on drivable samples (~1 cm).
+      inverse: the `InverseConfig` of the control recovery in `frenet_candidates`. The
+        default is the inverse's closed-form guess alone (0 LM iterations): measured at
+        N = 1024 on synthetic scenes (2-core CPU), 0 / 1 / 20 iterations cost 1.3 / ~390 /
+        ~7600 ms (one LM iteration is a (2T x 2T) Jacobian and solve per candidate), with a
+        re-roll error on feasible samples of median 5.6 / 1.0 / 0.9 mm (p95 5.8 / 5.8 /
+        6.3 cm) and 7.3 / 7.2 / 0.6 % of the samples infeasible: LM finds in-bound controls
+        for brief bound violations, the guess clips them and drifts. Planning cannot afford
+        LM; the re-rolled trajectory is what is costed either way.
       horizon: T, steps after the current one; dt: step (s).
 
-    The grid has N = len(lateral_offsets) * len(speed_offsets) * len(durations) samples
-    (100 for the defaults), ordered lateral-major, duration-minor.
+    The grid has N = lane_options * len(lateral_offsets) * len(speed_offsets) *
+    len(durations) samples (180 for the defaults), ordered lane-major, duration-minor.
     """
 
-    lateral_offsets: tuple[float, ...] = (-3.0, -1.5, 0.0, 1.5, 3.0)
+    lateral_offsets: tuple[float, ...] = (-0.5, 0.0, 0.5)
     speed_offsets: tuple[float, ...] = (-4.0, -2.0, 0.0, 2.0, 4.0)
     durations: tuple[float, ...] = (1.0, 1.5, 2.0, 3.0)
-    lateral_range: tuple[float, float] = (-3.5, 3.5)
+    lateral_range: tuple[float, float] = (-0.9, 0.9)
     speed_offset_range: tuple[float, float] = (-6.0, 4.0)
     duration_range: tuple[float, float] = (0.8, 3.0)
+    lane_options: int = NUM_LANE_OPTIONS
+    min_lane_offset: float = 1.0
     low_speed: float = 3.0
     min_lateral_distance: float = 5.0
+    feasibility_tolerance: float = 0.5
+    inverse: InverseConfig = FRENET_INVERSE
     horizon: int = HORIZON_STEPS
     dt: float = DT
 
@@ -124,10 +184,20 @@ class FrenetConfig:
             raise ValueError(
                 f"FrenetConfig.duration_range: must be positive, got {self.duration_range}"
             )
+        if not 1 <= self.lane_options <= NUM_LANE_OPTIONS:
+            raise ValueError(
+                f"FrenetConfig.lane_options: expected 1..{NUM_LANE_OPTIONS}, got "
+                f"{self.lane_options}"
+            )
         if self.low_speed < 0 or self.min_lateral_distance <= 0:
             raise ValueError(
                 "FrenetConfig: need low_speed >= 0 and min_lateral_distance > 0, got "
                 f"{self.low_speed}, {self.min_lateral_distance}"
+            )
+        if self.feasibility_tolerance <= 0 or self.min_lane_offset < 0:
+            raise ValueError(
+                "FrenetConfig: need feasibility_tolerance > 0 and min_lane_offset >= 0, got "
+                f"{self.feasibility_tolerance}, {self.min_lane_offset}"
             )
         if self.horizon < 1 or self.dt <= 0:
             raise ValueError(
@@ -136,19 +206,124 @@ class FrenetConfig:
 
     @property
     def grid_size(self) -> int:
-        return len(self.lateral_offsets) * len(self.speed_offsets) * len(self.durations)
+        return (
+            self.lane_options
+            * len(self.lateral_offsets)
+            * len(self.speed_offsets)
+            * len(self.durations)
+        )
 
 
-def frenet_grid_params(config: FrenetConfig = FrenetConfig()) -> jnp.ndarray:
-    """The grid's `(N, 3)` samples (D m, dV m/s, tau s), lateral-major, duration-minor."""
-    rows = itertools.product(config.lateral_offsets, config.speed_offsets, config.durations)
-    return jnp.asarray(np.array(list(rows), np.float32))
+def frenet_grid_config_for(n: int, base: FrenetConfig = FrenetConfig()) -> FrenetConfig:
+    """The Frenet grid with at most `n` samples spanning the random mode's ranges.
+
+    The grid a user would pick for a budget of `n` samples: all 3 lane options when n >= 3
+    (else the current lane alone); per lane 1-3 durations (1 below 8 samples per lane, 2
+    below 64), then as many lateral offsets (odd, so the lane centre is included: about the
+    square root of what is left) and target speeds as fit, evenly over the random mode's
+    ranges. `grid_size <= n`, and at least n / 2 for n >= 64.
+    """
+    if n < 1:
+        raise ValueError(f"frenet_grid_config_for: n must be >= 1, got {n}")
+    lanes = NUM_LANE_OPTIONS if n >= NUM_LANE_OPTIONS else 1
+    per_lane = n // lanes
+    num_dur = 1 if per_lane < 8 else 2 if per_lane < 64 else 3
+    per = max(1, per_lane // num_dur)
+    num_lat = max(1, int(math.sqrt(per)))
+    if num_lat % 2 == 0:
+        num_lat -= 1
+    num_lat = max(num_lat, 1)
+    num_speed = max(1, per // num_lat)
+
+    def span(lo: float, hi: float, k: int) -> tuple[float, ...]:
+        if k == 1:
+            return (0.5 * (lo + hi),) if lo > 0 else (0.0,)
+        return tuple(float(v) for v in np.linspace(lo, hi, k))
+
+    lat = (0.0,) if num_lat == 1 else span(*base.lateral_range, num_lat)
+    lat = tuple(0.0 if abs(v) < 1e-9 else v for v in lat)  # the lane centre exactly
+    speed = (0.0,) if num_speed == 1 else span(*base.speed_offset_range, num_speed)
+    dur = span(*base.duration_range, num_dur) if num_dur > 1 else (2.0,)
+    return dataclasses.replace(
+        base, lateral_offsets=lat, speed_offsets=speed, durations=dur, lane_options=lanes
+    )
 
 
-def frenet_random_params(
-    n: int, *, key: jax.Array, config: FrenetConfig = FrenetConfig()
+def frenet_lane_offsets(
+    scene: Scene | Observation, config: FrenetConfig = FrenetConfig()
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Lateral offsets `(L,)` (m, left > 0) of the lane options' centres from the current
+    lane's, and which exist `(L,)` bool, L = `config.lane_options` (current lane first:
+    offset 0, always valid).
+
+    Measured at the ego's station: the foot of the ego on the current lane (the route
+    centerline) is projected onto each side lane; the offset is minus that point's signed
+    distance to the side lane (exact for parallel lanes; for diverging lanes it is the
+    separation beside the ego). A side lane is an option when it has >= 2 valid points and
+    its offset is on its own side (left > 0, right < 0) by at least `min_lane_offset`.
+    """
+    obs = observation_of(scene)
+    num = config.lane_options
+    cl, cmask = obs.centerline, obs.centerline_mask
+    ego = jnp.stack([obs.history.x[..., -1], obs.history.y[..., -1]], -1)
+    s_ego, _ = geometry.project_to_centerline(ego, cl, cmask)
+    foot, _, _ = geometry.frenet_to_cartesian(s_ego, jnp.zeros_like(s_ego), cl, cmask)
+    offsets, valid = [jnp.zeros((), jnp.float32)], [jnp.ones((), bool)]
+    for i in range(num - 1):
+        lmask = obs.side_lanes_mask[i]
+        present = jnp.sum(lmask.astype(jnp.int32)) >= 2
+        # A missing lane is replaced by the centerline (finite projection, masked below).
+        lane = jnp.where(present, obs.side_lanes[i], cl)
+        _, d = geometry.project_to_centerline(foot, lane, jnp.where(present, lmask, cmask))
+        off = -d
+        side = 1.0 if i == 0 else -1.0  # side_lanes order: left, right
+        ok = present & (side * off >= config.min_lane_offset) & jnp.isfinite(off)
+        offsets.append(jnp.where(ok, off, 0.0))
+        valid.append(ok)
+    return jnp.stack(offsets), jnp.stack(valid)
+
+
+def frenet_grid_lanes(config: FrenetConfig = FrenetConfig()) -> np.ndarray:
+    """`(N,)` int lane option of each grid sample (0 current, 1 left, 2 right), lane-major."""
+    per = config.grid_size // config.lane_options
+    return np.repeat(np.arange(config.lane_options), per)
+
+
+def _lanes_or_current(config: FrenetConfig, lane_offsets, lane_valid):
+    if lane_offsets is None:
+        lane_offsets = jnp.zeros((config.lane_options,), jnp.float32)
+        lane_valid = jnp.arange(config.lane_options) == 0
+    lane_offsets = jnp.asarray(lane_offsets, jnp.float32)
+    lane_valid = jnp.asarray(lane_valid, bool)
+    if lane_offsets.shape != (config.lane_options,) or lane_valid.shape != lane_offsets.shape:
+        raise ValueError(
+            f"lane_offsets/lane_valid: expected shape ({config.lane_options},), got "
+            f"{lane_offsets.shape} and {lane_valid.shape}"
+        )
+    return jnp.where(lane_valid, lane_offsets, 0.0), lane_valid.at[0].set(True)
+
+
+def frenet_grid_params(
+    config: FrenetConfig = FrenetConfig(), lane_offsets=None, lane_valid=None
 ) -> jnp.ndarray:
-    """`(n, 3)` samples drawn uniformly from the config's random-mode ranges."""
+    """The grid's `(N, 3)` samples (D m, dV m/s, tau s), lane-major, duration-minor.
+
+    D = lane_offsets[lane] + lateral offset; the samples of a lane that is not valid are
+    the current lane's (offset 0), so the shape is fixed whatever lanes exist. Without
+    `lane_offsets` / `lane_valid` (`(L,)`, from `frenet_lane_offsets`) only the current
+    lane is an option.
+    """
+    offsets, _ = _lanes_or_current(config, lane_offsets, lane_valid)
+    rows = itertools.product(config.lateral_offsets, config.speed_offsets, config.durations)
+    base = jnp.asarray(np.array(list(rows), np.float32))
+    lanes = jnp.asarray(frenet_grid_lanes(config))
+    params = jnp.tile(base, (config.lane_options, 1))
+    return params.at[:, 0].add(offsets[lanes])
+
+
+def _random_draw(n, key, config, lane_offsets, lane_valid):
+    offsets, valid = _lanes_or_current(config, lane_offsets, lane_valid)
+    k_lane, k_u = jax.random.split(key)
     lo = jnp.array(
         [config.lateral_range[0], config.speed_offset_range[0], config.duration_range[0]],
         jnp.float32,
@@ -157,7 +332,26 @@ def frenet_random_params(
         [config.lateral_range[1], config.speed_offset_range[1], config.duration_range[1]],
         jnp.float32,
     )
-    return lo[None] + (hi - lo)[None] * jax.random.uniform(key, (n, 3), jnp.float32)
+    params = lo[None] + (hi - lo)[None] * jax.random.uniform(k_u, (n, 3), jnp.float32)
+    lanes = jax.random.categorical(k_lane, jnp.where(valid, 0.0, -jnp.inf), shape=(n,))
+    return params.at[:, 0].add(offsets[lanes]), lanes.astype(jnp.int32)
+
+
+def frenet_random_params(
+    n: int,
+    *,
+    key: jax.Array,
+    config: FrenetConfig = FrenetConfig(),
+    lane_offsets=None,
+    lane_valid=None,
+) -> jnp.ndarray:
+    """`(n, 3)` samples (D, dV, tau): a valid lane option uniformly per sample, then the
+    offset from its centre, dV and tau uniform in the config's random-mode ranges.
+
+    Without `lane_offsets` / `lane_valid` (`(L,)`, from `frenet_lane_offsets`) only the
+    current lane is an option.
+    """
+    return _random_draw(n, key, config, lane_offsets, lane_valid)[0]
 
 
 def _frame(s: jnp.ndarray, d: jnp.ndarray, scene: Scene):
@@ -259,13 +453,15 @@ def _quartic(s0: jnp.ndarray, speed: jnp.ndarray, tau: jnp.ndarray, t: jnp.ndarr
 
 
 def frenet_trajectories(
-    scene: Scene, params: jnp.ndarray, config: FrenetConfig = FrenetConfig()
+    scene: Scene | Observation, params: jnp.ndarray, config: FrenetConfig = FrenetConfig()
 ) -> Trajectory:
     """Trajectories `(N, T+1)` for samples `params (N, 3)` = (D m, dV m/s, tau s).
 
-    `scene` is one unbatched Scene (vmap over scenes). See the module docstring for the
+    `scene` is one unbatched Observation or Scene (vmap over scenes); D is the lateral
+    offset from the current lane (the route centerline). See the module docstring for the
     polynomials and the Frenet -> Cartesian map.
     """
+    scene = observation_of(scene)
     params = jnp.asarray(params, jnp.float32)
     if params.ndim != 2 or params.shape[-1] != 3:
         raise ValueError(f"params: expected shape (N, 3) (D, dV, tau), got {params.shape}")
@@ -329,20 +525,27 @@ def frenet_trajectories(
     return jax.vmap(one)(params)
 
 
-def frenet_grid(scene: Scene, config: FrenetConfig = FrenetConfig()) -> Trajectory:
+def frenet_grid(scene: Scene | Observation, config: FrenetConfig = FrenetConfig()) -> Trajectory:
     """The grid's trajectories `(N, T+1)`, N = `config.grid_size`, in `frenet_grid_params`
-    order."""
-    return frenet_trajectories(scene, frenet_grid_params(config), config)
+    order, over the observation's lane options (`frenet_lane_offsets`)."""
+    obs = observation_of(scene)
+    offsets, valid = frenet_lane_offsets(obs, config)
+    return frenet_trajectories(obs, frenet_grid_params(config, offsets, valid), config)
 
 
 def frenet_random(
-    scene: Scene, n: int, *, key: jax.Array, config: FrenetConfig = FrenetConfig()
+    scene: Scene | Observation, n: int, *, key: jax.Array, config: FrenetConfig = FrenetConfig()
 ) -> Trajectory:
-    """`n` trajectories `(n, T+1)` with (D, dV, tau) uniform in the config's ranges.
+    """`n` trajectories `(n, T+1)`: per sample a valid lane option uniformly, then (offset
+    from its centre, dV, tau) uniform in the config's ranges.
 
     jit with `jax.jit(frenet_random, static_argnums=1, static_argnames="config")`.
     """
-    return frenet_trajectories(scene, frenet_random_params(n, key=key, config=config), config)
+    obs = observation_of(scene)
+    offsets, valid = frenet_lane_offsets(obs, config)
+    params = frenet_random_params(n, key=key, config=config, lane_offsets=offsets,
+                                  lane_valid=valid)
+    return frenet_trajectories(obs, params, config)
 
 
 def frenet_controls(
@@ -358,3 +561,66 @@ def frenet_controls(
     feasible version of the samples.
     """
     return invert_bicycle(traj, bicycle, inverse)
+
+
+class FrenetCandidates(NamedTuple):
+    """What `frenet_candidates` returns for N samples of one scene.
+
+    - `trajectories`: Trajectory `(N, T+1)`, the bicycle re-roll of `controls` from the
+      current ego state: what the car would drive, and what the planner costs.
+    - `controls`: `(N, T, 2)` the recovered controls (inside the bicycle's bounds).
+    - `feasible`: `(N,)` bool, the re-roll stays within `feasibility_tolerance` of the
+      polynomial sample at every step.
+    - `valid`: `(N,)` bool, the sample's lane option exists (grid samples of a missing lane
+      are copies of the current lane's: False; always True in the random mode).
+    - `lanes`: `(N,)` int32 lane option of each sample (0 current, 1 left, 2 right).
+    - `polynomial`: Trajectory `(N, T+1)`, the polynomial samples themselves.
+    """
+
+    trajectories: Trajectory
+    controls: jnp.ndarray
+    feasible: jnp.ndarray
+    valid: jnp.ndarray
+    lanes: jnp.ndarray
+    polynomial: Trajectory
+
+
+def frenet_candidates(
+    scene: Scene | Observation,
+    key: jax.Array | None,
+    n: int,
+    config: FrenetConfig = FrenetConfig(),
+    bicycle: BicycleConfig = _BICYCLE,
+    *,
+    grid: bool = False,
+) -> FrenetCandidates:
+    """Frenet candidates held to the bicycle's dynamics, as every sampler is.
+
+    Samples `n` random (or, with `grid=True`, the config's grid; `n` and `key` unused)
+    polynomial trajectories over the lane options, recovers their controls with
+    `dynamics.invert_bicycle` (`config.inverse`; the controls are clipped to the bounds)
+    and re-rolls them with `dynamics.rollout_bicycle` from the current ego state. A sample
+    beyond the bicycle's bounds (acceleration, steering) re-rolls away from its
+    polynomial: it is returned as re-rolled (that is what the car would drive) and flagged
+    `feasible = False` when it leaves `config.feasibility_tolerance` (m) at some step.
+    jit with `n`, `config`, `bicycle`, `grid` static.
+    """
+    obs = observation_of(scene)
+    offsets, lane_valid = frenet_lane_offsets(obs, config)
+    if grid:
+        params = frenet_grid_params(config, offsets, lane_valid)
+        lanes = jnp.asarray(frenet_grid_lanes(config), jnp.int32)
+        valid = lane_valid[lanes]
+    else:
+        if key is None:
+            raise ValueError("frenet_candidates: the random mode needs a key")
+        params, lanes = _random_draw(n, key, config, offsets, lane_valid)
+        valid = jnp.ones(lanes.shape, bool)
+    poly = frenet_trajectories(obs, params, config)
+    controls = invert_bicycle(poly, bicycle, config.inverse)
+    state = initial_state_from(obs.history, -1)
+    states = jnp.broadcast_to(state, (controls.shape[0], state.shape[-1]))
+    rolled = rollout_bicycle(states, controls, bicycle)
+    err = jnp.hypot(rolled.x - poly.x, rolled.y - poly.y)
+    feasible = jnp.max(err, axis=-1) <= config.feasibility_tolerance
+    return FrenetCandidates(rolled, controls, feasible, valid, lanes, poly)

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from flowplan_jax.dynamics import BicycleConfig
 from flowplan_jax.models import flow as flow_lib
 from flowplan_jax.models import vae as vae_lib
-from flowplan_jax.types import Scene
+from flowplan_jax.types import Observation, Scene, observation_of
 
 LATENT_SAMPLERS = ("flowplan", "vae", "naf", "il")
 
@@ -77,9 +77,12 @@ def _require(value: Any, name: str, sampler: str) -> Any:
 
 
 def latent_ops(
-    sampler: str, params: SamplerParams, scene: Scene, bicycle: BicycleConfig
+    sampler: str, params: SamplerParams, scene: Scene | Observation, bicycle: BicycleConfig
 ) -> LatentOps:
-    """The `LatentOps` of `sampler` for one scene (closures over params and the scene)."""
+    """The `LatentOps` of `sampler` for one scene (closures over params and the scene's
+    `Observation`: a Scene is reduced to it, labels never reach the sampler). The scene
+    context is computed once here and shared by sample, decode and log_prob."""
+    scene = observation_of(scene)
     if sampler not in LATENT_SAMPLERS:
         raise ValueError(f"latent_ops: sampler must be one of {LATENT_SAMPLERS}, got {sampler!r}")
     if params is None:
