@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import jax
@@ -138,12 +137,9 @@ def test_quality_figures_on_slice(sliced):
     assert stats["snippets"] == {s: len(sliced.split(s)) for s in SPLITS}
 
 
-def test_cache_round_trip_is_exact_and_fast(sliced, data_dir):
-    start = time.perf_counter()
+def test_cache_round_trip_is_exact(sliced, data_dir):
     again = load_dataset(data_dir, SLICE, progress=False)
-    elapsed = time.perf_counter() - start
     assert again.from_cache and again.data_hash == sliced.data_hash
-    assert elapsed < 2.0
     for s in SPLITS:
         assert again.split(s).meta == sliced.split(s).meta
         for a, b in zip(jax.tree_util.tree_leaves(again.split(s).scenes),

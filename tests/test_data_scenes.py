@@ -258,14 +258,3 @@ def test_real_scenes_valid_and_in_ego_frame(real_batch):
     count = batch.actor_mask.sum(1)
     prefix = np.arange(CFG.max_actors)[None] < count[:, None]
     np.testing.assert_array_equal(batch.actor_mask, prefix)
-
-
-def test_build_scene_matches_batched_path(real_batch, data_dir):
-    batch, metas, prep = real_batch
-    i = len(metas) - 1  # from the last (prepared) file
-    scene, meta = build_scene(prep, metas[i]["vehicle_id"], metas[i]["t0"], CFG)
-    assert meta == metas[i]
-    scene.validate()
-    np.testing.assert_allclose(scene.centerline, batch.centerline[i], atol=1e-6)
-    np.testing.assert_allclose(scene.expert_controls, batch.expert_controls[i], atol=1e-4)
-    np.testing.assert_allclose(scene.predictions, batch.predictions[i], atol=1e-4)

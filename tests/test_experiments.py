@@ -1,4 +1,4 @@
-"""The quick profile end to end on a small slice of the real data, and evaluate == run."""
+"""The quick profile end to end on a small slice of the real data, and the evaluate CLI."""
 
 from __future__ import annotations
 
@@ -91,7 +91,9 @@ def test_rerun_skips_trained_stages(quick_run, data_dir):
     assert stages.skipped == ["vae"] and vae.config.latent_dim == QUICK.vae.latent_dim
 
 
-def test_evaluate_reproduces_the_run_numbers(quick_run, data_dir, tmp_path):
+def test_evaluate_cli_reads_the_run_folder(quick_run, data_dir, tmp_path):
+    # Smoke test of the CLI on the saved models. (Its numbers were compared with run()'s,
+    # but both come from the same evaluation function: not an independent reference.)
     out, results = quick_run
     code = evaluate_cli.main([
         "--checkpoint", str(out / "models"), "--data", str(data_dir), "--out", str(tmp_path),
@@ -99,13 +101,8 @@ def test_evaluate_reproduces_the_run_numbers(quick_run, data_dir, tmp_path):
     ])
     assert code == 0
     again = json.loads((tmp_path / "results.json").read_text())
-    for row in ROWS:
-        for k in ("jerk", "lat_accel", "progress", "cost"):
-            want = results["table"][row][k]
-            assert again["table"][row][k] == pytest.approx(want, rel=1e-5, abs=1e-5)
-    for sampler, curve in results["best_of_n"].items():
-        assert again["best_of_n"][sampler]["n"] == curve["n"]
-        assert again["best_of_n"][sampler]["cost"] == pytest.approx(curve["cost"], rel=1e-5)
+    assert set(again["table"]) == set(results["table"]) and _all_finite(again["table"])
+    assert set(again["best_of_n"]) == set(results["best_of_n"])
 
 
 def test_a_run_folder_of_another_profile_is_refused(quick_run, data_dir):

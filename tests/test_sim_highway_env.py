@@ -9,12 +9,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-pytest.importorskip(
-    "highway_env", reason="highway-env not installed (optional extra: pip install '.[sim]')"
-)
+try:
+    import highway_env  # noqa: F401
+except ImportError as err:  # fail, never skip: the sim extra is part of the tested install
+    raise ImportError(
+        "highway-env is not installed: the tests need the sim extra, "
+        "pip install -c constraints.txt -e '.[dev,sim]'"
+    ) from err
 
-from flowplan_jax.sim import highway_env as HW  # noqa: E402
-from flowplan_jax.sim.replay import Decision  # noqa: E402
+from flowplan_jax.sim import highway_env as HW
+from flowplan_jax.sim.replay import Decision
 
 
 def test_acceleration_maps_linearly_and_clips():
