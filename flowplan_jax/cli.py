@@ -41,8 +41,16 @@ DEBUG_ENV = "FLOWPLAN_DEBUG"
 
 
 def warn(message: str) -> None:
-    """Print one `warning: MESSAGE` line to stderr (a skipped file, a rebuilt cache)."""
-    print(f"warning: {' '.join(message.split())}", file=sys.stderr, flush=True)
+    """Print one `warning: MESSAGE` line to stderr (a skipped file, a rebuilt cache), on a
+    line of its own above any tqdm progress bar."""
+    line = f"warning: {' '.join(message.split())}"
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        print(line, file=sys.stderr, flush=True)
+        return
+    tqdm.write(line, file=sys.stderr)
+    sys.stderr.flush()
 
 
 def add_debug_flag(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
