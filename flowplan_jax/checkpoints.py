@@ -9,9 +9,12 @@ A run folder (written by `python -m experiments.run`) holds one sub-folder per m
 
 (`RUN/NAME/` itself is the trainer's run folder: orbax checkpoints and metrics.jsonl.)
 
-`load_planner_params(RUN, example_scene)` reads whichever of them exist into a
-`samplers.learned.SamplerParams`; a sampler whose model is missing fails in `plan()` with a
-message naming the missing field.
+`load_planner_params(RUN)` reads the models of the samplers it is asked for (default
+"flowplan": the sigma-VAE and the FlowPlan flow) into a `samplers.learned.SamplerParams`,
+with no example scene: every flow model stores the observation sizes its encoder was built
+for (`models.inputs.ObservationSizes`, in `flow_config.json`), and the parameter templates
+the arrays are read into come from `jax.eval_shape`. Only the named samplers' models are
+read; one that is missing is a `ModelFileError` naming the file.
 
 Writes are atomic: the trainers write each `model/` folder into a temporary sibling and
 rename it into place (`save_model_dir`), the arrays themselves go through a temporary file
@@ -24,7 +27,7 @@ command that retrains it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -34,12 +37,15 @@ import numpy as np
 from flowplan_jax.models import flow as flow_lib
 from flowplan_jax.models import vae as vae_lib
 from flowplan_jax.models.arrays import RETRAIN_HINT, ModelFileError
+from flowplan_jax.models.flow_setup import FlowArchitecture, build_model, flow_dim, init_params
+from flowplan_jax.models.inputs import ObservationSizes
 from flowplan_jax.paths import atomic_replace_dir
 from flowplan_jax.samplers.learned import SamplerParams
-from flowplan_jax.types import Scene
+from flowplan_jax.types import Observation, Scene
 
 __all__ = [
     "MODEL_DIRS",
+    "SAMPLER_MODELS",
     "ModelFileError",
     "init_planner_params",
     "load_model",
@@ -50,6 +56,16 @@ __all__ = [
 ]
 
 MODEL_DIRS = {"vae": "vae", "flowplan": "flowplan", "naf": "naf", "il": "il"}
+# The models each sampler reads (the Frenet samplers and the fallbacks read none).
+SAMPLER_MODELS = {
+    "flowplan": ("vae", "flowplan"),
+    "vae": ("vae",),
+    "naf": ("naf",),
+    "il": ("vae", "il"),
+    "frenet_grid": (),
+    "frenet_random": (),
+    "fallback": (),
+}
 
 
 def model_dir(run_dir: str | Path, name: str) -> Path:
@@ -69,25 +85,54 @@ def saved_models(run_dir: str | Path) -> list[str]:
     ]
 
 
-def load_planner_params(run_dir: str | Path, example_scene: Scene) -> SamplerParams:
-    """Load every model saved in `run_dir`; `example_scene` (unbatched) fixes encoder shapes.
+def load_planner_params(
+    run_dir: str | Path,
+    samplers: Sequence[str] | str | Scene | Observation | None = ("flowplan",),
+    *,
+    example_scene: Scene | Observation | None = None,
+) -> SamplerParams:
+    """The trained weights of `samplers` from a run folder, for `planner.plan`.
 
-    Raises ValueError when the folder does not exist or holds no model at all.
+    Args:
+      run_dir: the run's model folder (`RUN/{vae,flowplan,naf,il}/model`).
+      samplers: sampler names (`SAMPLER_MODELS`; one name or a sequence); only their
+        models are read. None or "all": every model present. (For old call sites a Scene
+        or Observation here means `example_scene=` it and "all".)
+      example_scene: only for model folders written before the input sizes were stored
+        with the model: one unbatched scene that fixes the encoder's input shapes.
+
+    Returns:
+      `SamplerParams` with the named samplers' models (other fields None).
+
+    Raises:
+      ValueError when the folder does not exist, holds no model, or a name is unknown;
+      `ModelFileError` (a ValueError) naming the file when a needed model is missing or bad.
     """
+    if isinstance(samplers, (Scene, Observation)):
+        example_scene, samplers = samplers, None
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ValueError(f"load_planner_params: checkpoint folder {run_dir} does not exist")
     present = saved_models(run_dir)
-    if not present:
-        raise ValueError(
-            f"load_planner_params: {run_dir} holds none of {tuple(MODEL_DIRS)} "
-            "(train with `python -m experiments.run --out DIR`)"
-        )
-    kwargs = {}
-    for name in present:
-        path = model_dir(run_dir, name)
-        kwargs[name] = load_model(path, None if name == "vae" else example_scene)
-    return SamplerParams(**kwargs)
+    if samplers is None or samplers == "all":
+        if not present:
+            raise ValueError(
+                f"load_planner_params: {run_dir} holds none of {tuple(MODEL_DIRS)} "
+                "(train with `python -m experiments.run --out DIR`)"
+            )
+        names = present
+    else:
+        samplers = (samplers,) if isinstance(samplers, str) else tuple(samplers)
+        unknown = [s for s in samplers if s not in SAMPLER_MODELS]
+        if unknown:
+            raise ValueError(
+                f"load_planner_params: unknown samplers {unknown}, expected some of "
+                f"{tuple(SAMPLER_MODELS)} (or \"all\")"
+            )
+        names = [m for m in MODEL_DIRS if any(m in SAMPLER_MODELS[s] for s in samplers)]
+    return SamplerParams(**{
+        name: load_model(model_dir(run_dir, name), example_scene) for name in names
+    })
 
 
 def save_model_dir(save: Callable[[Path], Any], directory: str | Path) -> Path:
@@ -96,11 +141,14 @@ def save_model_dir(save: Callable[[Path], Any], directory: str | Path) -> Path:
     return atomic_replace_dir(save, directory)
 
 
-def load_model(directory: str | Path, example_scene: Scene | None = None) -> Any:
-    """`load_vae(directory)` (`example_scene` None) or `load_flow_model(directory,
-    example_scene)`, every failure as a `ModelFileError` naming the folder's file."""
+def load_model(directory: str | Path, example_scene: Scene | Observation | None = None) -> Any:
+    """The model in `directory`: a sigma-VAE (`vae_config.json`, `load_vae`) or a flow
+    model (`load_flow_model`; `example_scene` only for folders without stored input
+    sizes), every failure as a `ModelFileError` naming the folder's file."""
     directory = Path(directory)
-    vae = example_scene is None
+    vae = (directory / "vae_config.json").is_file() or (
+        not (directory / "flow_config.json").is_file() and directory.parent.name == "vae"
+    )
     cfg = directory / ("vae_config.json" if vae else "flow_config.json")
     who = "load_vae" if vae else "load_flow_model"
     try:
@@ -123,31 +171,38 @@ def load_model(directory: str | Path, example_scene: Scene | None = None) -> Any
 
 
 def init_planner_params(
-    example_scene: Scene,
+    example_scene: Scene | Observation | None = None,
     *,
     key: jax.Array,
     latent_dim: int = 5,
     flow_config: dict | None = None,
+    sizes: ObservationSizes | None = None,
 ) -> SamplerParams:
     """Randomly initialised weights of every sampler (for latency benchmarks and tests).
 
     A random network costs the same FLOPs as a trained one. The VAE gets identity
-    normalisation statistics; `flow_config` overrides `train.flow.FlowTrainConfig` fields.
+    normalisation statistics; `flow_config` overrides `models.flow_setup.FlowArchitecture`
+    fields (the architecture fields of the trainer's `FlowTrainConfig`). The observation
+    sizes come from `example_scene` (one unbatched Scene or Observation) or `sizes`
+    (default `ObservationSizes()`) and are stored with the flow models.
     """
-    from flowplan_jax.train.flow import FlowTrainConfig, build_model, flow_dim, init_params
-
+    if example_scene is not None:
+        sizes = ObservationSizes.of(example_scene)
+    sizes = ObservationSizes() if sizes is None else sizes
+    example = sizes.zeros()
     k_vae, k_fp, k_naf, k_il = jax.random.split(key, 4)
-    horizon = example_scene.expert_controls.shape[-2]
     norm = vae_lib.Normalizer(
         x_mean=np.zeros(2, np.float32),
         x_std=np.ones(2, np.float32),
         c_mean=np.zeros(3, np.float32),
         c_std=np.ones(3, np.float32),
     )
-    vae = vae_lib.init_vae(vae_lib.VAEConfig(latent_dim=latent_dim), norm, key=k_vae)
+    vae_cfg = vae_lib.VAEConfig(latent_dim=latent_dim, horizon=sizes.horizon_steps,
+                                history=sizes.history_steps)
+    vae = vae_lib.init_vae(vae_cfg, norm, key=k_vae)
     models = {}
     for variant, k in (("flowplan", k_fp), ("naf", k_naf), ("il", k_il)):
-        cfg = FlowTrainConfig(variant=variant, **(flow_config or {}))
-        dim = flow_dim(variant, vae, horizon)
-        models[variant] = build_model(init_params(cfg, dim, example_scene, key=k), cfg, dim)
+        arch = FlowArchitecture.from_overrides(variant, flow_config)
+        dim = flow_dim(variant, vae, sizes.horizon_steps)
+        models[variant] = build_model(init_params(arch, dim, example, key=k), arch, dim, sizes)
     return SamplerParams(vae=vae, **models)

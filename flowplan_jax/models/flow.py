@@ -60,9 +60,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flowplan_jax.models.arrays import load_tree, save_tree
+from flowplan_jax.models.arrays import ModelFileError, load_json, load_tree, save_tree
 from flowplan_jax.models.encoder import EncoderConfig, encode_scene, init_encoder
-from flowplan_jax.types import Scene
+from flowplan_jax.models.inputs import ObservationSizes
+from flowplan_jax.types import Observation, Scene
 
 Params = dict[str, Any]
 
@@ -488,6 +489,8 @@ class ConditionalFlowModel:
     - `direction`: "iaf" (trained by reverse KL, sampled forward in one parallel pass:
       "flowplan", "naf") or "maf" (trained by maximum likelihood in the data -> base
       direction and sampled through the bisection inverse: "il").
+    - `input_sizes`: the `ObservationSizes` the encoder was built for (stored with the
+      model so that `load_flow_model` needs no example scene); None when unknown.
 
     `log_prob(z, context)` is the density the model samples from in both cases.
     """
@@ -497,6 +500,7 @@ class ConditionalFlowModel:
     flow_config: FlowConfig = flax.struct.field(pytree_node=False)
     encoder_config: EncoderConfig = flax.struct.field(pytree_node=False)
     direction: str = flax.struct.field(pytree_node=False, default="iaf")
+    input_sizes: ObservationSizes | None = flax.struct.field(pytree_node=False, default=None)
 
     def context(self, scene: Scene) -> jax.Array:
         """Context `(C,)` of one unbatched scene."""
@@ -522,7 +526,8 @@ class ConditionalFlowModel:
 
 
 def save_flow_model(model: ConditionalFlowModel, directory: str | Path) -> Path:
-    """Write `model` to `directory` (`flow_arrays.npz` + `flow_config.json`)."""
+    """Write `model` to `directory` (`flow_arrays.npz` + `flow_config.json`, which records
+    the configs, the direction and the `input_sizes`)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     save_tree({"flow": model.flow_params, "encoder": model.encoder_params},
@@ -530,24 +535,64 @@ def save_flow_model(model: ConditionalFlowModel, directory: str | Path) -> Path:
     meta = {"flow_config": dataclasses.asdict(model.flow_config),
             "encoder_config": dataclasses.asdict(model.encoder_config),
             "direction": model.direction}
+    if model.input_sizes is not None:
+        meta["input_sizes"] = model.input_sizes.to_dict()
     (directory / "flow_config.json").write_text(json.dumps(meta, indent=1))
     return directory
 
 
-def load_flow_model(directory: str | Path, example_scene: Scene) -> ConditionalFlowModel:
-    """Read a model written by `save_flow_model`; `example_scene` (one unbatched scene)
-    fixes the encoder's input shapes. Raises ValueError naming a missing or bad file."""
+def flow_template(
+    flow_config: FlowConfig, encoder_config: EncoderConfig, sizes: ObservationSizes
+) -> dict[str, Any]:
+    """`{"flow": ..., "encoder": ...}` parameter shapes (`jax.ShapeDtypeStruct` leaves) of a
+    model for observations of `sizes`, by `jax.eval_shape` (nothing is initialised)."""
+    key = jax.random.key(0)
+    return {
+        "flow": jax.eval_shape(lambda k: init_flow_params(flow_config, k), key),
+        "encoder": jax.eval_shape(
+            lambda k, obs: init_encoder(encoder_config, obs, key=k), key, sizes.template()
+        ),
+    }
+
+
+def load_flow_model(
+    directory: str | Path, example_scene: Scene | Observation | None = None
+) -> ConditionalFlowModel:
+    """Read a model written by `save_flow_model`.
+
+    The encoder's input shapes come from the stored `input_sizes`; `example_scene` (one
+    unbatched scene or observation) is needed only for a folder written before they were
+    stored (without either, the package's default sizes are assumed). Raises
+    `ModelFileError` naming a missing or bad file.
+    """
     directory = Path(directory)
     cfg_path, arr_path = directory / "flow_config.json", directory / "flow_arrays.npz"
-    for p in (cfg_path, arr_path):
-        if not p.is_file():
-            raise ValueError(f"load_flow_model: missing {p}")
-    meta = json.loads(cfg_path.read_text())
-    if meta.get("direction") not in DIRECTIONS:
-        raise ValueError(f"load_flow_model: {cfg_path} has direction {meta.get('direction')!r}")
+    meta = load_json(cfg_path, "load_flow_model")
+    if not arr_path.is_file():
+        raise ModelFileError(arr_path, "load_flow_model: no such model file")
+    if not isinstance(meta, dict) or meta.get("direction") not in DIRECTIONS:
+        got = meta.get("direction") if isinstance(meta, dict) else meta
+        raise ModelFileError(
+            cfg_path, f"load_flow_model: direction {got!r} is not one of {DIRECTIONS}"
+        )
     fcfg = FlowConfig(**meta["flow_config"])
     ecfg = EncoderConfig(**meta["encoder_config"])
-    template = {"flow": init_flow_params(fcfg, jax.random.key(0)),
-                "encoder": init_encoder(ecfg, example_scene, key=jax.random.key(0))}
-    tree = load_tree(arr_path, template, "load_flow_model")
-    return ConditionalFlowModel(tree["flow"], tree["encoder"], fcfg, ecfg, meta["direction"])
+    stored = meta.get("input_sizes")
+    if stored is not None:
+        sizes = ObservationSizes.from_dict(stored)
+    elif example_scene is not None:
+        sizes = ObservationSizes.of(example_scene)
+    else:
+        sizes = ObservationSizes()
+    try:
+        tree = load_tree(arr_path, flow_template(fcfg, ecfg, sizes), "load_flow_model")
+    except ModelFileError as err:
+        if stored is not None or example_scene is not None:
+            raise
+        raise ModelFileError(
+            arr_path, f"load_flow_model: {cfg_path.name} has no input_sizes (written by an "
+            f"older version) and the default sizes {sizes.to_dict()} do not fit ({err}); pass "
+            "example_scene= or re-save the model",
+        ) from err
+    return ConditionalFlowModel(tree["flow"], tree["encoder"], fcfg, ecfg, meta["direction"],
+                                sizes)

@@ -60,7 +60,9 @@ from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bic
 from flowplan_jax.metrics import best_of_n_curve
 from flowplan_jax.models import flow as flow_lib
 from flowplan_jax.models import vae as vae_lib
-from flowplan_jax.models.encoder import EncoderConfig, init_encoder
+from flowplan_jax.models.encoder import EncoderConfig
+from flowplan_jax.models.flow_setup import build_model, flow_dim, init_params
+from flowplan_jax.models.inputs import ObservationSizes
 from flowplan_jax.paths import atomic_replace_dir, atomic_write_json
 from flowplan_jax.samplers import learned
 from flowplan_jax.train.common import (
@@ -159,30 +161,6 @@ class FlowTrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
-
-
-def flow_dim(variant: str, vae: vae_lib.VAEModel | None, horizon: int) -> int:
-    """D of the flow variable: the VAE latent size, or 2T for "naf"."""
-    if variant == "naf":
-        return 2 * horizon
-    if vae is None:
-        raise ValueError(f"variant {variant!r} needs a sigma-VAE (--vae-checkpoint)")
-    return vae.config.latent_dim
-
-
-def init_params(config: FlowTrainConfig, dim: int, scene: Scene, *, key: jax.Array) -> dict:
-    """`{"flow": ..., "encoder": ...}` for one unbatched example `scene`."""
-    k1, k2 = jax.random.split(key)
-    return {"flow": flow_lib.init_flow_params(config.flow_config(dim), k1),
-            "encoder": init_encoder(config.encoder_config(), scene, key=k2)}
-
-
-def build_model(params: dict, config: FlowTrainConfig, dim: int) -> flow_lib.ConditionalFlowModel:
-    """The `ConditionalFlowModel` of `params` (direction "maf" for "il", else "iaf")."""
-    return flow_lib.ConditionalFlowModel(
-        params["flow"], params["encoder"], config.flow_config(dim), config.encoder_config(),
-        "maf" if config.variant == "il" else "iaf",
-    )
 
 
 def _sampler_params(variant: str, model: Any, vae: Any) -> learned.SamplerParams:
@@ -341,7 +319,8 @@ def train_flow(
         meta={"trainer": "flow", "variant": config.variant, "dim": dim},
         stop_after_epoch=stop_after_epoch, desc=f"flow {config.variant}",
     )
-    model = jax.device_get(build_model(state.params, config, dim))
+    sizes = ObservationSizes.of(_first(train))  # stored with the model: loading needs no scene
+    model = jax.device_get(build_model(state.params, config, dim, sizes))
     # The whole model folder at once: an interrupted save leaves the old folder or none.
     atomic_replace_dir(lambda d: flow_lib.save_flow_model(model, d), out_dir / "model")
     atomic_write_json(out_dir / "train_config.json", config.to_dict())
