@@ -162,3 +162,19 @@ def test_stats_cli_bad_arguments_are_one_line(tmp_path, cache, capsys):
         assert len(err) == 1 and err[0].startswith("error: "), err
     with pytest.raises(ValueError, match="does not exist"):
         data_cli.main(["stats", "--data", str(tmp_path / "nowhere"), "--debug"])
+
+
+def test_closed_loop_episodes_skip_a_bad_file(folder, data_dir, capsys):
+    from experiments.closed_loop import select_episodes
+    from flowplan_jax.sim import replay
+
+    bad = folder / "USA_US101-1_3_T-1.xml"  # same map id as the good files: same split
+    bad.write_text("<commonRoad timeStepSize='0.1'><lanelet id='1'></lanelet></commonRoad>")
+    (folder / BAD).unlink()
+    skipped: list[dict] = []
+    _, metas = select_episodes(folder, "train", 2, replay.SimConfig(), skipped=skipped)
+    assert [s["file"] for s in skipped] == [bad.name] and "leftBound" in skipped[0]["error"]
+    assert metas and {m["file"] for m in metas} <= set(SMALL)
+    assert any(bad.name in line for line in _warnings(capsys.readouterr().err))
+    with pytest.raises(CommonRoadError, match=bad.name):
+        select_episodes(folder, "train", 2, replay.SimConfig(), strict=True)
