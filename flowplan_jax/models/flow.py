@@ -567,9 +567,10 @@ def load_flow_model(
     """
     directory = Path(directory)
     cfg_path, arr_path = directory / "flow_config.json", directory / "flow_arrays.npz"
+    for p in (cfg_path, arr_path):
+        if not p.is_file():
+            raise ModelFileError(p, "load_flow_model: missing model file")
     meta = load_json(cfg_path, "load_flow_model")
-    if not arr_path.is_file():
-        raise ModelFileError(arr_path, "load_flow_model: no such model file")
     if not isinstance(meta, dict) or meta.get("direction") not in DIRECTIONS:
         got = meta.get("direction") if isinstance(meta, dict) else meta
         raise ModelFileError(
