@@ -14,6 +14,22 @@ sampling noise (Jensen); ESS = 1 means q is the target exactly. Z_hat is unbiase
 biased low for small n, so KL_hat is biased low too. The functions take `(..., n)` arrays
 (any leading scene axes) and return `(...)`; `partition_diagnostics` adds the means over
 scenes. `scene_diagnostics` samples a sampler of `train.flow` on a batch of scenes.
+
+Self-reference: with q's own samples, a q that covers only part of the target's mass looks
+perfect (equal weights: ESS = 1, KL_hat = 0). So `scene_diagnostics` also estimates log Z
+from proposals that do not rely on q's coverage (`reference_diagnostics`):
+
+- "prior": m samples of the sampler's base N(0, I) (for the latent samplers the VAE prior),
+  log Z_prior = logsumexp(-C_j / T - log p0(z_j)) - log m; independent of q, but biased low
+  where the target is much narrower than the prior.
+- "mixture": the n samples of q pooled with the m prior samples, weighted against the
+  mixture density q_mix = (n q + m p0) / (n + m) (deterministic-mixture / defensive
+  importance sampling): unbiased for any q, and the prior part finds the mass q misses.
+
+and reports against log Z_ref (the mixture estimate): reverse_kl_ref = mean_q(log q + C / T)
++ log Z_ref, mass = Z_q_hat / Z_ref (the fraction of the target's mass q's own estimate
+sees; about 1 when q covers the target, 0.5 when it misses half), ess_ref = ESS * min(1,
+mass).
 """
 
 from __future__ import annotations
@@ -79,6 +95,44 @@ def partition_diagnostics(
     return out
 
 
+def mixture_log_partition(
+    cost: jnp.ndarray, log_q: jnp.ndarray, log_p0: jnp.ndarray, num_q: int,
+    temperature: float = 1.0,
+) -> jnp.ndarray:
+    """Defensive IS log Z_hat `(...)` from the pooled samples `(..., n + m)` of q (the first
+    `num_q`) and of p0 (the rest), each with its cost, log q and log p0: weights against
+    q_mix = (n q + m p0) / (n + m)."""
+    _check(cost, log_q, temperature)
+    _check(cost, log_p0, temperature)
+    total = jnp.shape(cost)[-1]
+    num_p = total - num_q
+    if num_q < 0 or num_p < 0:
+        raise ValueError(f"mixture_log_partition: num_q {num_q} not in [0, {total}]")
+    terms = []
+    if num_q:
+        terms.append(jnp.asarray(log_q, jnp.float32) + math.log(num_q / total))
+    if num_p:
+        terms.append(jnp.asarray(log_p0, jnp.float32) + math.log(num_p / total))
+    log_mix = terms[0] if len(terms) == 1 else jnp.logaddexp(*terms)
+    return log_partition(cost, log_mix, temperature)
+
+
+def reference_diagnostics(
+    cost: jnp.ndarray, log_q: jnp.ndarray, log_z_ref: jnp.ndarray, temperature: float = 1.0
+) -> dict[str, jnp.ndarray]:
+    """q's samples `(..., n)` judged against an external log Z_ref `(...)`: reverse_kl_ref,
+    mass = Z_q_hat / Z_ref and ess_ref = ESS * min(1, mass) (see the module docstring)."""
+    _check(cost, log_q, temperature)
+    cost = jnp.asarray(cost, jnp.float32)
+    mass = jnp.exp(log_partition(cost, log_q, temperature) - log_z_ref)
+    return {
+        "reverse_kl_ref": jnp.mean(jnp.asarray(log_q, jnp.float32) + cost / temperature, -1)
+        + log_z_ref,
+        "mass": mass,
+        "ess_ref": effective_sample_size(cost, log_q, temperature) * jnp.minimum(1.0, mass),
+    }
+
+
 def scene_diagnostics(
     variant: str,
     params: Any,
@@ -89,17 +143,54 @@ def scene_diagnostics(
     temperature: float = 1.0,
     bicycle: BicycleConfig = BicycleConfig(),
     cost: CostConfig = CostConfig(),
+    reference_samples: int = 0,
+    temperature_mode: str = "fixed",
 ) -> dict[str, Any]:
     """`partition_diagnostics` of a sampler (`train.flow.sample_candidates`; `params` a
     `samplers.learned.SamplerParams`) on a batch of scenes (leading axis B), n samples each;
-    the target is exp(-planner cost / temperature) over the sampler's variable z."""
-    from flowplan_jax.train.flow import sample_candidates, scene_costs
+    the target is exp(-energy) over the sampler's variable z, energy =
+    `train.flow.normalised_energy(cost, prior costs, temperature, temperature_mode)` ("fixed":
+    cost / temperature).
 
-    def one(scene: Scene, k: jax.Array) -> tuple[jnp.ndarray, jnp.ndarray]:
-        controls, log_q, _ = sample_candidates(variant, params, scene, key=k, n=n,
-                                               bicycle=bicycle)
-        return scene_costs(controls, scene, bicycle, cost)[0], log_q
+    With `reference_samples` m > 0, m samples of the sampler's base N(0, I) (the VAE prior
+    for the latent samplers), decoded the same way, give "log_z_prior", "log_z_mixture" and
+    `reference_diagnostics` against the mixture (each per scene, plus `mean_*`). The
+    normalised modes need m > 0 (their scale comes from the prior samples).
+    """
+    from flowplan_jax.models.flow import standard_normal_log_prob
+    from flowplan_jax.samplers import learned
+    from flowplan_jax.train.flow import normalised_energy, scene_costs
+
+    if temperature_mode != "fixed" and reference_samples < 2:
+        raise ValueError("scene_diagnostics: a normalised temperature_mode needs "
+                         "reference_samples >= 2")
+
+    def one(scene: Scene, k: jax.Array) -> dict[str, jnp.ndarray]:
+        ops = learned.latent_ops(variant, params, scene, bicycle)
+        k_q, k_p = jax.random.split(k)
+        z, log_q = ops.sample(k_q, n)
+        c = scene_costs(ops.decode(z), scene, bicycle, cost)[0]
+        if reference_samples <= 0:
+            return {"cost": c / temperature, "log_q": log_q}
+        z0 = jax.random.normal(k_p, (reference_samples, ops.dim), jnp.float32)
+        c0 = scene_costs(ops.decode(z0), scene, bicycle, cost)[0]
+        e = normalised_energy(c, c0, temperature, temperature_mode)
+        e0 = normalised_energy(c0, c0, temperature, temperature_mode)
+        return {"cost": e, "log_q": log_q, "cost0": e0,
+                "log_p0": standard_normal_log_prob(z0), "log_q0": ops.log_prob(z0),
+                "log_p0_q": standard_normal_log_prob(z)}
 
     keys = jax.random.split(key, scenes.actor_mask.shape[0])
-    costs, log_q = jax.jit(jax.vmap(one))(scenes, keys)
-    return partition_diagnostics(costs, log_q, temperature)
+    r = jax.jit(jax.vmap(one))(scenes, keys)
+    out = partition_diagnostics(r["cost"], r["log_q"], 1.0)
+    if reference_samples > 0:
+        pooled_cost = jnp.concatenate([r["cost"], r["cost0"]], -1)
+        pooled_q = jnp.concatenate([r["log_q"], r["log_q0"]], -1)
+        pooled_p0 = jnp.concatenate([r["log_p0_q"], r["log_p0"]], -1)
+        extra = {"log_z_prior": log_partition(r["cost0"], r["log_p0"], 1.0),
+                 "log_z_mixture": mixture_log_partition(pooled_cost, pooled_q, pooled_p0, n,
+                                                        1.0)}
+        extra.update(reference_diagnostics(r["cost"], r["log_q"], extra["log_z_mixture"], 1.0))
+        extra.update({f"mean_{k}": float(jnp.mean(v)) for k, v in list(extra.items())})
+        out.update(extra)
+    return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import jax
@@ -224,3 +225,65 @@ def test_config_rejects_vae_variant_and_bad_temperature():
 def test_boundary_penalty_hand_values():
     z = jnp.array([[0.0, 3.5, -4.0], [2.9, -2.9, 3.0]])
     np.testing.assert_allclose(TF.boundary_penalty(z, 3.0), [0.25 + 1.0, 0.0])
+
+
+# ----------------------------------------------------------------------------- temperature
+
+
+@pytest.mark.parametrize("mode", ["prior_iqr", "prior_std"])
+def test_normalised_energy_is_invariant_to_shifting_and_scaling_a_scene_cost(mode):
+    rng = np.random.default_rng(0)
+    cost = jnp.asarray(rng.gamma(2.0, 5.0, size=(3, 12)), jnp.float32)
+    prior = jnp.asarray(rng.gamma(2.0, 5.0, size=(3, 40)), jnp.float32)
+    e = TF.normalised_energy(cost, prior, 0.5, mode)
+    for a, b in ((1.0, 100.0), (7.0, -3.0), (0.05, 0.0)):  # spreads stay above the floor
+        e2 = TF.normalised_energy(a * cost + b, a * prior + b, 0.5, mode)
+        np.testing.assert_allclose(e2, e, rtol=1e-4, atol=1e-4)
+    # the centre and the scale: median 0, spread 1 / temperature over the prior itself
+    ep = np.asarray(TF.normalised_energy(prior, prior, 1.0, mode))
+    np.testing.assert_allclose(np.median(ep, -1), 0.0, atol=1e-5)
+    spread = (np.percentile(ep, 75, -1) - np.percentile(ep, 25, -1) if mode == "prior_iqr"
+              else ep.std(-1))
+    np.testing.assert_allclose(spread, 1.0, rtol=1e-4)
+    # fixed mode is cost / temperature; a constant prior hits the floor, stays finite
+    np.testing.assert_allclose(TF.normalised_energy(cost, prior, 2.0, "fixed"), cost / 2.0)
+    flat = TF.normalised_energy(cost, jnp.ones((3, 40)), 1.0, mode, min_spread=0.5)
+    np.testing.assert_allclose(flat, (cost - 1.0) / 0.5, rtol=1e-5)
+    # no gradient flows into the normaliser
+    g = jax.grad(lambda p: jnp.sum(TF.normalised_energy(cost, p, 1.0, mode)))(prior)
+    np.testing.assert_array_equal(g, 0.0)
+
+
+def test_plateau_stopper_on_hand_sequences():
+    pr = TF.plateau_reached
+    seq = [10.0, 8.0, 7.0, 6.9, 6.85, 6.84]
+    # patience 2, 1 %: after 5 values the best before the last two is 7.0 and the last two
+    # reach 6.85 (2 %: go on); after 6, 6.9 -> 6.84 is 0.9 %: plateau.
+    assert [pr(seq[:k], 2, 0.01) for k in range(1, 7)] == [False, False, False, False,
+                                                           False, True]
+    assert not pr(seq, 0, 0.01)  # patience 0: never
+    assert not pr([5.0, 4.0], 2, 0.5)  # too short
+    assert pr([5.0, 5.0, 5.1], 2, 0.0)  # no improvement at all
+    assert not pr([-5.0, -6.0, -7.0], 1, 0.1)  # negative values: relative to |best|
+    assert pr([-5.0, -6.0, -6.1], 1, 0.1)
+    assert pr([1.0, float("nan"), float("inf")], 2, 0.01)
+    assert not pr([float("nan"), 3.0], 1, 0.01)
+
+
+def test_train_flow_stops_on_a_plateau_and_logs_reverse_kl_and_ess(tmp_path):
+    from flowplan_jax.data.dataset import DatasetConfig, load_dataset
+
+    ds = load_dataset(None, DatasetConfig(synthetic_sizes=(16, 4, 4)))
+    arr = scene_arrays(ds.train)
+    vae = V.init_vae(V.VAEConfig(latent_dim=3, conv_channels=(4, 4, 4), hidden=16),
+                     V.compute_normalizer(arr["x"], arr["c"]), key=jax.random.PRNGKey(0))
+    cfg = TF.FlowTrainConfig(variant="flowplan", epochs=6, batch_size=8, eval_scenes=4,
+                             reference_samples=8, temperature_samples=4, plateau_patience=1,
+                             plateau_min_rel=100.0, **SMALL)
+    _, hist = TF.train_flow(ds, cfg, tmp_path / "run", vae=vae, resume=False)
+    assert hist["epoch"] == [1, 2]  # a 100x improvement is never reached: stop after 1 + 1
+    for k in ("val_objective", "val_reverse_kl", "val_ess", "val_reverse_kl_ref", "val_mass"):
+        assert len(hist[k]) == 2 and np.all(np.isfinite(hist[k])), k
+    assert 0 < hist["val_ess"][-1] <= 1.0 + 1e-5
+    stop = json.loads((tmp_path / "run" / "stopping.json").read_text())
+    assert stop["stopped_on_plateau"] and stop["epochs_run"] == 2

@@ -21,9 +21,15 @@ same functions the planner calls):
   "prob_density_matching_loss"); `diagnostics` estimates it. The soft boundary penalty
   keeps zN inside the region the decoder was trained on (|z| <= 3 holds 99.7 % of the VAE
   prior per coordinate); without it the target is improper wherever the decoder saturates.
-  `temperature` is in cost units (1 cost unit = 1 m of progress, see `costs.CostConfig`):
-  at temperature 1 a sample 1 m of progress worse is e times less likely; lower
-  temperatures concentrate on the cost minimum, higher ones keep more entropy.
+  `temperature_mode` says what C / temperature means (`normalised_energy`): "fixed":
+  `temperature` in cost units (1 cost unit = 1 m of progress, see `costs.CostConfig`), so
+  the cost spread of a scene (tens of units between candidates) dwarfs the entropy term (a
+  few nats) and reverse KL acts as an optimiser; "prior_iqr" / "prior_std" (default
+  "prior_iqr"): the energy is (C - median) / (temperature * spread) with the median and the
+  spread (IQR or std, floored at `min_cost_spread`) of the costs of `temperature_samples`
+  decoded N(0, I) samples of the same scene, under stop_gradient: scene-independent, and
+  invariant to shifting or scaling a scene's cost; at temperature 1 a plan one prior-IQR
+  worse is e times less likely.
 - "naf": the same with the flow directly over the 2T = 40 control dimensions, decoded by
   the tanh squash into the control bounds (`learned.controls_from_unbounded`); the boundary
   penalty keeps the flow off tanh saturation (where the cost is flat and the target
@@ -34,8 +40,14 @@ same functions the planner calls):
 - "vae": decoded N(0, I) samples; nothing to train.
 
 Logs per epoch (train_* from the steps, val_* on up to `eval_scenes` val scenes with
-`eval_samples` samples each): loss, mean sample cost, best-of-L cost, entropy estimate
-(-mean log q), boundary penalty (and nll for "il"). A step with a NaN / inf loss or gradient
+`eval_samples` samples each, fixed noise): loss, mean sample cost, best-of-L cost, entropy
+estimate (-mean log q), boundary penalty (and nll for "il"); for the reverse-KL variants
+also val_objective (the loss on val), val_reverse_kl, val_ess (self-normalised, from the
+flow's samples), val_reverse_kl_ref, val_mass (against a log Z of the val scenes estimated
+once before training from `reference_samples` N(0, I) samples, independent of the flow;
+see `diagnostics`). Training stops at `epochs`, or earlier on a plateau
+(`plateau_patience` > 0, `plateau_reached` on val_objective for the reverse-KL variants,
+val_nll for "il"). A step with a NaN / inf loss or gradient
 is skipped and counted; more than 1 % of steps fails the run with the step index
 (`train.common`). Orbax checkpoints every epoch, `--no-resume` to start over; the
 final model is saved to `OUT/model` (`models.flow.save_flow_model`).
@@ -88,6 +100,8 @@ __all__ = [
     "init_params",
     "load_vae_checkpoint",
     "main",
+    "normalised_energy",
+    "plateau_reached",
     "reverse_kl_objective",
     "sample_candidates",
     "scene_costs",
@@ -97,6 +111,7 @@ __all__ = [
 VARIANTS = ("flowplan", "naf", "vae", "il")
 TRAINABLE = ("flowplan", "naf", "il")
 BEST_OF_NS = (1, 4, 16, 64, 256)
+TEMPERATURE_MODES = ("fixed", "prior_iqr", "prior_std")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,9 +121,14 @@ class FlowTrainConfig:
     Flow (`models.flow.FlowConfig`): `num_layers`, `hidden` x `num_hidden_layers` (paper 3 x
     256 ELU), `num_components` K, `context_dim` C. Encoder (`models.encoder.EncoderConfig`):
     `encoder_hidden`, `actor_hidden`. Objective: `num_samples` L per scene, `temperature`
-    (cost units), `boundary` and `boundary_weight` (soft penalty, see the module docstring).
-    Optimisation: `epochs`, `batch_size` (scenes), AdamW `learning_rate`, `weight_decay`,
-    `warmup_epochs`, `end_lr_factor`, `clip_norm`. Validation: `eval_scenes`, `eval_samples`.
+    and `temperature_mode` with `temperature_samples`, `min_cost_spread` (see
+    `normalised_energy`), `boundary` and `boundary_weight` (soft penalty, see the module
+    docstring). Optimisation: `epochs` (the most), `batch_size` (scenes), AdamW
+    `learning_rate`, `weight_decay`, `warmup_epochs`, `end_lr_factor`, `clip_norm`; stop on
+    a plateau of the val objective (`plateau_patience` epochs without a relative
+    improvement of `plateau_min_rel`; 0 = run all `epochs`). Validation: `eval_scenes`,
+    `eval_samples`, `reference_samples` (prior samples per val scene for the reference
+    log Z; 0 = none).
     """
 
     variant: str = "flowplan"
@@ -121,6 +141,9 @@ class FlowTrainConfig:
     actor_hidden: int = 64
     num_samples: int = 16
     temperature: float = 1.0
+    temperature_mode: str = "prior_iqr"
+    temperature_samples: int = 16
+    min_cost_spread: float = 0.1
     boundary: float = 3.0
     boundary_weight: float = 10.0
     epochs: int = 10
@@ -135,6 +158,9 @@ class FlowTrainConfig:
     progress: bool = True
     eval_scenes: int = 256
     eval_samples: int = 64
+    reference_samples: int = 256
+    plateau_patience: int = 0
+    plateau_min_rel: float = 0.01
     bicycle: BicycleConfig = BicycleConfig()
     cost: CostConfig = CostConfig()
 
@@ -148,6 +174,14 @@ class FlowTrainConfig:
             raise ValueError(f"FlowTrainConfig.temperature: must be > 0, got {self.temperature}")
         if self.num_samples < 1 or self.eval_samples < 1:
             raise ValueError("FlowTrainConfig.num_samples and eval_samples must be >= 1")
+        if self.temperature_mode not in TEMPERATURE_MODES:
+            raise ValueError(f"FlowTrainConfig.temperature_mode: must be one of "
+                             f"{TEMPERATURE_MODES}, got {self.temperature_mode!r}")
+        if self.temperature_mode != "fixed" and self.temperature_samples < 2:
+            raise ValueError("FlowTrainConfig.temperature_samples must be >= 2 for a "
+                             "normalised temperature_mode")
+        if self.plateau_patience < 0 or self.reference_samples < 0:
+            raise ValueError("FlowTrainConfig.plateau_patience, reference_samples must be >= 0")
 
     def encoder_config(self) -> EncoderConfig:
         return EncoderConfig(context_dim=self.context_dim, hidden=self.encoder_hidden,
@@ -200,16 +234,75 @@ def boundary_penalty(z: jnp.ndarray, boundary: float) -> jnp.ndarray:
     return jnp.sum(jax.nn.relu(jnp.abs(z) - boundary) ** 2, axis=-1)
 
 
+def normalised_energy(
+    cost: jnp.ndarray, prior_cost: jnp.ndarray, temperature: float, mode: str = "fixed",
+    min_spread: float = 0.1,
+) -> jnp.ndarray:
+    """The energy E of the reverse-KL target exp(-E) for costs `(..., n)` of one scene.
+
+    "fixed": cost / temperature. "prior_iqr" / "prior_std": (cost - median(prior_cost)) /
+    (temperature * max(spread(prior_cost), min_spread)) with the IQR (p75 - p25) or the std
+    of the scene's prior sample costs `(..., m)` (the same leading shape), both under
+    stop_gradient: shifting or scaling the scene's cost (cost and prior_cost together)
+    leaves E unchanged (while the spread is above `min_spread`).
+    """
+    cost = jnp.asarray(cost, jnp.float32)
+    if mode == "fixed":
+        return cost / temperature
+    if mode not in TEMPERATURE_MODES:
+        raise ValueError(f"normalised_energy: mode must be one of {TEMPERATURE_MODES}, got "
+                         f"{mode!r}")
+    ref = jax.lax.stop_gradient(jnp.asarray(prior_cost, jnp.float32))
+    centre = jnp.median(ref, axis=-1, keepdims=True)
+    if mode == "prior_iqr":
+        q75, q25 = jnp.percentile(ref, jnp.array([75.0, 25.0]), axis=-1, keepdims=True)
+        spread = q75 - q25
+    else:
+        spread = jnp.std(ref, axis=-1, keepdims=True)
+    return (cost - centre) / (temperature * jnp.maximum(spread, min_spread))
+
+
+def plateau_reached(values: list[float] | np.ndarray, patience: int,
+                    min_rel: float) -> bool:
+    """True when the last `patience` values (lower is better) improve on the best value
+    before them by at most `min_rel` * |that best| (a relative plateau). Needs more than
+    `patience` values; `patience` 0 never stops. Non-finite values count as no
+    improvement."""
+    v = np.asarray(values, np.float64)
+    if patience <= 0 or v.size <= patience:
+        return False
+    v = np.where(np.isfinite(v), v, np.inf)
+    before, recent = v[:-patience].min(), v[-patience:].min()
+    if not np.isfinite(before):
+        return not np.isfinite(recent)
+    return bool(before - recent <= min_rel * max(abs(before), 1e-12))
+
+
 def reverse_kl_objective(
     cost: jnp.ndarray, log_q: jnp.ndarray, z: jnp.ndarray, *, temperature: float,
-    boundary: float, boundary_weight: float,
+    boundary: float, boundary_weight: float, energy: jnp.ndarray | None = None,
 ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
     """The per-batch reverse-KL loss from L samples `z` `(L, D)` with costs `(L,)` and
-    log-densities `(L,)`: mean(cost / temperature + log q + w * penalty); plus metrics."""
+    log-densities `(L,)`: mean(energy + log q + w * penalty) with energy = cost /
+    temperature unless given (`normalised_energy`); plus metrics."""
     pen = boundary_penalty(z, boundary)
-    loss = jnp.mean(cost / temperature + log_q + boundary_weight * pen)
+    e = cost / temperature if energy is None else energy
+    loss = jnp.mean(e + log_q + boundary_weight * pen)
     return loss, {"mean_cost": jnp.mean(cost), "best_cost": jnp.min(cost),
-                  "entropy": -jnp.mean(log_q), "boundary": jnp.mean(pen)}
+                  "mean_energy": jnp.mean(e), "entropy": -jnp.mean(log_q),
+                  "boundary": jnp.mean(pen)}
+
+
+def _scene_energy(ops, scene: Scene, cost: jnp.ndarray, key: jax.Array,
+                  config: FlowTrainConfig) -> jnp.ndarray:
+    """`normalised_energy` of one scene's costs, the prior costs from
+    `config.temperature_samples` decoded N(0, I) samples (drawn with `key`)."""
+    if config.temperature_mode == "fixed":
+        return cost / config.temperature
+    z0 = jax.random.normal(key, (config.temperature_samples, ops.dim), jnp.float32)
+    c0, _ = scene_costs(ops.decode(z0), scene, config.bicycle, config.cost)
+    return normalised_energy(cost, c0, config.temperature, config.temperature_mode,
+                             config.min_cost_spread)
 
 
 def flow_loss(
@@ -235,11 +328,13 @@ def flow_loss(
 
     def one(scene: Scene, k: jax.Array) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
         ops = learned.latent_ops(config.variant, sp, scene, config.bicycle)
-        z, log_q = ops.sample(k, config.num_samples)
+        k_q, k_e = (k, k) if config.temperature_mode == "fixed" else jax.random.split(k)
+        z, log_q = ops.sample(k_q, config.num_samples)
         cost, _ = scene_costs(ops.decode(z), scene, config.bicycle, config.cost)
+        energy = _scene_energy(ops, scene, cost, k_e, config)
         return reverse_kl_objective(cost, log_q, z, temperature=config.temperature,
                                     boundary=config.boundary,
-                                    boundary_weight=config.boundary_weight)
+                                    boundary_weight=config.boundary_weight, energy=energy)
 
     losses, metrics = jax.vmap(one)(scenes, keys)
     return jnp.mean(losses), jax.tree.map(jnp.mean, metrics)
@@ -305,47 +400,120 @@ def train_flow(
 
     step = make_train_step(loss_fn, optimizer, mesh)
     state = create_train_state(params0, optimizer, key=key_state)
-    eval_step = jax.jit(lambda p, s, k: _eval_batch(p, s, k, config, dim, vae))
+    n_val = int(val.actor_mask.shape[0])
+    eval_data = {
+        "scene": val,
+        "key": np.asarray(jax.vmap(lambda i: jax.random.fold_in(
+            jax.random.PRNGKey(config.seed + 1), i))(jnp.arange(n_val))),
+    }
+    if config.variant != "il" and config.reference_samples > 0:
+        ref_fn = jax.jit(lambda b: _reference_log_z(b, config, dim, vae))
+        eval_data["log_z_ref"] = batched_apply(ref_fn, eval_data, 64, mesh)
+    eval_step = jax.jit(lambda p, b: _eval_batch(p, b, config, dim, vae))
 
     def eval_fn(st, epoch):
-        key = jax.random.fold_in(jax.random.PRNGKey(config.seed + 1), 0)
-        out = batched_apply(lambda b: eval_step(st.params, b, key), val, 64, mesh)
+        out = batched_apply(lambda b: eval_step(st.params, b), eval_data, 64, mesh)
         return {k: float(np.mean(v)) for k, v in out.items()}
 
     loop = LoopConfig(epochs=config.epochs, batch_size=config.batch_size, seed=config.seed,
                       keep_checkpoints=config.keep_checkpoints, progress=config.progress)
-    state, history = fit(
-        state, step, train, loop, out_dir, mesh=mesh, eval_fn=eval_fn, resume=resume,
-        meta={"trainer": "flow", "variant": config.variant, "dim": dim},
-        stop_after_epoch=stop_after_epoch, desc=f"flow {config.variant}",
-    )
+    meta = {"trainer": "flow", "variant": config.variant, "dim": dim}
+    desc = f"flow {config.variant}"
+    last = config.epochs if stop_after_epoch is None else min(config.epochs, stop_after_epoch)
+    monitor = "val_nll" if config.variant == "il" else "val_objective"
+    plateau = False
+    if config.plateau_patience <= 0:
+        state, history = fit(state, step, train, loop, out_dir, mesh=mesh, eval_fn=eval_fn,
+                             resume=resume, meta=meta, stop_after_epoch=last, desc=desc)
+    else:  # one epoch per call (resumed from its checkpoint) until `last` or a plateau
+        done, res = 0, resume
+        while True:
+            state, history = fit(state, step, train, loop, out_dir, mesh=mesh,
+                                 eval_fn=eval_fn, resume=res, meta=meta,
+                                 stop_after_epoch=min(last, done + 1), desc=desc)
+            res = True
+            now = len(history.get("epoch", []))
+            plateau = plateau_reached(history.get(monitor, []), config.plateau_patience,
+                                      config.plateau_min_rel)
+            if plateau or now >= last or now <= done:
+                break
+            done = now
     sizes = ObservationSizes.of(_first(train))  # stored with the model: loading needs no scene
     model = jax.device_get(build_model(state.params, config, dim, sizes))
     # The whole model folder at once: an interrupted save leaves the old folder or none.
     atomic_replace_dir(lambda d: flow_lib.save_flow_model(model, d), out_dir / "model")
     atomic_write_json(out_dir / "train_config.json", config.to_dict())
+    atomic_write_json(out_dir / "stopping.json", {
+        "epochs_run": len(history.get("epoch", [])), "max_epochs": config.epochs,
+        "monitor": monitor, "stopped_on_plateau": bool(plateau),
+        "plateau_patience": config.plateau_patience, "plateau_min_rel": config.plateau_min_rel})
     return model, history
 
 
-def _eval_batch(params, scenes, key, config, dim, vae):
-    """Per-scene validation metrics with `eval_samples` samples: mean / best cost,
-    entropy (and nll of the expert latent for "il")."""
+def _val_energy(ops, scene: Scene, cost: jnp.ndarray, z: jnp.ndarray, key: jax.Array,
+                config: FlowTrainConfig) -> jnp.ndarray:
+    """Energy of the full target at validation: `_scene_energy` with the scene's fixed
+    normalisation key, plus the boundary penalty."""
+    e = _scene_energy(ops, scene, cost, jax.random.fold_in(key, 1), config)
+    return e + config.boundary_weight * boundary_penalty(z, config.boundary)
+
+
+def _reference_log_z(batch: dict, config: FlowTrainConfig, dim: int, vae) -> jnp.ndarray:
+    """Per val scene log Z of the target from `reference_samples` samples of the flow
+    variable's N(0, I) (independent of the flow), `diagnostics.log_partition`."""
+    from flowplan_jax.diagnostics import log_partition
+
+    def one(scene, key):
+        if config.variant == "naf":  # N(0, I) over the 2T unbounded controls
+            def decode(z):
+                return learned.controls_from_unbounded(z, config.bicycle)
+        else:  # the VAE prior
+            decode = learned.latent_ops("vae", learned.SamplerParams(vae=vae), scene,
+                                        config.bicycle).decode
+        ops = learned.LatentOps(dim, None, decode, flow_lib.standard_normal_log_prob)
+        z0 = jax.random.normal(jax.random.fold_in(key, 2), (config.reference_samples, dim))
+        c0, _ = scene_costs(ops.decode(z0), scene, config.bicycle, config.cost)
+        e0 = _val_energy(ops, scene, c0, z0, key, config)
+        return log_partition(e0, flow_lib.standard_normal_log_prob(z0), 1.0)
+
+    return jax.vmap(one)(batch["scene"], batch["key"])
+
+
+def _eval_batch(params, batch, config, dim, vae):
+    """Per-scene validation metrics with `eval_samples` samples (the scene's fixed key):
+    mean / best cost, entropy, and for the reverse-KL variants objective, reverse_kl, ess
+    (+ reverse_kl_ref, mass against `log_z_ref`); nll of the expert latent for "il"."""
+    from flowplan_jax.diagnostics import (
+        effective_sample_size,
+        reference_diagnostics,
+        reverse_kl,
+    )
+
     model = build_model(params, config, dim)
     sp = _sampler_params(config.variant, model, vae)
-    keys = jax.random.split(key, scenes.actor_mask.shape[0])
+    log_z_ref = batch.get("log_z_ref")
 
-    def one(scene, k):
-        controls, log_q, _ = sample_candidates(config.variant, sp, scene, key=k,
-                                               n=config.eval_samples, bicycle=config.bicycle)
-        cost, _ = scene_costs(controls, scene, config.bicycle, config.cost)
+    def one(scene, k, lz):
+        ops = learned.latent_ops(config.variant, sp, scene, config.bicycle)
+        z, log_q = ops.sample(k, config.eval_samples)
+        cost, _ = scene_costs(ops.decode(z), scene, config.bicycle, config.cost)
         out = {"mean_cost": jnp.mean(cost), "best_cost": jnp.min(cost),
                "entropy": -jnp.mean(log_q)}
         if config.variant == "il":
             z_exp, _ = vae_lib.encode(vae, scene.expert_controls, vae_lib.vae_context(scene))
             out["nll"] = -model.log_prob(z_exp, model.context(scene))
+            return out
+        e = _val_energy(ops, scene, cost, z, k, config)
+        out.update(objective=jnp.mean(e + log_q), reverse_kl=reverse_kl(e, log_q, 1.0),
+                   ess=effective_sample_size(e, log_q, 1.0))
+        if lz is not None:
+            ref = reference_diagnostics(e, log_q, lz, 1.0)
+            out.update(reverse_kl_ref=ref["reverse_kl_ref"], mass=ref["mass"])
         return out
 
-    return jax.vmap(one)(scenes, keys)
+    if log_z_ref is None:
+        return jax.vmap(lambda s, k: one(s, k, None))(batch["scene"], batch["key"])
+    return jax.vmap(one)(batch["scene"], batch["key"], log_z_ref)
 
 
 # ----------------------------------------------------------------------------- evaluation

@@ -1,0 +1,137 @@
+"""Tests of flowplan_jax/coverage.py against independent references."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from flowplan_jax import coverage as cv
+
+
+def _spearman_loop(a, b) -> float:
+    """Reference: Pearson of ranks computed by counting (ties: average rank)."""
+    def ranks(v):
+        v = list(v)
+        return [sum(1 for w in v if w < x) + (sum(1 for w in v if w == x) + 1) / 2 for x in v]
+
+    ra, rb = np.array(ranks(a)), np.array(ranks(b))
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    return float((ra * rb).sum() / math.sqrt((ra**2).sum() * (rb**2).sum()))
+
+
+def test_rankdata_and_spearman_match_loop_reference():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(5, 30))
+    b = a + rng.normal(size=(5, 30))
+    b[0, :10] = 1.0  # ties
+    a[1, ::3] = a[1, 0]
+    np.testing.assert_allclose(cv.rankdata([3.0, 1.0, 3.0, 2.0]), [3.5, 1.0, 3.5, 2.0])
+    rho = cv.spearman(a, b)
+    ref = [_spearman_loop(x, y) for x, y in zip(a, b, strict=True)]
+    np.testing.assert_allclose(rho, ref, rtol=1e-10)
+    # monotone transforms do not change it; reversal flips it
+    np.testing.assert_allclose(cv.spearman(np.exp(a), b ** 3), rho, rtol=1e-10)
+    np.testing.assert_allclose(cv.spearman(a, a), 1.0)
+    np.testing.assert_allclose(cv.spearman(a, -a), -1.0)
+    assert np.isnan(cv.spearman(np.ones(5), np.arange(5.0)))
+
+
+def test_calibration_slope_recovers_a_known_slope_per_scene_offsets():
+    rng = np.random.default_rng(1)
+    e = rng.normal(size=(6, 50))
+    log_q = 0.7 * (-e) + rng.normal(size=(6, 1)) * 10  # any per-scene constant
+    assert cv.calibration_slope(log_q, -e) == pytest.approx(0.7, abs=1e-9)
+    assert cv.calibration_slope(-e, -e) == pytest.approx(1.0)
+
+
+def test_binned_percentiles_match_np_percentile_on_hand_data():
+    speed = np.array([0.5, 2.9, 3.0, 7.9, 8.0, 14.0, 15.0, 30.0, 10.0])
+    vals = np.arange(9.0)[:, None] + np.array([[0.0, 0.5]])  # 2 samples per scene
+    out = cv.binned_percentiles(vals, speed)
+    assert out["count"] == [2, 2, 3, 2]
+    groups = [[0, 1], [2, 3], [4, 5, 8], [6, 7]]
+    for i, g in enumerate(groups):
+        v = vals[g].reshape(-1)
+        assert out["p50"][i] == pytest.approx(np.percentile(v, 50))
+        assert out["p90"][i] == pytest.approx(np.percentile(v, 90))
+    empty = cv.binned_percentiles(np.ones(2), np.array([1.0, 2.0]))
+    assert empty["p90"][1:] == [None, None, None]
+
+
+def test_endpoint_and_spread_stats_hand_values():
+    speed = np.array([5.0, 20.0])
+    y = np.array([[-1.0, 1.0, 3.0], [0.0, 0.0, 0.0]])
+    st = cv.endpoint_stats(y, -y, speed)
+    assert st["abs_y_T_p90"][1] == pytest.approx(np.percentile([1, 1, 3], 90))
+    assert st["abs_heading_T_p50"][1] == pytest.approx(1.0)
+    xy = np.stack([np.zeros_like(y), y], -1)
+    sp = cv.spread_stats(xy, speed)
+    pairs = [abs(a - b) for a, b in itertools.permutations([-1.0, 1.0, 3.0], 2)]
+    assert sp["endpoint_spread"][1] == pytest.approx(np.mean(pairs))
+    assert sp["lateral_spread"][1] == pytest.approx(np.std([-1.0, 1.0, 3.0]))
+    assert sp["endpoint_spread"][3] == 0.0 and sp["endpoint_spread"][0] is None
+
+
+def test_coverage_target_rule():
+    expert = {"abs_y_T_p90": [0.1, 1.0, 1.0, 1.0]}
+    assert cv.coverage_target(expert, {"abs_y_T_p90": [5.0, 0.8, 1.2, 1.25]})["met"]
+    assert not cv.coverage_target(expert, {"abs_y_T_p90": [0.1, 0.7, 1.0, 1.0]})["met"]
+    assert not cv.coverage_target(expert, {"abs_y_T_p90": [0.1, 1.0, None, 1.0]})["met"]
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    from flowplan_jax.data.dataset import DatasetConfig, load_dataset
+    from flowplan_jax.models import vae as V
+    from flowplan_jax.train.vae import scene_arrays
+
+    ds = load_dataset(None, DatasetConfig(synthetic_sizes=(16, 8, 8)))
+    arr = scene_arrays(ds.train)
+    norm = V.compute_normalizer(arr["x"], arr["c"])
+    cfg = V.VAEConfig(latent_dim=3, conv_channels=(4, 4, 4), hidden=16)
+    vae = V.init_vae(cfg, norm, key=jax.random.PRNGKey(0))
+    return vae, jax.tree.map(np.asarray, ds.val.scenes)
+
+
+def test_coverage_report_shape_and_json(tiny):
+    vae, scenes = tiny
+    lc = np.zeros(scenes.actor_mask.shape[0], bool)
+    lc[:2] = True
+    out = cv.coverage_report(vae, scenes, lane_change=lc, num_samples=4,
+                             key=jax.random.PRNGKey(0))
+    json.dumps(out, allow_nan=False)
+    assert out["speed_bins"] == [[0.0, 3.0], [3.0, 8.0], [8.0, 15.0], [15.0, None]]
+    for k in ("abs_y_T_p50", "abs_y_T_p90", "abs_heading_T_p50", "abs_heading_T_p90"):
+        assert len(out["expert"][k]) == 4 and len(out["vae"][k]) == 4
+    assert len(out["vae"]["endpoint_spread"]) == 4
+    assert len(out["vae_model"]["kl_per_dim"]) == 3
+    assert out["vae_model"]["lane_change_count"] == 2
+    # expert percentiles are those of the data
+    speed = scenes.history.speed[:, -1]
+    ref = cv.binned_percentiles(np.abs(scenes.expert.y[:, -1]), speed)
+    assert out["expert"]["abs_y_T_p90"] == ref["p90"]
+
+
+def test_density_cost_prior_density_against_direct_computation(tiny):
+    from flowplan_jax.models.flow import standard_normal_log_prob
+    from flowplan_jax.samplers.learned import SamplerParams
+
+    vae, scenes = tiny
+    sub = jax.tree.map(lambda a: a[:3], scenes)
+    out = cv.density_cost(SamplerParams(vae=vae), sub, key=jax.random.PRNGKey(1),
+                          densities=("vae",), num_prior=8, num_frenet=4, cem_iterations=3,
+                          cem_samples=8, cem_elites=2, chunk=2)
+    json.dumps(out)
+    assert out["proposal"]["num_scenes"] == 3
+    assert -1.0 <= out["vae"]["spearman"] <= 1.0
+    assert len(out["vae"]["cem_mean_cost"]) == 4
+    assert np.isfinite(out["vae"]["slope"])
+    # CEM on N(0, I) climbs the density (iteration 1 still samples the initial N(0, I))
+    dens = out["vae"]["cem_log_density"]
+    assert dens[-1] > dens[0] + 0.5
+    assert float(standard_normal_log_prob(np.zeros((1, 3)))[0]) >= dens[-1]
