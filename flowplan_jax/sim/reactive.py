@@ -11,7 +11,9 @@ by arc length, `actor_paths`), at an arc length sigma_i(k). Per 0.1 s step:
   `lookahead_time` * v_i).
 - **the log first**: while vehicle i is on its log, only a *constraining* leader counts:
   one whose simulated gap is smaller than its logged gap (the same pair at the same time in
-  the log, +inf where j was not ahead in i's corridor in the log) by more than `gap_slack`.
+  the log, +inf where j was not ahead in i's corridor in the log) by more than `gap_slack`
+  (1 m; the logged corridor is `lateral_slack` = 0.5 m wider, so that a car at the corridor's
+  edge does not flip in and out on centimetres of replay error).
   Without one, i replays its log exactly (position, heading and speed of the log column):
   a logged driver already reacted to the logged traffic, so the log is the best model of
   its behaviour while nothing differs. In particular, with the ego far away (or driving as
@@ -63,6 +65,7 @@ class IDMConfig:
     lookahead_min: float = 30.0
     lookahead_time: float = 4.0
     gap_slack: float = 1.0
+    lateral_slack: float = 0.5
 
 
 def actor_paths(
@@ -136,14 +139,14 @@ def idm_acceleration(
     return jnp.clip(a, -c.max_brake, c.max_accel)
 
 
-def _pair_gaps(points, sizes, present, paths, path_mask, sigma, own_size, ahead_ok, config):
+def _pair_gaps(points, sizes, present, paths, path_mask, sigma, own_size, ahead_ok, margin):
     """Bumper gaps `(M, J)` of J objects on each of the M paths (+inf where not a leader)."""
     s, d = jax.vmap(lambda pth: project_to_centerline(points, pth, path_mask))(paths)
     half_w = 0.5 * (own_size[:, None, 1] + sizes[None, :, 1])
     gap = s - sigma[:, None] - 0.5 * (own_size[:, None, 0] + sizes[None, :, 0])
     lead = (
         present[None, :] & ahead_ok & (s > sigma[:, None])
-        & (jnp.abs(d) < half_w + config.corridor_margin)
+        & (jnp.abs(d) < half_w + margin)
     )
     return jnp.where(lead, gap, jnp.inf)
 
@@ -156,6 +159,7 @@ def reactive_step(
     ego_logged: jnp.ndarray,
     config: IDMConfig,
     dt: float,
+    ego_present: jnp.ndarray = True,
 ) -> dict[str, Any]:
     """Advance the vehicles from column `col` to `col + 1` (one episode, unbatched).
 
@@ -165,7 +169,8 @@ def reactive_step(
         overwritten column by column with the simulation).
       ep: the Episode (logged arrays, paths, sizes, `actor_vmax`).
       col: int column of the current time; ego_now: the simulated ego state `(6,)` now;
-        ego_logged: the logged ego state `(>=4,)` at the same time.
+        ego_logged: the logged ego state `(>=4,)` at the same time; ego_present: False
+        past the episode's end (the frozen ego is then no leader).
 
     Returns:
       The updated state (buffers written at column `col + 1`).
@@ -183,17 +188,19 @@ def reactive_step(
     sizes = jnp.concatenate([ep.actor_size, ep.ego_size[None]], 0)
     sim_pts = jnp.concatenate([xyh_now[:, :2], ego_now[None, :2]], 0)
     sim_v = jnp.concatenate([v, jnp.maximum(ego_now[3:4], 0.0)], 0)
-    sim_present = jnp.concatenate([present_now, jnp.ones((1,), bool)], 0)
+    ego_on = jnp.reshape(jnp.asarray(ego_present, bool), (1,))
+    sim_present = jnp.concatenate([present_now, ego_on], 0)
     log_pts = jnp.concatenate([take(ep.actor_xyh)[:, :2], ego_logged[None, :2]], 0)
-    log_present = jnp.concatenate([take(ep.actor_present), jnp.ones((1,), bool)], 0)
+    log_present = jnp.concatenate([take(ep.actor_present), ego_on], 0)
     not_self = ~jnp.eye(m, m + 1, dtype=bool)
     follower = present_now[:, None] & not_self
 
     gap = _pair_gaps(sim_pts, sizes, sim_present, paths, qmask, sigma, ep.actor_size,
-                     follower, config)
+                     follower, config.corridor_margin)
     log_follower = take(ep.actor_present)[:, None] & not_self
     log_gap = _pair_gaps(log_pts, sizes, log_present, paths, qmask, take(ep.actor_path_s),
-                         ep.actor_size, log_follower, config)
+                         ep.actor_size, log_follower,
+                         config.corridor_margin + config.lateral_slack)
     lookahead = jnp.maximum(config.lookahead_min, config.lookahead_time * v)
     near = gap < lookahead[:, None]
     constraining = near & (~on_log[:, None] | (gap < log_gap - config.gap_slack))

@@ -741,7 +741,7 @@ def simulate(episode: Episode, plan_fn: PlanFn, *, key: jax.Array, config: SimCo
         if agents is not None:
             agents = reactive_agents.reactive_step(
                 agents, episode, YAW_STEPS - 1 + step, current, episode.expert_states[step],
-                config.idm, config.scene.dt,
+                config.idm, config.scene.dt, ego_present=valid,
             )
         # Planned path (and candidates) back to the episode frame.
         plan_traj = rollout_bicycle(current, jnp.asarray(dec.controls, jnp.float32), bic)
