@@ -222,6 +222,19 @@ def run(
             old.unlink()
     results = evaluate_models(params, test, profile, meta=dataset.test.meta,
                               sections_dir=sections)
+    # issue 12: sample coverage per speed bin and density vs cost (flowplan_jax.coverage)
+    from experiments.evaluation import select_scenes
+    from flowplan_jax.coverage import results_sections
+
+    cov_scenes, cov_meta, _ = select_scenes(test, dataset.test.meta, profile.eval_scenes,
+                                            profile.seed)
+    results.update(results_sections(
+        params, cov_scenes, cov_meta, key=jax.random.PRNGKey(profile.seed + 12),
+        num_samples=profile.table_samples, density_scenes=min(64, profile.eval_scenes),
+        temperature=profile.flowplan.temperature,
+        temperature_mode=profile.flowplan.temperature_mode,
+        cem_iterations=profile.cem_density_iterations, cem_samples=profile.cem_samples,
+        cem_elites=profile.cem_elites))
     stages.timing["evaluate"] = round(time.perf_counter() - eval_start, 1)
     results["latent_sweep"] = sweep
     results["vae"] = _vae_summary(model_dir(models, "vae").parent)

@@ -46,6 +46,7 @@ __all__ = [
     "density_cost",
     "endpoint_stats",
     "rankdata",
+    "results_sections",
     "sampler_rollouts",
     "spearman",
     "spread_stats",
@@ -381,6 +382,48 @@ def density_cost(
             "cem_log_density": res[f"cem_dens_{name}"].mean(0).astype(float).tolist(),
         }
     return result
+
+
+def results_sections(
+    params: Any,
+    scenes: Scene,
+    meta: list[dict] | None = None,
+    *,
+    key: jax.Array,
+    num_samples: int = 64,
+    density_scenes: int = 64,
+    temperature: float = 1.0,
+    temperature_mode: str = "prior_iqr",
+    frenet: bool = True,
+    **density_kwargs: Any,
+) -> dict[str, Any]:
+    """{"coverage": `coverage_report`, "density_cost": `density_cost`} for `results.json`
+    on `scenes` (batched; `meta` their dicts, for the lane-change flags). `params`: a
+    `samplers.learned.SamplerParams` with at least the VAE; the flows in the VAE latent
+    ("flowplan", "il") that are set get coverage rows and densities; NAF (a density over
+    controls, not the latent) only coverage. density_cost runs on the first
+    `density_scenes` scenes (skipped, None, when no latent flow is set), with
+    `density_kwargs` passed on (cem_iterations, cem_samples, num_prior, ...)."""
+    samplers: dict[str, Any] = {"vae": params}
+    for name in ("flowplan", "il", "naf"):
+        if getattr(params, name, None) is not None:
+            samplers[name] = params
+    if frenet:
+        samplers["frenet"] = None
+    lane_change = (None if meta is None
+                   else np.array([bool(m.get("lane_change", False)) for m in meta]))
+    out: dict[str, Any] = {"coverage": coverage_report(
+        params.vae, scenes, samplers=samplers, lane_change=lane_change,
+        num_samples=num_samples, key=key)}
+    dens = tuple(n for n in ("flowplan", "il") if getattr(params, n, None) is not None)
+    out["density_cost"] = None
+    if dens:
+        sub = jax.tree.map(lambda a: np.asarray(a)[:density_scenes], scenes)
+        out["density_cost"] = density_cost(params, sub, key=jax.random.fold_in(key, 1),
+                                           densities=(*dens, "vae"), temperature=temperature,
+                                           temperature_mode=temperature_mode,
+                                           **density_kwargs)
+    return out
 
 
 # ----------------------------------------------------------------------------- CLI

@@ -616,6 +616,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int, default=FlowTrainConfig.batch_size)
     p.add_argument("--num-samples", type=int, default=FlowTrainConfig.num_samples)
     p.add_argument("--temperature", type=float, default=FlowTrainConfig.temperature)
+    p.add_argument("--temperature-mode", default=FlowTrainConfig.temperature_mode,
+                   choices=TEMPERATURE_MODES)
+    p.add_argument("--plateau-patience", type=int, default=FlowTrainConfig.plateau_patience,
+                   help="stop after this many epochs without a relative improvement of "
+                        "--plateau-min-rel of the val objective (0: run all --epochs)")
+    p.add_argument("--plateau-min-rel", type=float, default=FlowTrainConfig.plateau_min_rel)
+    p.add_argument("--train-eval-scenes", type=int, default=FlowTrainConfig.eval_scenes,
+                   help="val scenes evaluated after every epoch")
     p.add_argument("--lr", type=float, default=FlowTrainConfig.learning_rate)
     p.add_argument("--hidden", type=int, default=FlowTrainConfig.hidden)
     p.add_argument("--num-layers", type=int, default=FlowTrainConfig.num_layers)
@@ -640,7 +648,11 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--out is required for training")
     cfg = FlowTrainConfig(variant=args.variant, epochs=args.epochs, batch_size=args.batch_size,
                           num_samples=args.num_samples, temperature=args.temperature,
-                          learning_rate=args.lr, hidden=args.hidden,
+                          temperature_mode=args.temperature_mode,
+                          plateau_patience=args.plateau_patience,
+                          plateau_min_rel=args.plateau_min_rel,
+                          eval_scenes=args.train_eval_scenes, learning_rate=args.lr,
+                          hidden=args.hidden,
                           num_layers=args.num_layers, seed=args.seed,
                           progress=not args.no_progress)
     t0 = time.perf_counter()
