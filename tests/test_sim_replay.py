@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -50,6 +52,11 @@ def test_step0_scene_equals_the_data_scene(prep, episodes):
     np.testing.assert_allclose(scene.history_controls, ref.history_controls, atol=5e-3)
     np.testing.assert_array_equal(scene.centerline_mask, ref.centerline_mask)
     np.testing.assert_allclose(scene.centerline, ref.centerline, atol=0.05)
+    # Lane options: the same side lanes (each windowed from the ego's projection on it).
+    np.testing.assert_array_equal(scene.side_lanes_mask, ref.side_lanes_mask)
+    assert scene.side_lanes_mask.any()
+    np.testing.assert_allclose(scene.side_lanes, ref.side_lanes, atol=0.05)
+    np.testing.assert_allclose(scene.speed_limit, ref.speed_limit)
     np.testing.assert_array_equal(scene.actor_mask, ref.actor_mask)
     np.testing.assert_allclose(scene.actor_state, ref.actor_state, atol=1e-4)
     np.testing.assert_allclose(scene.actor_size, ref.actor_size)
@@ -90,6 +97,36 @@ def test_replaying_logged_controls_reproduces_the_log(episodes, replayed):
     m = M.batch_metrics(replayed, eps)
     np.testing.assert_allclose(m["progress_ratio"], 1.0, atol=0.02)
     assert not m["collision"].any()
+
+
+def test_reactive_replay_with_the_logged_ego_is_the_log(episodes, replayed):
+    """Replaying the ego's logged controls (within ~3 cm of its log) with reactive agents:
+    no vehicle has a leader closer than in the log, so every vehicle replays its log."""
+    eps, _ = episodes
+    cfg = dataclasses.replace(CFG, reactive=True)
+    out = R.make_simulator(R.replay_fn, cfg)(eps, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(np.asarray(out.actor_xyh), eps.actor_xyh)
+    np.testing.assert_array_equal(np.asarray(out.actor_present), eps.actor_present)
+    np.testing.assert_allclose(np.asarray(out.states), np.asarray(replayed.states), atol=1e-5)
+
+
+def test_reactive_followers_do_not_rear_end_a_braking_ego(episodes):
+    eps, metas = episodes
+
+    def brake(scene, key, step):
+        return R.Decision(jnp.tile(jnp.array([[-6.0, 0.0]]), (CFG.scene.horizon_steps, 1)),
+                          jnp.asarray(False), jnp.float32(0.0))
+
+    plain = M.batch_metrics(R.make_simulator(brake, CFG)(eps, jax.random.PRNGKey(0)), eps)
+    cfg = dataclasses.replace(CFG, reactive=True)
+    out = R.make_simulator(brake, cfg)(eps, jax.random.PRNGKey(0))
+    react = M.batch_metrics(out, eps)
+    assert plain["collision"].sum() >= 1  # hard braking in traffic is rear-ended in the log
+    assert react["collision"].sum() < plain["collision"].sum()
+    # Only vehicles behind the ego react: those ahead of it keep their log.
+    ahead = eps.actor_xyh[:, :, R.YAW_STEPS - 1, 0] > 10.0
+    dev = np.abs(np.asarray(out.actor_xyh) - eps.actor_xyh).max((-1, -2))
+    assert np.all(dev[ahead] == 0.0)
 
 
 def test_scene_midway_selects_nearest_present_actors(episodes, replayed):
