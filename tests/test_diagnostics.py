@@ -70,3 +70,47 @@ def test_bad_input_raises():
         dg.log_partition(jnp.zeros(3), jnp.zeros(4))
     with pytest.raises(ValueError, match="temperature"):
         dg.reverse_kl(jnp.zeros(3), jnp.zeros(3), 0.0)
+
+
+def _log_normal(z, mean, std):
+    return (-0.5 * jnp.sum(((z - mean) / std) ** 2, -1) - D * math.log(std)
+            - 0.5 * D * math.log(2 * math.pi))
+
+
+def test_mixture_log_z_is_right_where_a_narrow_proposal_alone_misses_mass():
+    """Target N(0, I) (Z = (2 pi)^(D/2)); q = N(2, 0.3^2) covers a sliver of it. q alone
+    gives a badly low log Z and looks fine by its own ESS; the mixture with the prior
+    N(0, 1.5^2) recovers log Z, and mass / ess_ref flag q."""
+    k1, k2 = jax.random.split(jax.random.key(4))
+    n, m = 4000, 4000
+    zq = 2.0 + 0.3 * jax.random.normal(k1, (n, D))
+    zp = 1.5 * jax.random.normal(k2, (m, D))
+    z = jnp.concatenate([zq, zp])
+    cost = 0.5 * jnp.sum(z**2, -1)
+    log_q, log_p0 = _log_normal(z, 2.0, 0.3), _log_normal(z, 0.0, 1.5)
+    log_z = 0.5 * D * math.log(2 * math.pi)
+    own = dg.log_partition(cost[:n], log_q[:n])
+    mix = dg.mixture_log_partition(cost, log_q, log_p0, n)
+    prior = dg.log_partition(cost[n:], log_p0[n:])
+    assert float(own) < log_z - 2.0
+    np.testing.assert_allclose(mix, log_z, atol=0.05)
+    np.testing.assert_allclose(prior, log_z, atol=0.05)
+    ref = dg.reference_diagnostics(cost[:n], log_q[:n], mix)
+    assert float(ref["mass"]) < 0.2 and float(ref["ess_ref"]) < 0.2
+    # against the true log Z, reverse_kl_ref is the analytic KL(q || p)
+    s2, mu2 = 0.3**2, 4.0
+    kl = 0.5 * (D * s2 + D * mu2 - D - D * math.log(s2))
+    np.testing.assert_allclose(dg.reference_diagnostics(cost[:n], log_q[:n], log_z)
+                               ["reverse_kl_ref"], kl, rtol=0.02)
+    # mixture with no prior samples is q alone
+    np.testing.assert_allclose(dg.mixture_log_partition(cost[:n], log_q[:n], log_p0[:n], n),
+                               own, rtol=1e-6)
+
+
+def test_reference_diagnostics_exact_proposal():
+    cost, log_q = _gaussian_case(jax.random.key(5), 0.0, 1.0, 1.0)
+    log_z = 0.5 * D * math.log(2 * math.pi)
+    ref = dg.reference_diagnostics(cost, log_q, log_z)
+    np.testing.assert_allclose(ref["mass"], 1.0, atol=1e-4)
+    np.testing.assert_allclose(ref["reverse_kl_ref"], 0.0, atol=1e-4)
+    np.testing.assert_allclose(ref["ess_ref"], 1.0, atol=1e-4)
