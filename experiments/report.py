@@ -198,8 +198,8 @@ def markdown(results: dict[str, Any]) -> str:
         lines += [""] + _table_claims(table)
     twf = results.get("table_with_fallbacks")
     if twf:
-        lines += ["", "## With the two safety fallbacks (the planner as deployed: default "
-                  "100-point grid, one seed)", ""]
+        lines += ["", "## With the two safety fallbacks (the planner as deployed: the default "
+                  "grid, one seed)", ""]
         lines += _metrics_table(twf, intervals=False, fallbacks=True)
     head = _HEAD
     lines += ["", "## The paper's published table (HES-4D, different data: for comparison only)",
@@ -323,7 +323,9 @@ def _metrics_table(table: dict[str, Any], *, intervals: bool, fallbacks: bool = 
         if fallbacks:
             cells.append(_fmt(row.get("fallback_rate")))
         if infeasible:
-            cells.append(_fmt(row.get("infeasible"), 1) if "infeasible" in row else "")
+            frenet = str(row.get("sampler", "")).startswith("frenet")
+            cells.append(_fmt(row.get("infeasible"), 1) if frenet and "infeasible" in row
+                         else "")
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
