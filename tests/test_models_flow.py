@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 
 import chex
-import distrax
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
@@ -267,7 +266,11 @@ def test_gradients_are_finite(params, contexts):
     assert any(np.any(x != 0) for x in jax.tree.leaves(g))
 
 
-def test_distrax_bijector_and_transformed(params, contexts):
+def test_batched_bijector_and_its_density(params, contexts):
+    # The batched bijector view (formerly a distrax.Bijector): maps, inverse, and the density
+    # of a pushed-forward standard normal against scipy's normal log-pdf minus the log-det.
+    from scipy.stats import norm
+
     z = jax.random.normal(jax.random.key(16), (2, 3, CFG.dim))
 
     @jax.jit
@@ -275,12 +278,9 @@ def test_distrax_bijector_and_transformed(params, contexts):
         bij = F.ConditionalDSF(p, c, CFG)
         y, ld = bij.forward_and_log_det(z)
         x, ild = bij.inverse_and_log_det(y)
-        base = distrax.MultivariateNormalDiag(jnp.zeros(CFG.dim), jnp.ones(CFG.dim))
-        dist = distrax.Transformed(base, bij)
-        s, lq = dist.sample_and_log_prob(seed=jax.random.key(17), sample_shape=(5,))
-        return y, ld, x, ild, s, lq, dist.log_prob(s)
+        return y, ld, x, ild, F.log_prob(p, y, c, CFG)
 
-    y, ld, x, ild, s, lq, lq_inv = run(params, contexts[2], z)
+    y, ld, x, ild, lq = run(params, contexts[2], z)
     assert y.shape == (2, 3, CFG.dim) and ld.shape == (2, 3)
     y_ref, ld_ref = jax.jit(lambda p, v, c: F.forward_and_log_det(p, v, c, CFG))(
         params, z[1, 2], contexts[2])
@@ -288,8 +288,9 @@ def test_distrax_bijector_and_transformed(params, contexts):
     np.testing.assert_allclose(ld[1, 2], ld_ref, atol=1e-6)
     assert np.max(np.abs(np.asarray(x) - np.asarray(z))) < 1e-4
     np.testing.assert_allclose(ild, -np.asarray(ld), atol=1e-4)
-    assert s.shape == (5, CFG.dim) and lq.shape == (5,)
-    np.testing.assert_allclose(lq_inv, lq, atol=2e-4)
+    z64 = np.asarray(z, np.float64)
+    lq_ref = norm.logpdf(z64).sum(-1) - np.asarray(ld, np.float64)
+    np.testing.assert_allclose(np.asarray(lq), lq_ref, atol=2e-4)
 
 
 def test_bad_shapes_raise(params):

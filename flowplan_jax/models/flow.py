@@ -54,7 +54,6 @@ import math
 from pathlib import Path
 from typing import Any
 
-import distrax
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -422,20 +421,21 @@ def in_range(zn: jax.Array, config: FlowConfig) -> jax.Array:
 
 
 # --------------------------------------------------------------------------------------
-# distrax wrapper
+# Batched bijector view (distrax-style method names; no distrax dependency)
 # --------------------------------------------------------------------------------------
 
 
-class ConditionalDSF(distrax.Bijector):
-    """The flow as a `distrax.Bijector` with the context closed over.
+class ConditionalDSF:
+    """The flow as a bijector with the context closed over (z0 -> zN, any batch shape).
 
     `forward_and_log_det(x)` takes `x` `(..., D)` and returns `(y (..., D), log_det (...))`
     (vmapped `forward_and_log_det` above); `inverse_and_log_det` runs the bisection inverse.
-    Use with `distrax.Transformed(distrax.MultivariateNormalDiag(jnp.zeros(D)), bij)`.
+    The method names follow `distrax.Bijector`, which this class subclassed before distrax
+    was dropped from the dependencies. With a standard normal base, `y, ld =
+    forward_and_log_det(x)` has log-density `standard_normal_log_prob(x) - ld` (`log_prob`).
     """
 
     def __init__(self, params: Params, context: jax.Array, config: FlowConfig):
-        super().__init__(event_ndims_in=1, event_ndims_out=1)
         self._params = params
         self._context = context
         self._config = config
