@@ -2,7 +2,7 @@
 
     python -m benchmarks.latency --json outputs/bench/latency.json [--checkpoint RUN]
 
-For N in {64, 256, 1024, 4096} samples, one scene and a batch of 32 scenes, after warm-up:
+For N in {1, 16, 64, 256, 1024, 4096} samples, one scene and a batch of 32 scenes, after warm-up:
 median milliseconds per call, the FLOPs per call from XLA's cost analysis, the achieved
 GFLOP/s and this machine's float32 matmul GFLOP/s measured in the same run (the ceiling a
 dense workload could reach here). XLA's cost analysis counts the body of a loop once, not
@@ -29,7 +29,7 @@ from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.data.synthetic import synthetic_scenes
 from flowplan_jax.planner import PlannerConfig, plan, plan_batch
 
-NS = (64, 256, 1024, 4096)
+NS = (1, 16, 64, 256, 1024, 4096)
 BATCHES = (1, 32)
 SAMPLERS = ("flowplan", "frenet_random")
 

@@ -7,8 +7,12 @@ For sample budgets N in {1, 2, 4, ..., 1024}: the mean best-of cost, collision r
 (against the actors' logged futures) and progress of the plan that `plan()` returns, for
 FlowPlan, sigma-VAE, random Frenet and grid Frenet. Everyone plans on the same test scenes
 with the same cost and the same two safety fallbacks. The Frenet grid at budget N is the
-grid a user would pick for that budget: as many lateral offsets (odd, so 0 is included) and
-target speeds as fit, 1-3 durations, over the same ranges as the random mode.
+grid a user would pick for that budget (`samplers.frenet.frenet_grid_config_for`: the 3
+lane options, as many in-lane offsets (odd, so the lane centre is included) and target
+speeds as fit, 1-3 durations, over the same ranges as the random mode). Frenet candidates
+are re-rolled through the bicycle before costing (inside `plan()`); each Frenet row also
+reports `infeasible_share`, the share of its samples whose re-roll leaves the polynomial
+(`frenet_candidates`).
 
 Wall-clock budgets: the median latency of one jitted single-scene `plan()` call (batch 1,
 this machine) is measured for every (sampler, N); for a budget of B ms a sampler gets the
@@ -25,8 +29,6 @@ FlowPlan's at N = 16, divided by 16 (None when no measured N matches it).
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -41,7 +43,7 @@ from flowplan_jax import stats
 from flowplan_jax.checkpoints import init_planner_params, load_planner_params
 from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.planner import PlannerConfig, plan
-from flowplan_jax.samplers.frenet import FrenetConfig
+from flowplan_jax.samplers.frenet import FrenetConfig, frenet_candidates, frenet_grid_config_for
 
 NS = tuple(2**k for k in range(11))
 BUDGETS_MS = (1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
@@ -51,24 +53,8 @@ REFERENCE_N = 16
 
 
 def grid_config_for(n: int, base: FrenetConfig = FrenetConfig()) -> FrenetConfig:
-    """The Frenet grid with at most `n` samples spanning the random mode's ranges."""
-    num_dur = 1 if n < 8 else 2 if n < 64 else 3
-    per = max(1, n // num_dur)
-    num_lat = max(1, int(math.sqrt(per)))
-    if num_lat % 2 == 0:
-        num_lat -= 1
-    num_lat = max(num_lat, 1)
-    num_speed = max(1, per // num_lat)
-
-    def span(lo: float, hi: float, k: int) -> tuple[float, ...]:
-        if k == 1:
-            return (0.5 * (lo + hi),) if lo > 0 else (0.0,)
-        return tuple(float(v) for v in np.linspace(lo, hi, k))
-
-    lat = (0.0,) if num_lat == 1 else span(*base.lateral_range, num_lat)
-    speed = (0.0,) if num_speed == 1 else span(*base.speed_offset_range, num_speed)
-    dur = span(*base.duration_range, num_dur) if num_dur > 1 else (2.0,)
-    return dataclasses.replace(base, lateral_offsets=lat, speed_offsets=speed, durations=dur)
+    """The Frenet grid with at most `n` samples (`samplers.frenet.frenet_grid_config_for`)."""
+    return frenet_grid_config_for(n, base)
 
 
 def config_for(sampler: str, n: int) -> PlannerConfig:
@@ -106,6 +92,21 @@ def wall_clock_table(
             "ci95": [r["ci95"] if r else None for r in best],
         }
     return out
+
+
+def infeasible_share(scenes: Any, config: PlannerConfig, key: jax.Array) -> float:
+    """Share of the Frenet samples of `config` whose bicycle re-roll leaves the polynomial
+    by more than the tolerance (`frenet_candidates`), over the batched `scenes`."""
+    grid = config.sampler == "frenet_grid"
+
+    def one(scene, k):
+        c = frenet_candidates(scene, k, config.num_samples, config.frenet, config.bicycle,
+                              grid=grid)
+        return jnp.sum(~c.feasible & c.valid), jnp.sum(c.valid)
+
+    num = jax.tree_util.tree_leaves(scenes)[0].shape[0]
+    bad, total = jax.jit(jax.vmap(one))(scenes, jax.random.split(key, num))
+    return float(np.sum(bad) / max(int(np.sum(total)), 1))
 
 
 def efficiency_ratio(rows: list[dict], frenet: str, reference: float) -> float | None:
@@ -161,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
                 "fallback_rate": float(np.mean(per["is_fallback"])),
                 "latency_ms": latency_ms(params, example, cfg, args.repeats),
             }
+            if sampler.startswith("frenet"):
+                out["infeasible_share"] = infeasible_share(scenes, cfg, key)
             if "num_infeasible" in per:
                 out["num_infeasible"] = float(np.mean(per["num_infeasible"]))
             rows.append(out)

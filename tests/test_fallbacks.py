@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import jax
 import numpy as np
+import pytest
 from scene_factory import make_scene
 
 from flowplan_jax.dynamics import BicycleConfig
-from flowplan_jax.fallbacks import FALLBACK_NAMES, fallback_trajectories
+from flowplan_jax.fallbacks import FALLBACK_NAMES, FallbackConfig, fallback_trajectories
 
 
 def test_fallbacks_brake_and_keep_lane_from_an_offset_start():
@@ -42,3 +43,38 @@ def test_fallbacks_on_a_curve_follow_the_centerline():
     dist = np.hypot(np.asarray(keep.x), np.asarray(keep.y) - radius)
     assert np.max(np.abs(dist - radius)) < 0.3
     np.testing.assert_allclose(float(keep.curvature[-1]), 1 / radius, rtol=0.15)
+
+
+def test_fallbacks_read_only_the_observation_and_the_configured_horizon():
+    scene = make_scene(speed=10.0, y0=0.5)
+    fn = jax.jit(fallback_trajectories, static_argnums=(1, 2, 3))
+    cfg, fcfg = BicycleConfig(), FallbackConfig()
+    a = fn(scene, cfg, fcfg, 20)
+    b = fn(scene.observation, cfg, fcfg, 20)
+    changed = scene.replace(expert_controls=np.ones((7, 2), np.float32))  # any label shape
+    c = fn(changed, cfg, fcfg, 20)
+    for x, y in ((a, b), (a, c)):
+        np.testing.assert_array_equal(np.asarray(x[1]), np.asarray(y[1]))
+    long_trajs, long_controls = fn(scene.observation, cfg, fcfg, 35)
+    assert long_controls.shape == (2, 35, 2) and long_trajs.x.shape == (2, 36)
+
+
+@pytest.mark.parametrize(("speed", "y0"), [(30.0, 1.2), (40.0, 3.0)])
+def test_keep_lane_returns_gently_and_never_swings_into_the_next_lane(speed, y0):
+    # A car alongside in the right lane (3.6 m to the right): keep-lane must come back to
+    # the centre without crossing it (no overshoot towards that car) and with a bounded
+    # lateral acceleration (the old law: 21 m/s^2 at 30 m/s / 1.2 m, steering saturated at
+    # 40 m/s / 3 m).
+    scene = make_scene(num_actors=1, speed=speed, y0=y0, actor_xy=((0.0, -3.6 - y0),))
+    fcfg = FallbackConfig()
+    trajs, controls = jax.jit(fallback_trajectories)(scene)
+    for k in range(2):
+        y = np.asarray(trajs.y[k])
+        assert np.all(np.diff(y) <= 1e-5)  # monotone towards the centre
+        assert y.min() > -0.2  # no overshoot past the centre
+    keep = trajs[1]
+    lat_acc = np.asarray(keep.speed[1:]) ** 2 * np.abs(np.asarray(keep.curvature[1:]))
+    assert lat_acc.max() <= fcfg.max_lateral_accel + 0.05
+    lat_speed = np.abs(np.diff(np.asarray(keep.y))) / 0.1
+    assert lat_speed.max() <= fcfg.max_lateral_speed + 0.05
+    assert float(keep.y[-1]) < y0  # it does return

@@ -115,3 +115,34 @@ def test_no_valid_actor_is_finite_with_finite_gradients(params, scene):
 def test_batched_scene_raises(params, scenes):
     with pytest.raises(ValueError, match="unbatched"):
         SceneEncoder(CFG).apply({"params": params}, scenes.scenes)
+
+
+# ------------------------------------------------------- lane options in the context (helper-1)
+
+
+def _with_left_lane(scene, num_valid, garbage=None):
+    cl = np.asarray(scene.centerline)
+    side = np.zeros(np.shape(scene.side_lanes), np.float32)
+    mask = np.zeros(np.shape(scene.side_lanes_mask), bool)
+    side[0] = cl + np.array([0.0, 3.6], np.float32)
+    mask[0, :num_valid] = True
+    if garbage is not None:
+        side[0, num_valid:] = garbage
+        side[1] = garbage  # the missing right lane holds garbage too
+    return scene.replace(side_lanes=side, side_lanes_mask=mask)
+
+
+def test_side_lanes_and_speed_limit_reach_the_context(params, enc, scene):
+    absent = np.asarray(enc(params, scene))
+    present = np.asarray(enc(params, _with_left_lane(scene, 40)))
+    assert np.max(np.abs(present - absent)) > 1e-4
+    limited = np.asarray(enc(params, scene.replace(speed_limit=np.float32(25.0))))
+    assert np.max(np.abs(limited - absent)) > 1e-4
+    # An Observation and its Scene give the same context.
+    np.testing.assert_array_equal(np.asarray(enc(params, scene.observation)), absent)
+
+
+def test_invariant_to_values_at_masked_side_lane_points(params, enc, scene):
+    clean = np.asarray(enc(params, _with_left_lane(scene, 30, garbage=0.0)))
+    dirty = np.asarray(enc(params, _with_left_lane(scene, 30, garbage=-55.0)))
+    np.testing.assert_allclose(dirty, clean, atol=1e-6)

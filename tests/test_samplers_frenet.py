@@ -135,11 +135,14 @@ def test_step0_is_current_state(curved):
 def test_grid_and_random_shapes_and_ranges():
     scene = make_scene()
     traj = grid_jit(scene)
-    assert traj.x.shape == (100, T + 1) == (CFG.grid_size, CFG.horizon + 1)
+    # 3 lane options x 3 in-lane offsets x 5 speeds x 4 durations, lane-major.
+    assert traj.x.shape == (180, T + 1) == (CFG.grid_size, CFG.horizon + 1)
     params = frenet_grid_params(CFG)
-    assert params.shape == (100, 3)
+    assert params.shape == (180, 3)
     np.testing.assert_allclose(params[21], [CFG.lateral_offsets[1], CFG.speed_offsets[0],
                                             CFG.durations[1]])
+    # Without lane offsets every lane's samples are the current lane's.
+    np.testing.assert_array_equal(params[:60], params[60:120])
     r = random_jit(scene, 16, key=jax.random.PRNGKey(0), config=CFG)
     assert r.x.shape == (16, T + 1)
     assert np.all(np.isfinite(r.stack()))
@@ -164,8 +167,8 @@ def test_straight_road_grid_offsets_and_speeds():
     np.testing.assert_allclose(traj.curvature[done, -1], 0.0, atol=1e-4)
     # Keep-lane, keep-speed samples drive straight at 10 m/s.
     keep = (params[:, 0] == 0) & (params[:, 1] == 0)
-    np.testing.assert_allclose(traj.x[keep], np.tile(10.0 * np.arange(T + 1) * DT, (4, 1)),
-                               atol=1e-4)
+    np.testing.assert_allclose(traj.x[keep],
+                               np.tile(10.0 * np.arange(T + 1) * DT, (keep.sum(), 1)), atol=1e-4)
     np.testing.assert_allclose(traj.y[keep], 0.0, atol=1e-5)
 
 
@@ -278,8 +281,8 @@ def test_low_speed_mode_step0_and_no_sideways_motion(v0):
 def test_controls_reroll_close_to_samples():
     scene = make_scene((0, 0, 0, 10.0, 0, 0))
     params = np.asarray(frenet_grid_params(CFG))
-    # Gentle samples: +-1.5 m in 2 s or 3 s, +-2 m/s.
-    pick = np.flatnonzero((np.abs(params[:, 0]) == 1.5) & (np.abs(params[:, 1]) == 2.0)
+    # Gentle samples: +-0.5 m in 2 s or 3 s, +-2 m/s.
+    pick = np.flatnonzero((np.abs(params[:, 0]) == 0.5) & (np.abs(params[:, 1]) == 2.0)
                           & (params[:, 2] >= 2.0))
     traj = grid_jit(scene)[pick]
     u = jax.jit(frenet_controls)(traj)
@@ -299,3 +302,109 @@ def test_bad_config_and_params_raise():
         FrenetConfig(min_lateral_distance=0.0)
     with pytest.raises(ValueError, match="params"):
         trajectories_jit(make_scene(), jnp.zeros((4, 2)))
+
+
+# ------------------------------------------------------------------ lane options (helper-1)
+
+LANE = 3.6  # m between lane centres in these tests
+
+
+def with_side_lanes(scene, left=True, right=False, num_valid=P):
+    side = np.zeros((2, P, 2), np.float32)
+    mask = np.zeros((2, P), bool)
+    for i, (present, y) in enumerate(((left, LANE), (right, -LANE))):
+        if present:
+            side[i, :, 0] = np.asarray(scene.centerline)[:, 0]
+            side[i, :, 1] = np.asarray(scene.centerline)[:, 1] + y
+            mask[i, :num_valid] = True
+    out = scene.replace(side_lanes=side, side_lanes_mask=mask)
+    out.validate()
+    return out
+
+
+def test_lane_offsets_at_the_ego_station():
+    base = make_scene((0, 0, 0, 10.0, 0, 0), centerline=arc_centerline(y0=-0.3))
+    # Concentric arcs (parallel lanes) 3.6 m inside (left) and outside (right).
+    side = np.stack([arc_centerline(60.0 - LANE, -0.3 + LANE),
+                     arc_centerline(60.0 + LANE, -0.3 - LANE)]).astype(np.float32)
+    both = base.replace(side_lanes=side, side_lanes_mask=np.ones((2, P), bool))
+    offsets, valid = frenet.frenet_lane_offsets(both)
+    np.testing.assert_allclose(np.asarray(offsets), [0.0, LANE, -LANE], atol=0.05)
+    np.testing.assert_array_equal(np.asarray(valid), [True, True, True])
+    offsets, valid = frenet.frenet_lane_offsets(base)
+    np.testing.assert_array_equal(np.asarray(valid), [True, False, False])
+    np.testing.assert_array_equal(np.asarray(offsets), 0.0)
+    # A "left" lane on the right is not an option.
+    wrong = base.replace(side_lanes=np.asarray(with_side_lanes(base, False, True).side_lanes)[::-1],
+                         side_lanes_mask=np.asarray(
+                             with_side_lanes(base, False, True).side_lanes_mask)[::-1])
+    assert not bool(frenet.frenet_lane_offsets(wrong)[1][1])
+
+
+def test_grid_and_random_sample_the_left_lane_when_it_exists():
+    scene = with_side_lanes(make_scene((0, 0, 0, 12.0, 0, 0)), left=True)
+    params = np.asarray(frenet_grid_params(CFG, *frenet.frenet_lane_offsets(scene)))
+    traj = grid_jit(scene)
+    done = params[:, 2] <= T * DT + 1e-6
+    end_y = np.asarray(traj.y[:, -1])
+    lanes = frenet.frenet_grid_lanes(CFG)
+    # The left lane's samples end at its centre (+ the in-lane offsets).
+    np.testing.assert_allclose(end_y[done & (lanes == 1)],
+                               LANE + params[done & (lanes == 1), 0] - LANE, atol=1e-3)
+    assert np.any(np.abs(end_y[done] - LANE) < 0.1)
+    # The missing right lane's samples copy the current lane's.
+    np.testing.assert_array_equal(params[lanes == 2], params[lanes == 0])
+    r = random_jit(scene, 16, key=jax.random.PRNGKey(0), config=CFG)
+    near_left = np.abs(np.asarray(r.y[:, -1]) - LANE) < 1.0
+    assert near_left.any() and (~near_left).any()
+    many = np.asarray(frenet_random_params(400, key=jax.random.PRNGKey(3), config=CFG,
+                                           lane_offsets=jnp.array([0.0, LANE, -LANE]),
+                                           lane_valid=jnp.array([True, True, False])))
+    left = many[:, 0] > 2.0
+    assert 0.35 < left.mean() < 0.65  # uniform over the 2 valid lanes
+    assert np.all(many[:, 0] > -1.0)  # never the missing right lane
+
+
+def test_without_side_lanes_no_sample_leaves_the_current_lane():
+    scene = make_scene((0, 0, 0, 12.0, 0, 0))
+    g = np.asarray(grid_jit(scene).y)
+    assert np.abs(g).max() <= max(abs(v) for v in CFG.lateral_offsets) + 1e-4
+    many = jax.jit(frenet_random, static_argnums=1)
+    r = np.asarray(many(scene, 256, key=jax.random.PRNGKey(1)).y)
+    assert np.abs(r).max() <= max(abs(v) for v in CFG.lateral_range) + 1e-4
+
+
+def test_candidates_are_rerolled_and_flag_infeasible_samples():
+    scene = with_side_lanes(make_scene((0, 0, 0, 10.0, 0, 0)), left=True)
+    bike = frenet._BICYCLE
+    fn = jax.jit(frenet.frenet_candidates, static_argnums=(2, 3, 4), static_argnames="grid")
+    c = fn(scene, jax.random.PRNGKey(0), 64, CFG, bike)
+    assert c.trajectories.x.shape == (64, T + 1) and c.controls.shape == (64, T, 2)
+    again = rollout_bicycle(initial_state_from(scene.history, -1)[None].repeat(64, 0),
+                            c.controls, bike)
+    chex.assert_trees_all_close(again, c.trajectories, atol=1e-5)
+    err = np.max(np.hypot(np.asarray(c.trajectories.x - c.polynomial.x),
+                          np.asarray(c.trajectories.y - c.polynomial.y)), -1)
+    np.testing.assert_array_equal(np.asarray(c.feasible), err <= CFG.feasibility_tolerance)
+    assert np.asarray(c.valid).all()
+    # +8 m/s in 0.8 s needs ~15 m/s^2 (the bound is 4): infeasible; a gentle grid is not.
+    hard = FrenetConfig(lateral_offsets=(0.0,), speed_offsets=(8.0,), durations=(0.8,),
+                        lane_options=1)
+    assert not np.asarray(fn(scene, None, 1, hard, bike, grid=True).feasible).any()
+    gentle = FrenetConfig(lateral_offsets=(0.0, 0.5), speed_offsets=(-1.0, 1.0),
+                          durations=(2.0, 3.0))
+    g = fn(scene, None, 1, gentle, bike, grid=True)
+    assert np.asarray(g.feasible).all()
+    # The missing right lane's grid samples are flagged as copies.
+    np.testing.assert_array_equal(np.asarray(g.valid), frenet.frenet_grid_lanes(gentle) < 2)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 16, 64, 100, 1024])
+def test_grid_config_for_a_budget(n):
+    cfg = frenet.frenet_grid_config_for(n)
+    assert 1 <= cfg.grid_size <= n
+    assert 0.0 in cfg.lateral_offsets
+    assert cfg.lane_options == (3 if n >= 3 else 1)
+    if n >= 64:
+        assert cfg.grid_size >= n // 2
+    assert max(abs(v) for v in cfg.lateral_offsets) <= max(abs(v) for v in CFG.lateral_range)

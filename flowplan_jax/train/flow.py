@@ -533,7 +533,8 @@ def evaluate_best_of_n(
     """Mean over `scenes` (batched) of the best-of-n planner cost, for each n in `ns`.
 
     `samplers` maps a name in VARIANTS (with its `SamplerParams`) or "frenet" (value None:
-    `samplers.frenet.frenet_random`, its trajectories costed as they are) to its params.
+    `samplers.frenet.frenet_candidates`, random mode: polynomial samples re-rolled through
+    the bicycle from their recovered controls, costed as re-rolled) to its params.
     Every sampler draws max(ns) candidates per scene; best-of-n is the minimum over the
     first n (`metrics.best_of_n_curve`).
 
@@ -542,7 +543,7 @@ def evaluate_best_of_n(
     has no density}).
     """
     from flowplan_jax.diagnostics import partition_diagnostics
-    from flowplan_jax.samplers.frenet import frenet_random
+    from flowplan_jax.samplers.frenet import FrenetConfig, frenet_candidates
 
     n_max = max(ns)
     num = scenes.actor_mask.shape[0]
@@ -551,7 +552,7 @@ def evaluate_best_of_n(
     for name, sp in samplers.items():
         if name == "frenet":
             def one(scene, k):
-                traj = frenet_random(scene, n_max, key=k)
+                traj = frenet_candidates(scene, k, n_max, FrenetConfig(), bicycle).trajectories
                 c = batched_planner_cost(traj, scene, cost)[0]
                 return best_of_n_curve(c, ns), c, jnp.zeros_like(c)
         else:
