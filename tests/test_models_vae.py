@@ -404,3 +404,18 @@ def test_per_channel_sigma_loss_matches_reference_and_gradients_finite(norm, dat
     g = jax.jit(jax.grad(f))(model.params)
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(g))
     assert any(np.any(np.abs(leaf) > 0) for leaf in jax.tree.leaves(g))
+
+
+def test_lateral_accel_steer_output_gives_speed_independent_lateral_accel(norm):
+    cfg = V.VAEConfig(steer_output="lateral_accel")
+    u = jnp.zeros((3, T, 2)).at[..., 1].set(0.05)
+    speed = jnp.array([8.0, 15.0, 25.0])
+    out = np.asarray(V.squash(u, norm, cfg, speed), np.float64)
+    a_lat = np.asarray(speed)[:, None] ** 2 * np.tan(out[..., 1]) / cfg.wheelbase
+    np.testing.assert_allclose(a_lat, cfg.max_lateral_accel * np.tanh(0.05), rtol=2e-3)
+    # the acceleration channel is the original squash; steering stays inside the bound
+    np.testing.assert_allclose(out[..., 0], np.asarray(V.squash(u, norm, V.VAEConfig()))[..., 0])
+    big = np.asarray(V.squash(jnp.full((1, T, 2), 50.0), norm, cfg, jnp.array([0.0])))
+    assert np.all(np.abs(big[..., 1]) <= cfg.max_steer)
+    with pytest.raises(ValueError, match="speed"):
+        V.squash(u, norm, cfg)

@@ -120,6 +120,12 @@ class VAEConfig:
         position channels) instead of one shared over all: each channel's NLL is then
         invariant to its units, and a channel with small errors (the lateral position)
         weighs as much as one with large ones.
+      steer_output: how the decoder's second output becomes the steering angle: "angle"
+        (max_steer * tanh(u_s + b_s), the original) or "lateral_accel": u_s is a lateral
+        acceleration a = max_lateral_accel * tanh(u_s) at the current speed v (the last
+        context row), steer = max_steer * tanh(arctan(L a / max(v, 2)^2) / max_steer), so one
+        latent step moves the path sideways by about as much at 25 m/s as at 8 m/s.
+      max_lateral_accel: m/s^2, the bound of that lateral acceleration.
       position_weight: weight of a position NLL through the differentiable bicycle
         rollout from the snippet's step-0 state: x and y (m, ego frame: y is the lateral
         offset) of the reconstruction's rollout against the target's; 0 disables.
@@ -142,6 +148,8 @@ class VAEConfig:
     min_steer_speed: float = 0.0
     per_channel_sigma: bool = False
     position_weight: float = 0.0
+    steer_output: str = "angle"
+    max_lateral_accel: float = 4.0
 
     def __post_init__(self) -> None:
         if self.latent_dim < 1:
@@ -165,6 +173,9 @@ class VAEConfig:
         if self.steer_target not in STEER_TARGETS:
             raise ValueError(f"VAEConfig.steer_target must be one of {STEER_TARGETS}, got "
                              f"{self.steer_target!r}")
+        if self.steer_output not in STEER_TARGETS:
+            raise ValueError(f"VAEConfig.steer_output must be one of {STEER_TARGETS}, got "
+                             f"{self.steer_output!r}")
         if self.min_steer_speed < 0 or self.position_weight < 0 or not self.wheelbase > 0:
             raise ValueError("VAEConfig: min_steer_speed, position_weight must be >= 0 and "
                              "wheelbase > 0")
@@ -380,12 +391,26 @@ class CVAE(nn.Module):
         return self.decoder(mean, c_n, train), mean, log_std
 
 
-def squash(u: jnp.ndarray, norm: Normalizer, config: VAEConfig) -> jnp.ndarray:
-    """Map raw decoder output `u (..., T, 2)` into the control bounds, physical units."""
+MIN_LATERAL_SPEED = 2.0  # m/s, the speed floor of the "lateral_accel" steering output
+
+
+def squash(u: jnp.ndarray, norm: Normalizer, config: VAEConfig,
+           speed: jnp.ndarray | None = None) -> jnp.ndarray:
+    """Map raw decoder output `u (..., T, 2)` into the control bounds, physical units.
+    `speed` `(...)` (m/s, the current speed) is needed by steer_output "lateral_accel"."""
     mid = jnp.array([0.5 * (config.min_accel + config.max_accel), 0.0], jnp.float32)
     half = jnp.array([0.5 * (config.max_accel - config.min_accel), config.max_steer], jnp.float32)
     rel = jnp.clip((norm.x_mean - mid) / half, -0.95, 0.95)
-    return mid + half * jnp.tanh(u + jnp.arctanh(rel))
+    out = mid + half * jnp.tanh(u + jnp.arctanh(rel))
+    if config.steer_output == "angle":
+        return out
+    if speed is None:
+        raise ValueError("squash: steer_output 'lateral_accel' needs the current speed")
+    v = jnp.maximum(jnp.asarray(speed, jnp.float32), MIN_LATERAL_SPEED)[..., None]
+    a_lat = config.max_lateral_accel * jnp.tanh(u[..., 1])
+    raw = jnp.arctan(config.wheelbase * a_lat / v**2)
+    steer = config.max_steer * jnp.tanh(raw / config.max_steer)
+    return jnp.stack([out[..., 0], steer], axis=-1)
 
 
 def _normalize_x(x: jnp.ndarray, norm: Normalizer) -> jnp.ndarray:
@@ -449,7 +474,7 @@ def decode(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray
     _, c = _prepare(None, _flat(context, 2), cfg)
     c_n = _normalize_c(c, model.norm)
     u = CVAE(cfg).apply(model.variables, _flat(z, 1), c_n, False, method=CVAE.decode)
-    return squash(u, model.norm, cfg).reshape(*bz, cfg.horizon, 2)
+    return squash(u, model.norm, cfg, c[:, -1, 2]).reshape(*bz, cfg.horizon, 2)
 
 
 def reconstruct(model: VAEModel, controls: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray:
@@ -600,7 +625,7 @@ def sigma_vae_loss(
     else:
         u, mean, log_std = nn.apply(run, module)(variables)
         new_stats = batch_stats
-    x_hat = squash(u, norm, config)
+    x_hat = squash(u, norm, config, c[:, -1, 2])
     x_hat_n = _normalize_x(x_hat, norm)
     mse = jnp.mean((x_n - x_hat_n) ** 2)
     s0 = None if state0 is None else jnp.asarray(state0, jnp.float32)

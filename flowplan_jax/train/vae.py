@@ -92,6 +92,7 @@ class VAETrainConfig:
     min_steer_speed: float = VAEConfig().min_steer_speed
     per_channel_sigma: bool = VAEConfig().per_channel_sigma
     position_weight: float = VAEConfig().position_weight
+    steer_output: str = VAEConfig().steer_output
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
     keep_checkpoints: int = 3
@@ -110,6 +111,7 @@ class VAETrainConfig:
             min_steer_speed=self.min_steer_speed,
             per_channel_sigma=self.per_channel_sigma,
             position_weight=self.position_weight,
+            steer_output=self.steer_output,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -335,6 +337,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--per-channel-sigma", type=int, default=int(VAETrainConfig.per_channel_sigma),
                    help="1: one optimal sigma per reconstruction channel")
     p.add_argument("--position-weight", type=float, default=VAETrainConfig.position_weight)
+    p.add_argument("--steer-output", default=VAETrainConfig.steer_output,
+                   choices=("angle", "lateral_accel"))
     p.add_argument("--max-files", type=int, default=None, help="use only the first N files")
     p.add_argument("--synthetic", action="store_true", help="built-in synthetic scenes")
     p.add_argument("--no-resume", action="store_true", help="start over in --out")
@@ -352,6 +356,7 @@ def main(argv: list[str] | None = None) -> int:
                              min_steer_speed=args.min_steer_speed,
                              per_channel_sigma=bool(args.per_channel_sigma),
                              position_weight=args.position_weight,
+                             steer_output=args.steer_output,
                              progress=not args.no_progress)
         run_dir = out if args.sweep is None else out / f"D{d}"
         t0 = time.perf_counter()
