@@ -9,9 +9,8 @@ Two modes (`CONTROL_MODES`):
 
       target lane  = the lane option (current, left, right of the observation) nearest to
                      the plan's end point;
-      kappa_track  = kappa_ref(s) - k_d d - k_psi wrap(psi - psi_ref(s))   (that lane's
-                     Frenet error of the current state; `fallbacks.FallbackConfig` gains);
-      delta_track  = atan(L kappa_track);
+      delta_track  = the first steering of the keep-lane fallback's lane-tracking law
+                     (`fallbacks`, its `FallbackConfig`) on that lane from the current state;
       delta        = delta_plan + clip(delta_track - delta_plan, -max_correction, +max_correction).
 
 Why: learned samplers' plans start with a small steering bias on straight empty roads
@@ -33,8 +32,8 @@ import jax
 import jax.numpy as jnp
 
 from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
-from flowplan_jax.fallbacks import FallbackConfig
-from flowplan_jax.geometry import frenet_to_cartesian, project_to_centerline, wrap_angle
+from flowplan_jax.fallbacks import FallbackConfig, fallback_controls
+from flowplan_jax.geometry import project_to_centerline
 from flowplan_jax.types import Observation, Scene, observation_of
 
 __all__ = ["CONTROL_MODES", "ControlConfig", "executed_control", "target_lane"]
@@ -86,13 +85,9 @@ def executed_control(
     end = rollout_bicycle(state, jnp.asarray(controls, jnp.float32), config.bicycle).xy[-1]
     lanes, masks, _ = _safe_lanes(obs)
     k = target_lane(obs, end)
-    lane, mask = lanes[k], masks[k]
-    s, d = project_to_centerline(state[:2], lane, mask)
-    _, heading_ref, kappa_ref = frenet_to_cartesian(s, jnp.zeros_like(s), lane, mask)
-    g = config.tracking
-    kappa = kappa_ref - g.lateral_gain * d - g.heading_gain * wrap_angle(state[2] - heading_ref)
-    b = config.bicycle
-    delta_track = jnp.clip(jnp.arctan(b.wheelbase * kappa), -b.max_steer, b.max_steer)
+    on_target = obs.replace(centerline=lanes[k], centerline_mask=masks[k])
+    keep_lane = fallback_controls(on_target, config.bicycle, config.tracking, horizon=1)[1]
+    delta_track = keep_lane[0, 1]
     c = config.max_correction
     delta = u0[1] + jnp.clip(delta_track - u0[1], -c, c)
     return jnp.stack([u0[0], delta])
