@@ -144,3 +144,49 @@ def test_short_episodes_run_on_highway_and_merge():
             # Zero action keeps the initial speed: progress = speed * time.
             np.testing.assert_allclose(r["progress"], r["mean_speed"] * r["duration"], rtol=1e-6)
         assert 0.0 <= agg["collision_rate"] <= 1.0
+
+
+def test_scene_carries_the_adjacent_lanes(highway):
+    cfg, env = highway
+    base = env.unwrapped
+    ego = base.vehicle
+    h = cfg.history_steps
+    states = np.zeros((h + 1, 6))
+    states[:, 0] = ego.position[0] - ego.speed * 0.1 * np.arange(h, -1, -1)
+    states[:, 1] = ego.position[1]
+    states[:, 2] = ego.heading
+    states[:, 3] = ego.speed
+    scene = HW.scene_from_env(env, states, np.zeros((h, 2)), cfg)
+    scene.validate()
+    network = base.road.network
+    sides = HW.side_lane_indices(network, ego.lane_index)
+    assert len(sides) == int(scene.side_lanes_mask.any(-1).sum()) >= 1
+    _, d = network.get_lane(ego.lane_index).local_coordinates(ego.position)
+    width = 4.0  # highway-env's StraightLane.DEFAULT_WIDTH
+    for slot, sign in ((0, 1.0), (1, -1.0)):  # left lane at +y in the ego frame
+        if scene.side_lanes_mask[slot].any():
+            np.testing.assert_allclose(scene.side_lanes[slot, :, 1], -d + sign * width,
+                                       atol=1e-3)
+
+
+def test_lane_changes_count_held_lanes():
+    assert HW.count_lane_changes([1] * 5 + [2] * 10, 10) == 1
+    assert HW.count_lane_changes([1] * 5 + [2] * 9, 10) == 0
+    assert HW.count_lane_changes([1] * 5 + [2] * 10 + [1] * 10, 10) == 2
+    assert HW.count_lane_changes([], 10) == 0
+
+
+def test_tracking_control_runs_an_episode():
+    def biased_keep(scene, key):
+        del key
+        u = jnp.zeros((scene.expert_controls.shape[0], 2)).at[:, 1].set(-0.005)
+        return Decision(u, jnp.asarray(False), jnp.float32(0.0))
+
+    from flowplan_jax.sim.control import ControlConfig
+
+    cfg = HW.HighwayConfig(env_overrides=(("vehicles_count", 1),),
+                           control=ControlConfig(mode="track"))
+    out = HW.evaluate(biased_keep, cfg, seeds=[0], key=jax.random.PRNGKey(0), max_steps=30)
+    run = out["runs"][0]
+    assert run["off_road"] == 0.0 and run["lane_changes"] == 0.0
+    assert "lane_changes_mean" in out["aggregate"] and "off_road_rate" in out["aggregate"]

@@ -3,10 +3,15 @@
 Unlike the log replay, traffic here reacts (IDM / MOBIL). Each policy step (0.1 s) the
 environment's state becomes a `Scene` in the ego frame: the ego history (our own buffer of
 the states after each step, constant-velocity backwards before the first), the current
-lane's centerline (continued into the next lane where it ends), the nearest vehicles within
+lane's centerline (continued into the next lane where it ends), the lane options beside it
+(`side_lanes`: the lanes of the same road segment with index +-1 that exist, each sampled
+like the centerline from the ego's own lane coordinate and assigned to left / right by the
+side it lies on in the ego frame), the nearest vehicles within
 `actor_radius` with `predict.predict_actors` hypotheses (no heading history: the turn-rate
 mode equals constant velocity), no logged futures (masks False) and no expert (the current
-state repeated). The first control of the plan is applied as a `ContinuousAction`.
+state repeated). The first control of the plan is applied as a `ContinuousAction`
+(`HighwayConfig.control`: as is, or with the bounded lane-tracking correction of
+`sim.control`).
 
 Facts of highway-env 1.12.1 (read from its source) and how they are converted here:
 
@@ -34,7 +39,9 @@ Metrics per episode (`run_episode`): collision (`vehicle.crashed`), steps driven
 speed (m/s), progress (m, the ego's longitudinal displacement along +x, the road direction
 of both environments), and the minimum time gap to the vehicle ahead in the ego's lane:
 bumper-to-bumper gap / ego speed (s), over steps with a leader within `gap_range` m while
-the ego is settled in its lane (|offset| <= `settled_offset`).
+the ego is settled in its lane (|offset| <= `settled_offset`); completed lane changes (the
+ego's lane index, highway-env's nearest lane, changes and the new lane is held for 1 s);
+off-road (`vehicle.on_road` False at some step).
 """
 
 from __future__ import annotations
@@ -49,6 +56,7 @@ import numpy as np
 
 from flowplan_jax.dynamics import BicycleConfig
 from flowplan_jax.predict import predict_actors
+from flowplan_jax.sim.control import ControlConfig, executed_control
 from flowplan_jax.sim.replay import Decision
 from flowplan_jax.types import (
     HISTORY_STEPS,
@@ -108,6 +116,8 @@ class HighwayConfig:
       settled_offset: the time gap counts while the ego is within this lateral distance
         of its lane centre (not mid lane change).
       bicycle: our planner's dynamics (wheelbase for the curvature conversion).
+      control: how a plan's first control is executed (`sim.control`).
+      lane_change_hold: a new lane counts as a completed lane change once held this long (s).
     """
 
     env_id: str = "highway-v0"
@@ -128,6 +138,8 @@ class HighwayConfig:
     gap_range: float = 100.0
     settled_offset: float = 1.0
     bicycle: BicycleConfig = BicycleConfig()
+    control: ControlConfig = ControlConfig()
+    lane_change_hold: float = 1.0
 
     def __post_init__(self) -> None:
         if self.env_id not in ENV_IDS:
@@ -290,6 +302,16 @@ def scene_from_env(
     s_ego, _ = lane.local_coordinates(ego.position)
     s = s_ego - config.route_behind + np.arange(p) * (config.route_behind + ahead) / (p - 1)
     centerline = _frame(_lane_points(network, ego.lane_index, ego.position, s), origin, theta)
+    side_lanes = np.zeros((2, p, 2), np.float32)
+    side_mask = np.zeros((2, p), bool)
+    for index in side_lane_indices(network, ego.lane_index):
+        side = network.get_lane(index)
+        s_side, _ = side.local_coordinates(ego.position)
+        ss = s_side - config.route_behind + np.arange(p) * (config.route_behind + ahead) / (p - 1)
+        pts = _frame(_lane_points(network, index, ego.position, ss), origin, theta)
+        slot = 0 if float(np.mean(pts[:, 1])) > 0.0 else 1  # left of the ego frame: +y
+        side_lanes[slot] = pts
+        side_mask[slot] = True
 
     others = [v for v in base.road.vehicles if v is not ego]
     dist = np.array([np.hypot(*(np.asarray(v.position) - origin)) for v in others])
@@ -317,6 +339,8 @@ def scene_from_env(
         ego_size=np.array([ego.LENGTH, ego.WIDTH], np.float32),
         centerline=centerline.astype(np.float32),
         centerline_mask=np.ones((p,), bool),
+        side_lanes=side_lanes.astype(np.float32),
+        side_lanes_mask=side_mask,
         actor_state=state,
         actor_size=size,
         actor_mask=mask,
@@ -327,6 +351,13 @@ def scene_from_env(
         expert=expert,
         expert_controls=np.zeros((horizon, 2), np.float32),
     )
+
+
+def side_lane_indices(network: Any, lane_index: Any) -> list[tuple]:
+    """The lane indices beside `lane_index` on its road segment (id -1 and +1 that exist)."""
+    a, b, i = lane_index
+    n = len(network.graph[a][b])
+    return [(a, b, j) for j in (i - 1, i + 1) if 0 <= j < n]
 
 
 def _ego_state(vehicle: Any) -> np.ndarray:
@@ -371,7 +402,8 @@ def run_episode(
 
     Returns:
       dict: collision (0/1), steps, duration (s), mean_speed (m/s), progress (m),
-      min_time_gap (s; inf without a leader), fallback_fraction.
+      min_time_gap (s; inf without a leader), fallback_fraction, lane_changes (completed),
+      off_road (0/1).
     """
     env = env if env is not None else make_env(config)
     env.reset(seed=seed)
@@ -388,11 +420,15 @@ def run_episode(
     speeds, gaps, fallbacks = [s0[3]], [], 0
     x_start = float(base.vehicle.position[0])
     steps = 0
-    crashed = False
+    crashed = off_road = False
+    lanes = [base.vehicle.lane_index]
     for step in range(limit):
         scene = scene_from_env(env, states[-(h + 1):], controls[-h:], config)
         dec = plan_step(scene, jax.random.fold_in(key, step))
-        u = np.asarray(dec.controls, np.float64)[0]
+        if config.control.mode == "plan":
+            u = np.asarray(dec.controls, np.float64)[0]
+        else:
+            u = np.asarray(_executed(scene, dec.controls, config.control), np.float64)
         fallbacks += int(bool(dec.is_fallback))
         action = controls_to_action(u, config, speed=float(base.vehicle.speed))
         _, _, terminated, truncated, _ = env.step(action)
@@ -404,6 +440,8 @@ def run_episode(
         speeds.append(s[3])
         gaps.append(_time_gap(base, config))
         crashed = crashed or bool(base.vehicle.crashed)
+        off_road = off_road or not bool(base.vehicle.on_road)
+        lanes.append(base.vehicle.lane_index)
         if terminated or truncated or crashed:
             break
     return {
@@ -414,7 +452,30 @@ def run_episode(
         "progress": float(base.vehicle.position[0]) - x_start,
         "min_time_gap": float(min(gaps)) if gaps else math.inf,
         "fallback_fraction": fallbacks / max(steps, 1),
+        "lane_changes": float(count_lane_changes(
+            [ln[2] for ln in lanes], max(1, int(round(config.lane_change_hold / config.dt))))),
+        "off_road": float(off_road),
     }
+
+
+_executed = jax.jit(executed_control, static_argnames="config")
+
+
+def count_lane_changes(lane_ids: Sequence[int], hold: int) -> int:
+    """Completed lane changes in a sequence of lane ids: the settled lane switches to a new
+    one once held for `hold` consecutive steps (as `metrics.lane_changes`). highway-env
+    numbers the lanes of a road across its segments, so driving on into the next segment in
+    the same lane keeps the id; merge-v0's ramp joining lane 2 counts once held."""
+    if not lane_ids:
+        return 0
+    settled, cand, run, count = lane_ids[0], lane_ids[0], 0, 0
+    for ln in lane_ids:
+        run = run + 1 if ln == cand else 1
+        cand = ln
+        if run >= hold and cand != settled:
+            count += 1
+            settled = cand
+    return count
 
 
 def evaluate(
@@ -442,6 +503,8 @@ def evaluate(
         "min_time_gap_min": float(finite.min()) if finite.size else math.inf,
         "min_time_gap_median": float(np.median(finite)) if finite.size else math.inf,
         "fallback_fraction_mean": float(np.mean([r["fallback_fraction"] for r in runs])),
+        "lane_changes_mean": float(np.mean([r["lane_changes"] for r in runs])),
+        "off_road_rate": float(np.mean([r["off_road"] for r in runs])),
     }
     return {"seeds": list(seeds), "aggregate": agg, "runs": runs}
 
