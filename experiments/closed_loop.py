@@ -1,18 +1,26 @@
 """Closed-loop log-replay evaluation on the NGSIM test split (`flowplan_jax.sim`).
 
     python -m experiments.closed_loop --out DIR [--checkpoint RUN] [--data DIR]
-        [--max-episodes N] [--num-samples N] [--split test]
+        [--max-episodes N] [--num-samples N] [--split test] [--cost driving|paper]
+        [--control track|plan] [--modes non-reactive,reactive] [--gif] [--gif-episodes K]
 
 Episodes: every test-split vehicle with 2 s of history and >= 2 s of log after t0 (t0 = its
 first step + H; episodes up to 6 s), taken round-robin over the files up to
 `--max-episodes`. Files sharing a map id replay the same traffic (each lacks only its own
 planning-problem vehicle), so a vehicle already taken from another file of the same map
 id (same id, t0 and start position) is skipped. Planners at the same sample budget:
-FlowPlan and sigma-VAE (when `--checkpoint` holds them), random polynomial Frenet, and
-fallback-only; every planner keeps the safety fallbacks in its candidate set. Writes
-`closed_loop.json` (config, the aggregate per planner and per-episode metrics),
-`report.md` (the table) and `closed_loop.png` (a strip of episodes: driven paths vs the
-logged path, with the actors).
+FlowPlan and sigma-VAE (when `--checkpoint` holds them), the Frenet grid, fallback-only,
+and the logged ego (its logged controls replayed: the noise floor); every planner keeps
+the safety fallbacks in its candidate set. Each row runs in both replay modes: the other
+vehicles replaying their logs (non-reactive) and reactive IDM agents on their logged paths
+(`SimConfig.reactive`, `sim.reactive`). The planner cost is `costs.DRIVING_COST`
+(`--cost paper`: the paper's `CostConfig()`); the plan's first control is executed with the
+bounded lane-tracking correction (`--control track`, `sim.control`; `--control plan`: as
+planned). Writes `closed_loop.json` (config, the aggregate per planner and mode, and
+per-episode metrics), `report.md` (the tables) and `closed_loop.png` (a strip of episodes:
+driven paths vs the logged path, with the actors); `--gif` also writes `episode_<i>.gif`
+for `--gif-episodes` episodes (the first planner row, reactive, with its candidates;
+`sim.animation`).
 
 With `--highway-seeds K` (needs the `[sim]` extra) the same planners also drive highway-v0
 and merge-v0 for seeds 0..K-1 (`--highway-steps` policy steps each, reactive IDM/MOBIL
@@ -27,6 +35,7 @@ A scene file that cannot be read is skipped with one warning line and listed und
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -35,6 +44,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from flowplan_jax import costs
 from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.data.commonroad import read_recording, skip_file
 from flowplan_jax.data.dataset import SPLITS, assign_splits
@@ -43,6 +53,15 @@ from flowplan_jax.paths import default_data_dir
 from flowplan_jax.planner import PlannerConfig
 from flowplan_jax.sim import metrics as sim_metrics
 from flowplan_jax.sim import replay
+from flowplan_jax.sim.control import CONTROL_MODES, ControlConfig
+
+MODES = ("non-reactive", "reactive")
+MODE_COLUMNS = (
+    ("collision_rate", "collision", "{:.3f}"),
+    ("off_route_rate", "off-route", "{:.3f}"),
+    ("lane_changes_mean", "lane changes / ep.", "{:.3f}"),
+    ("mean_speed_mean", "speed (m/s)", "{:.1f}"),
+)
 
 TABLE_COLUMNS = (
     ("collision_rate", "collision", "{:.3f}"),
@@ -146,9 +165,25 @@ def run_planner(
     return rollouts, sim_metrics.batch_metrics(rollouts, episodes), seconds
 
 
-def _planners(args: argparse.Namespace, episodes: replay.Episode, config: replay.SimConfig):
-    """(name, plan_fn, planner config description) for every available planner."""
+def cost_config(name: str) -> costs.CostConfig:
+    """The planner cost: "driving" = `costs.DRIVING_COST` (the paper's cost where that is
+    not available yet, with a warning), "paper" = `CostConfig()`."""
+    if name == "paper":
+        return costs.CostConfig()
+    driving = getattr(costs, "DRIVING_COST", None)
+    if driving is None:
+        print("warning: flowplan_jax.costs.DRIVING_COST is not available; using the paper's "
+              "cost", file=sys.stderr)
+        return costs.CostConfig()
+    return driving
+
+
+def _planners(args: argparse.Namespace, episodes: replay.Episode, config: replay.SimConfig,
+              candidates: bool = False):
+    """(name, plan_fn, planner config description) for every available planner (with the
+    candidates in the Decision and without the logged-ego row when `candidates`)."""
     n = args.num_samples
+    cost = cost_config(args.cost)
     out = []
     params = None
     if args.checkpoint:
@@ -162,12 +197,17 @@ def _planners(args: argparse.Namespace, episodes: replay.Episode, config: replay
         for name, sampler in (("FlowPlan", "flowplan"), ("sigma-VAE", "vae")):
             needed = ("flowplan", "vae") if sampler == "flowplan" else ("vae",)
             if all(getattr(params, f) is not None for f in needed):
-                cfg = PlannerConfig(sampler=sampler, num_samples=n)
+                cfg = PlannerConfig(sampler=sampler, num_samples=n, cost=cost,
+                                    return_candidates=candidates)
                 out.append((name, replay.planner_fn(params, cfg), f"{sampler}, N={n}"))
-    cfg = PlannerConfig(sampler="frenet_random", num_samples=n)
-    out.append(("Frenet (polynomial)", replay.planner_fn(None, cfg), f"frenet_random, N={n}"))
-    cfg = PlannerConfig(sampler="fallback", num_samples=1)
+    cfg = PlannerConfig(sampler="frenet_grid", cost=cost, return_candidates=candidates)
+    out.append(("Frenet (grid)", replay.planner_fn(None, cfg),
+                f"frenet_grid, N={cfg.frenet.grid_size}"))
+    cfg = PlannerConfig(sampler="fallback", num_samples=1, cost=cost,
+                        return_candidates=candidates)
     out.append(("fallback only", replay.planner_fn(None, cfg), "fallback"))
+    if not candidates:
+        out.append(("logged ego", replay.replay_fn, "log replay, the noise floor"))
     return out, params
 
 
@@ -231,20 +271,23 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
     """highway-env evaluation of Frenet (and FlowPlan / sigma-VAE with params)."""
     from flowplan_jax.sim import highway_env as hw
 
+    cost = cost_config(args.cost)
     planners = [
-        ("Frenet (polynomial)", None, PlannerConfig(sampler="frenet_random", num_samples=n)),
-        ("fallback only", None, PlannerConfig(sampler="fallback", num_samples=1)),
+        ("Frenet (grid)", None, PlannerConfig(sampler="frenet_grid", cost=cost)),
+        ("fallback only", None, PlannerConfig(sampler="fallback", num_samples=1, cost=cost)),
     ]
     if params is not None:
         for name, sampler in (("FlowPlan", "flowplan"), ("sigma-VAE", "vae")):
             needed = ("flowplan", "vae") if sampler == "flowplan" else ("vae",)
             if all(getattr(params, f) is not None for f in needed):
-                planners.insert(0, (name, params, PlannerConfig(sampler=sampler, num_samples=n)))
+                planners.insert(0, (name, params, PlannerConfig(sampler=sampler, num_samples=n,
+                                                                cost=cost)))
     seeds = list(range(args.highway_seeds))
     out: dict = {"seeds": seeds, "steps": args.highway_steps, "results": {}}
     steps = {name: hw.jitted_plan_step(p, pcfg) for name, p, pcfg in planners}  # one compile
     for env_id in hw.ENV_IDS:
-        cfg = hw.HighwayConfig(env_id=env_id, duration=args.highway_steps * 0.1)
+        cfg = hw.HighwayConfig(env_id=env_id, duration=args.highway_steps * 0.1,
+                               control=ControlConfig(mode=args.control))
         for name, _, pcfg in planners:
             t = time.perf_counter()
             res = hw.evaluate(steps[name], cfg, seeds,
@@ -255,7 +298,8 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
             a = res["aggregate"]
             print(f"{env_id} {name}: collision={a['collision_rate']:.2f} "
                   f"speed={a['mean_speed']:.1f} progress={a['progress_mean']:.0f} "
-                  f"min_gap={a['min_time_gap_min']:.2f}", flush=True)
+                  f"min_gap={a['min_time_gap_min']:.2f} lane_changes={a['lane_changes_mean']:.2f} "
+                  f"off_road={a['off_road_rate']:.2f}", flush=True)
     return out
 
 
@@ -276,15 +320,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-replay", action="store_true", help="skip the NGSIM log replay")
     ap.add_argument("--strict", action="store_true",
                     help="refuse a data folder with an unreadable file (default: skip it)")
+    ap.add_argument("--cost", default="driving", choices=("driving", "paper"),
+                    help="planner cost: costs.DRIVING_COST or the paper's CostConfig()")
+    ap.add_argument("--control", default="track", choices=CONTROL_MODES,
+                    help="plan -> executed control (sim.control)")
+    ap.add_argument("--modes", default="non-reactive,reactive",
+                    help="comma-separated replay modes: non-reactive, reactive")
+    ap.add_argument("--planners", default="",
+                    help="comma-separated planner rows to run (default: all)")
+    ap.add_argument("--gif", action="store_true", help="write one GIF per chosen episode")
+    ap.add_argument("--gif-episodes", type=int, default=2)
     add_debug_flag(ap)
     args = ap.parse_args(argv)
     args.argv = list(argv) if argv is not None else sys.argv[1:]
+    args.modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    if not args.modes or any(m not in MODES for m in args.modes):
+        ap.error(f"--modes: expected a comma-separated subset of {MODES}")
     data_dir = args.data or default_data_dir()
     if not args.no_replay and not data_dir.is_dir():
         raise ValueError(f"--data: no folder {data_dir}")
     if args.checkpoint is not None and not args.checkpoint.is_dir():
         raise ValueError(f"--checkpoint: no folder {args.checkpoint}")
-    config = replay.SimConfig(max_steps=args.max_steps)
+    config = replay.SimConfig(max_steps=args.max_steps,
+                              control=ControlConfig(mode=args.control))
     args.out.mkdir(parents=True, exist_ok=True)
 
     lines = ["# Closed-loop evaluation", ""]
@@ -310,8 +368,8 @@ def main(argv: list[str] | None = None) -> int:
             "(median of the per-episode minima).",
             "",
             "| env | planner | collision rate | mean speed (m/s) | progress (m) | "
-            "min time gap (s) | fallback replans | time (s) |",
-            "|---|---|---|---|---|---|---|---|",
+            "min time gap (s) | lane changes / ep. | off-road | fallback replans | time (s) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for env_id, per in hw_out["results"].items():
             for name, r in per.items():
@@ -320,6 +378,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"| {env_id} | {name} ({r['planner']}) | {a['collision_rate']:.2f} | "
                     f"{a['mean_speed']:.1f} | {a['progress_mean']:.0f} | "
                     f"{a['min_time_gap_min']:.2f} ({a['min_time_gap_median']:.2f}) | "
+                    f"{a['lane_changes_mean']:.2f} | {a['off_road_rate']:.2f} | "
                     f"{a['fallback_fraction_mean']:.2f} | {r['seconds']} |"
                 )
         lines.append("")
@@ -338,18 +397,27 @@ def _replay(args: argparse.Namespace, data_dir: Path, config: replay.SimConfig,
     prep_s = time.perf_counter() - t0
     print(f"{len(metas)} episodes from {len({m['file'] for m in metas})} files "
           f"({prep_s:.0f} s)", flush=True)
-    results, rollouts = {}, {}
+    results: dict = {}
+    rollouts: dict = {}
     planners, params = _planners(args, episodes, config)
+    wanted = {p.strip() for p in getattr(args, "planners", "").split(",") if p.strip()}
+    planners = [p for p in planners if not wanted or p[0] in wanted]
     for name, fn, desc in planners:
-        roll, m, secs = run_planner(fn, episodes, config, args.batch, args.seed)
-        agg = sim_metrics.aggregate(m)
-        agg["seconds"] = round(secs, 1)
-        results[name] = {"planner": desc, "aggregate": agg,
-                         "episodes": {k: v.tolist() for k, v in m.items()}}
-        rollouts[name] = roll
-        print(f"{name}: " + ", ".join(f"{k}={agg[k]:.3f}" for k, _, _ in TABLE_COLUMNS)
-              + f" ({secs:.0f} s)", flush=True)
+        results[name] = {"planner": desc, "modes": {}}
+        for mode in args.modes:
+            cfg = dataclasses.replace(config, reactive=mode == "reactive")
+            roll, m, secs = run_planner(fn, episodes, cfg, args.batch, args.seed)
+            agg = sim_metrics.aggregate(m)
+            agg["seconds"] = round(secs, 1)
+            results[name]["modes"][mode] = {
+                "aggregate": agg, "episodes": {k: v.tolist() for k, v in m.items()}}
+            if mode == args.modes[0]:
+                rollouts[name] = roll
+            print(f"{name} [{mode}]: " + ", ".join(
+                f"{k}={agg[k]:.3f}" for k, _, _ in TABLE_COLUMNS + MODE_COLUMNS[2:3])
+                + f" ({secs:.0f} s)", flush=True)
 
+    mcfg = sim_metrics.MetricsConfig()
     record = {
         "command": " ".join(["python -m experiments.closed_loop", *args.argv]),
         "data": str(data_dir),
@@ -358,32 +426,96 @@ def _replay(args: argparse.Namespace, data_dir: Path, config: replay.SimConfig,
         "files": sorted({m["file"] for m in metas}),
         "skipped": skipped,
         "sim_config": {"max_steps": config.max_steps, "dt": config.scene.dt,
-                       "lane_half_width_m": sim_metrics.MetricsConfig().lane_half_width},
+                       "control": args.control, "cost": args.cost,
+                       "idm": dataclasses.asdict(config.idm),
+                       "lane_half_width_m": mcfg.lane_half_width,
+                       "off_route_margin_m": mcfg.off_route_margin},
         "num_samples": args.num_samples,
         "episodes": [{k: m[k] for k in ("file", "vehicle_id", "t0", "num_steps")}
                      for m in metas],
         "results": results,
     }
     (args.out / "closed_loop.json").write_text(json.dumps(record, indent=1))
+    floor = {mode: next(iter(results.values()))["modes"][mode]["aggregate"][
+        "expert_collision_rate"] for mode in args.modes} if results else {}
     lines += [
         "## NGSIM log replay",
         "",
         f"{len(metas)} episodes ({args.split} split of {data_dir.name}, up to "
         f"{config.max_steps * config.scene.dt:.0f} s each, mean "
-        f"{np.mean([m['num_steps'] for m in metas]) * 0.1:.2f} s); other vehicles replay "
-        f"the log. Off-route: |d| > {sim_metrics.MetricsConfig().lane_half_width} m from the "
-        "route centerline. 'log collision' is the logged ego's own overlap rate (noise floor).",
+        f"{np.mean([m['num_steps'] for m in metas]) * 0.1:.2f} s); cost {args.cost}, control "
+        f"{args.control}. Non-reactive: the other vehicles replay the log; reactive: IDM agents "
+        "on their logged paths (the log until a leader is closer than in the log). Off-route: "
+        f"farther than {mcfg.lane_half_width} + {mcfg.off_route_margin} m from every lane "
+        "option of the route's road at t0 (route lane, left, right). Lane changes: the "
+        "nearest lane option changes and is held >= 1 s. Noise floor: the logged ego's own "
+        "overlap rate with the logged traffic, "
+        + ", ".join(f"{mode} {v:.3f}" for mode, v in floor.items()) + ".",
         "",
-        "| planner | " + " | ".join(c[1] for c in TABLE_COLUMNS) + " | time (s) |",
-        "|---|" + "---|" * (len(TABLE_COLUMNS) + 1),
+        "| planner | " + " | ".join(f"{c[1]} ({mode})" for mode in args.modes
+                                  for c in MODE_COLUMNS) + " |",
+        "|---|" + "---|" * (len(MODE_COLUMNS) * len(args.modes)),
     ]
     for name, r in results.items():
-        a = r["aggregate"]
+        cells = [fmt.format(r["modes"][mode]["aggregate"][k])
+                 for mode in args.modes for k, _, fmt in MODE_COLUMNS]
+        lines.append(f"| {name} ({r['planner']}) | " + " | ".join(cells) + " |")
+    lines += ["", f"Details ({args.modes[0]}):", "",
+              "| planner | " + " | ".join(c[1] for c in TABLE_COLUMNS) + " | time (s) |",
+              "|---|" + "---|" * (len(TABLE_COLUMNS) + 1)]
+    for name, r in results.items():
+        a = r["modes"][args.modes[0]]["aggregate"]
         cells = [fmt.format(a[k]) for k, _, fmt in TABLE_COLUMNS]
         lines.append(f"| {name} ({r['planner']}) | " + " | ".join(cells) + f" | {a['seconds']} |")
     lines += ["", "![episodes](closed_loop.png)", ""]
     _figure(args.out / "closed_loop.png", episodes, metas, rollouts)
+    if args.gif:
+        for path in write_gifs(args, episodes, metas, config, wanted):
+            lines.append(f"![{path.stem}]({path.name})")
+        lines.append("")
     return params
+
+
+def pick_episodes(episodes: replay.Episode, metas: list[dict], num: int) -> list[int]:
+    """Long episodes where the logged ego moved, spread over the files (at most `num`)."""
+    moved = [i for i in range(len(metas))
+             if np.hypot(*episodes.expert_states[i][metas[i]["num_steps"], :2]) > 10.0]
+    order = sorted(moved or range(len(metas)), key=lambda i: (-metas[i]["num_steps"], i))
+    picks, seen = [], set()
+    for i in order:
+        if metas[i]["file"] not in seen and len(picks) < num:
+            picks.append(i)
+            seen.add(metas[i]["file"])
+    for i in order:
+        if i not in picks and len(picks) < num:
+            picks.append(i)
+    return picks
+
+
+def write_gifs(args: argparse.Namespace, episodes: replay.Episode, metas: list[dict],
+               config: replay.SimConfig, wanted: set[str] | None = None) -> list[Path]:
+    """One GIF per chosen episode: the first planner row, reactive replay, with candidates."""
+    from flowplan_jax.sim.animation import write_gif
+
+    picks = pick_episodes(episodes, metas, args.gif_episodes)
+    if not picks:
+        return []
+    planners, _ = _planners(args, episodes, config, candidates=True)
+    planners = [p for p in planners if not wanted or p[0] in wanted] or planners
+    name, fn, _ = planners[0]
+    cfg = dataclasses.replace(config, reactive="reactive" in args.modes)
+    sub = jax.tree_util.tree_map(lambda a: np.asarray(a)[np.array(picks)], episodes)
+    roll = replay.make_simulator(fn, cfg)(sub, jax.random.PRNGKey(args.seed))
+    paths = []
+    for j, i in enumerate(picks):
+        ep = jax.tree_util.tree_map(lambda a, j=j: np.asarray(a)[j], sub)
+        r = jax.tree_util.tree_map(lambda a, j=j: np.asarray(a)[j], roll)
+        m = metas[i]
+        path = args.out / f"episode_{i}.gif"
+        write_gif(path, ep, r, title=f"{name}: {m['file']} vehicle {m['vehicle_id']}")
+        paths.append(path)
+        print(f"wrote {path}", flush=True)
+    return paths
 
 
 if __name__ == "__main__":
