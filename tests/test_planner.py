@@ -279,3 +279,90 @@ def test_cem_lowers_its_objective_on_real_scenes(real_scenes, objective):
     curves = np.asarray(jax.jit(jax.vmap(curve))(real_scenes, keys))
     assert curves.shape == (2, 4)
     assert np.all(curves[:, -1] < curves[:, 0]), curves
+
+
+# ----------------------------------------------------- observation-only planning (helper-1)
+
+
+def _small_params(scene):
+    from flowplan_jax.checkpoints import init_planner_params
+
+    return init_planner_params(
+        scene, key=jax.random.key(0),
+        flow_config={"hidden": 16, "num_layers": 1, "context_dim": 8, "encoder_hidden": 16,
+                     "actor_hidden": 8},
+    )
+
+
+def _labels_changed(scene):
+    """The scene with every label array changed (the planner must not notice)."""
+    expert = jax.tree_util.tree_map(lambda v: np.asarray(v) + np.float32(5.0), scene.expert)
+    return scene.replace(
+        expert=expert,
+        expert_controls=np.asarray(scene.expert_controls) + np.float32(1.0),
+        actor_future=np.asarray(scene.actor_future) + np.float32(3.0),
+        actor_future_mask=~np.asarray(scene.actor_future_mask) & np.asarray(
+            scene.actor_mask)[:, None],
+    )
+
+
+@pytest.mark.parametrize("sampler", ["flowplan", "frenet_random"])
+def test_plan_reads_only_the_observation(scene, sampler):
+    params = _small_params(scene) if sampler == "flowplan" else None
+    cfg = PlannerConfig(sampler=sampler, num_samples=16, return_candidates=True)
+    fn = jax.jit(lambda p, s, k: plan(p, s, k, cfg))
+    key = jax.random.key(2)
+    from_scene = fn(params, scene, key)
+    from_obs = fn(params, scene.observation, key)
+    chex.assert_trees_all_equal(from_scene, from_obs)
+    changed = _labels_changed(scene)
+    assert not np.array_equal(np.asarray(changed.expert_controls),
+                              np.asarray(scene.expert_controls))
+    chex.assert_trees_all_equal(fn(params, changed, key), from_scene)
+
+
+def test_include_fallbacks_false_works_for_every_sampler(scene):
+    from flowplan_jax.planner import FRENET_SAMPLERS, LATENT_SAMPLERS
+    from flowplan_jax.samplers.frenet import frenet_grid_config_for
+
+    params = _small_params(scene)
+    for sampler in LATENT_SAMPLERS + FRENET_SAMPLERS:
+        cfg = PlannerConfig(sampler=sampler, num_samples=8, include_fallbacks=False,
+                            return_candidates=True, frenet=frenet_grid_config_for(8))
+        p = plan_jit(params, scene, jax.random.key(0), cfg)
+        n = cfg.frenet.grid_size if sampler == "frenet_grid" else 8
+        assert p.candidates.x.shape == (n, 21), sampler
+        assert not bool(p.is_fallback), sampler
+        assert np.isfinite(float(p.cost)), sampler
+        assert 0 <= int(p.index) < n
+        if sampler in LATENT_SAMPLERS:
+            assert int(p.num_infeasible) == 0
+    with pytest.raises(ValueError, match="include_fallbacks"):
+        PlannerConfig(sampler="fallback", include_fallbacks=False)
+
+
+def test_frenet_plans_are_bicycle_rollouts_of_their_controls(scene):
+    from flowplan_jax.dynamics import initial_state_from, rollout_bicycle
+
+    cfg = PlannerConfig(sampler="frenet_random", num_samples=64, return_candidates=True,
+                        include_fallbacks=False)
+    p = plan_jit(None, scene, jax.random.key(5), cfg)
+    again = rollout_bicycle(initial_state_from(scene.history, -1), p.controls, cfg.bicycle)
+    chex.assert_trees_all_close(again, p.trajectory, atol=1e-5)
+    b = cfg.bicycle
+    u = np.asarray(p.controls)
+    assert np.all((u[:, 0] >= b.min_accel) & (u[:, 0] <= b.max_accel))
+    assert np.all(np.abs(u[:, 1]) <= b.max_steer)
+    # Every candidate is within the bounds: accelerations of the re-rolled candidates.
+    acc = np.asarray(p.candidates.acceleration[:, 1:])
+    assert acc.max() <= b.max_accel + 1e-5 and acc.min() >= b.min_accel - 1e-5
+    assert 0 <= int(p.num_infeasible) <= 64
+
+
+def test_horizon_comes_from_the_config(scene):
+    with pytest.raises(ValueError, match="frenet.horizon"):
+        PlannerConfig(horizon=30)
+    with pytest.raises(ValueError, match="horizon"):
+        plan(None, scene, jax.random.key(0), PlannerConfig(
+            sampler="fallback", horizon=10,
+            frenet=dataclasses.replace(PlannerConfig().frenet, horizon=10)))
