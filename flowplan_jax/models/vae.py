@@ -126,6 +126,9 @@ class VAEConfig:
         context row), steer = max_steer * tanh(arctan(L a / max(v, 2)^2) / max_steer), so one
         latent step moves the path sideways by about as much at 25 m/s as at 8 m/s.
       max_lateral_accel: m/s^2, the bound of that lateral acceleration.
+      kl_weight: beta, the weight of the KL term (1 = the sigma-VAE ELBO); > 1 pulls the
+        aggregate posterior towards N(0, I), so decoded prior samples spread like the data
+        rather than into the prior's holes.
       position_weight: weight of a position NLL through the differentiable bicycle
         rollout from the snippet's step-0 state: x and y (m, ego frame: y is the lateral
         offset) of the reconstruction's rollout against the target's; 0 disables.
@@ -150,6 +153,7 @@ class VAEConfig:
     position_weight: float = 0.0
     steer_output: str = "angle"
     max_lateral_accel: float = 4.0
+    kl_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if self.latent_dim < 1:
@@ -633,7 +637,7 @@ def sigma_vae_loss(
     nll, log_sigmas = _channel_nll(channels, config.per_channel_sigma)
     kl_dims = 0.5 * (mean**2 + jnp.exp(2.0 * log_std) - 1.0 - 2.0 * log_std)
     kl = jnp.sum(kl_dims, axis=-1)
-    loss = jnp.mean(nll + kl)
+    loss = jnp.mean(nll + config.kl_weight * kl)
     metrics = {
         "loss": loss,
         "nll": jnp.mean(nll),

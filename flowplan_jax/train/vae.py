@@ -93,6 +93,7 @@ class VAETrainConfig:
     per_channel_sigma: bool = VAEConfig().per_channel_sigma
     position_weight: float = VAEConfig().position_weight
     steer_output: str = VAEConfig().steer_output
+    kl_weight: float = VAEConfig().kl_weight
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
     keep_checkpoints: int = 3
@@ -112,6 +113,7 @@ class VAETrainConfig:
             per_channel_sigma=self.per_channel_sigma,
             position_weight=self.position_weight,
             steer_output=self.steer_output,
+            kl_weight=self.kl_weight,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -337,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--per-channel-sigma", type=int, default=int(VAETrainConfig.per_channel_sigma),
                    help="1: one optimal sigma per reconstruction channel")
     p.add_argument("--position-weight", type=float, default=VAETrainConfig.position_weight)
+    p.add_argument("--kl-weight", type=float, default=VAETrainConfig.kl_weight)
     p.add_argument("--steer-output", default=VAETrainConfig.steer_output,
                    choices=("angle", "lateral_accel"))
     p.add_argument("--max-files", type=int, default=None, help="use only the first N files")
@@ -356,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
                              min_steer_speed=args.min_steer_speed,
                              per_channel_sigma=bool(args.per_channel_sigma),
                              position_weight=args.position_weight,
-                             steer_output=args.steer_output,
+                             steer_output=args.steer_output, kl_weight=args.kl_weight,
                              progress=not args.no_progress)
         run_dir = out if args.sweep is None else out / f"D{d}"
         t0 = time.perf_counter()
