@@ -1,9 +1,13 @@
 """Closed-loop log replay: the ego drives with a planner, the other vehicles replay their logs.
 
 For an episode (file, vehicle, t0) the ego starts from that vehicle's logged state at t0;
-every other vehicle replays its log (non-reactive). At each 0.1 s step k the scene is
-rebuilt in the *simulated* ego frame, the planner is called and the first control of its
-plan is executed through the kinematic bicycle (`dynamics.rollout_bicycle`, one step).
+every other vehicle replays its log (non-reactive), or, with `SimConfig.reactive`, follows
+its logged path at a pace set by an IDM w.r.t. the vehicle ahead on it, the ego included
+(`sim.reactive`: it replays its log exactly while no leader is closer than in the log). At
+each 0.1 s step k the scene is rebuilt in the *simulated* ego frame, the planner is called
+and the first control of its plan (`SimConfig.control`, `sim.control`: as planned or with
+the bounded lane-tracking correction) is executed through the kinematic bicycle
+(`dynamics.rollout_bicycle`, one step).
 
 Host side (numpy, `build_episodes`): per episode, fixed shapes plus masks, in the
 **episode frame** (the ego frame at t0: origin at the logged ego position, +x along its
@@ -16,7 +20,8 @@ logged heading, so step 0's scene equals `data.scenes.build_scene`'s frame):
   ego at t0), built with the data module's map matching and route following
   (`data.routes.lane_options`: the ego's lanelet at t0 continued through its successors, from
   the map alone) extended far enough for S steps of driving plus the scene
-  window ahead;
+  window ahead; the left / right lane options of `lane_options` the same way
+  (`side_routes`) and the speed limit of the ego's lanelet;
 - the logged tracks of up to M candidate vehicles (those that come within
   `actor_radius + candidate_margin` m of the logged ego during the episode), time columns
   t0 - (Y-1) .. t0 + S + T (Y = 11 heading samples for the predictor's turn rate).
@@ -27,7 +32,9 @@ at step k (`scene_at`): history = the simulated states buffer (the logged histor
 steps before t0), history controls = the executed controls buffer; centerline = P route
 points from `route_behind_scene` m behind the ego's projection, spaced like the data scenes
 ((behind + max(ahead_min, ahead_time * v)) / (P - 1), v the current simulated speed), by
-linear interpolation on the uniform route; actors = the A nearest vehicles present at t0 + k
+linear interpolation on the uniform route; side lanes = the same window on each side
+route from the ego's projection on it (masked where absent or ended); actors = the A
+nearest vehicles present at t0 + k (the simulated ones in reactive mode)
 within `actor_radius` (`lax.top_k`), with their logged futures and `predict.predict_actors`
 hypotheses; expert = the logged ego future from t0 + k (metrics only; it is also what a
 log-replaying planner executes). Steps past the end of the log (`step_valid` False) keep the
