@@ -159,8 +159,8 @@ class FlowTrainConfig:
     eval_scenes: int = 256
     eval_samples: int = 64
     reference_samples: int = 256
-    plateau_patience: int = 0
-    plateau_min_rel: float = 0.01
+    plateau_patience: int = 2
+    plateau_min_rel: float = 0.02
     bicycle: BicycleConfig = BicycleConfig()
     cost: CostConfig = CostConfig()
 

@@ -68,7 +68,8 @@ class VAETrainConfig:
       seed: parameter init, reparameterisation noise and data order.
       latent_dim, conv_channels, kernel_size, hidden, smoothing_steps, init_log_std,
         steer_target, min_steer_speed, per_channel_sigma, position_weight: the `VAEConfig`
-        (the last four choose the reconstruction loss, see `models.vae.VAEConfig`).
+        steer_output, kl_weight (these choose the reconstruction loss and the decoder's
+        steering output, see `models.vae.VAEConfig`).
       bicycle: dynamics (decoder bounds and validation rollouts).
       eval_batch_size: validation batch; keep_checkpoints: orbax keeps the last k.
       progress: tqdm bar.
@@ -88,10 +89,14 @@ class VAETrainConfig:
     hidden: int = VAEConfig().hidden
     smoothing_steps: float = VAEConfig().smoothing_steps
     init_log_std: float = VAEConfig().init_log_std
-    steer_target: str = VAEConfig().steer_target
-    min_steer_speed: float = VAEConfig().min_steer_speed
-    per_channel_sigma: bool = VAEConfig().per_channel_sigma
-    position_weight: float = VAEConfig().position_weight
+    # The loss (issue 12; chosen on the NGSIM val split of a 32-file slice): steering as
+    # lateral acceleration, masked below 1 m/s, one sigma per channel, x / y position NLL
+    # through the rollout. Median 2 s error 0.47 -> 0.25 m, KL per dim [1.0 1.4 0.06 0.35
+    # 0.27] -> [1.3 0.9 3.2 2.0 0.6]; `VAEConfig()` keeps the original loss.
+    steer_target: str = "lateral_accel"
+    min_steer_speed: float = 1.0
+    per_channel_sigma: bool = True
+    position_weight: float = 1.0
     steer_output: str = VAEConfig().steer_output
     kl_weight: float = VAEConfig().kl_weight
     bicycle: BicycleConfig = BicycleConfig()
