@@ -135,3 +135,25 @@ def test_density_cost_prior_density_against_direct_computation(tiny):
     dens = out["vae"]["cem_log_density"]
     assert dens[-1] > dens[0] + 0.5
     assert float(standard_normal_log_prob(np.zeros((1, 3)))[0]) >= dens[-1]
+
+
+def test_results_sections_with_a_flow_gives_both_keys(tiny):
+    from flowplan_jax.samplers.learned import SamplerParams
+    from flowplan_jax.train import flow as TF
+
+    vae, scenes = tiny
+    sub = jax.tree.map(lambda a: a[:2], scenes)
+    cfg = TF.FlowTrainConfig(num_layers=1, hidden=8, num_hidden_layers=1, num_components=2,
+                             context_dim=4, encoder_hidden=8, actor_hidden=4, progress=False)
+    example = jax.tree.map(lambda a: a[0], sub)
+    flow = TF.build_model(TF.init_params(cfg, 3, example, key=jax.random.PRNGKey(2)), cfg, 3)
+    meta = [{"lane_change": True}, {"lane_change": False}]
+    out = cv.results_sections(SamplerParams(vae=vae, flowplan=flow), sub, meta,
+                              key=jax.random.PRNGKey(3), num_samples=4, density_scenes=2,
+                              frenet=False, num_prior=6, num_frenet=2, cem_iterations=1,
+                              cem_samples=4, cem_elites=2, chunk=2)
+    json.dumps(out)
+    assert set(out["coverage"]) >= {"speed_bins", "expert", "vae", "flowplan", "vae_model"}
+    assert set(out["density_cost"]) == {"proposal", "flowplan", "vae"}
+    assert {"spearman", "slope"} <= set(out["density_cost"]["flowplan"])
+    assert out["coverage"]["vae_model"]["lane_change_count"] == 1

@@ -396,6 +396,10 @@ def test_per_channel_sigma_loss_matches_reference_and_gradients_finite(norm, dat
     kl = np.sum(0.5 * (mu**2 + np.exp(2 * lsd) - 1 - 2 * lsd), -1)
     np.testing.assert_allclose(float(loss), np.mean(nll + kl), rtol=2e-4)
     assert met["sigma_channels"].shape == (4,)
+    beta = V.VAEConfig(latent_dim=5, **SMALL, **LAT, kl_weight=3.0)
+    loss3, _ = V.sigma_vae_loss(model.params, model.batch_stats, norm, jnp.asarray(x),
+                                jnp.asarray(c), beta, key=key, train=False, state0=s0)
+    np.testing.assert_allclose(float(loss3), np.mean(nll + 3.0 * kl), rtol=2e-4)
 
     def f(params):
         return V.sigma_vae_loss(params, model.batch_stats, norm, jnp.asarray(x), jnp.asarray(c),
