@@ -34,6 +34,14 @@ a parameter: gradients flow through its closed form (equivalent to the optimum o
 learned-sigma loss). x_n, x_hat_n are in normalised units. This matches the paper's
 D ln sigma + D / (2 sigma^2) MSE + KL.
 
+Options (`VAEConfig`; the defaults give the loss above, `train.vae.VAETrainConfig` turns
+them on): the NLL becomes a sum over the channels of `reconstruction_channels` (the
+acceleration; the steering, or the lateral acceleration v^2 tan(delta) / L it causes,
+masked below `min_steer_speed`; the x / y positions of the bicycle rollouts), each with
+its own optimal sigma when `per_channel_sigma`; `kl_weight` scales the KL; `steer_output`
+"lateral_accel" makes the decoder's steering output a lateral acceleration at the current
+speed. The decoder always returns controls `(T, 2)`.
+
 Pure functions `encode`, `decode`, `reconstruct` take a `VAEModel` (params, batch_stats,
 normalisation, static config) and run in eval mode (frozen batch statistics); they accept
 one example or any leading batch shape, and jit / vmap / grad through them.
