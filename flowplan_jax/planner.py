@@ -25,9 +25,8 @@ None); `config` is a frozen, hashable `PlannerConfig` of static choices, so
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
-import flax.struct
 import jax
 import jax.numpy as jnp
 
@@ -49,14 +48,7 @@ CEM_OBJECTIVES = ("cost", "density")
 PlannerParams = learned.SamplerParams
 
 
-@flax.struct.dataclass
-class Plan(types.Plan):
-    """`types.Plan` plus `num_infeasible`: int32 scalar, the Frenet samples whose bicycle
-    re-roll left the polynomial by more than `FrenetConfig.feasibility_tolerance` (costed
-    as re-rolled, i.e. as the car would drive them); 0 for the latent samplers and the
-    fallbacks. (Kept here until `types.Plan` carries the field.)"""
-
-    num_infeasible: Any = 0
+Plan = types.Plan
 
 
 @dataclasses.dataclass(frozen=True)

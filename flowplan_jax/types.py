@@ -355,6 +355,9 @@ class Plan:
     - `candidates`: optional Trajectory `(N, T+1)` of all candidates;
       `candidate_costs`: optional `(N,)`.
     - `num_samples`: int, samples costed in total (CEM iterations summed).
+    - `num_infeasible`: int32 scalar, the Frenet samples whose bicycle re-roll left the
+      polynomial by more than `FrenetConfig.feasibility_tolerance` (costed as re-rolled,
+      i.e. as the car would drive them); 0 for the latent samplers and the fallbacks.
     """
 
     trajectory: Trajectory
@@ -366,6 +369,7 @@ class Plan:
     is_fallback: Any
     candidates: Any = None
     candidate_costs: Any = None
+    num_infeasible: Any = 0
     num_samples: int = flax.struct.field(pytree_node=False, default=0)
 
 

@@ -113,7 +113,7 @@ def _generic_scene():
     xy = state[:2, None, None, :2] + dist[..., None] * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
     modes = jnp.concatenate([xy, jnp.broadcast_to(yaw, dist.shape)[..., None]], -1)
     modes = modes + 0.05 * jax.random.normal(k_noise, modes.shape)
-    return dataclasses.replace(s, actor_state=state, predictions=s.predictions.at[:2].set(modes))
+    return s.replace(actor_state=state, predictions=s.predictions.at[:2].set(modes))
 
 
 def test_grad_of_the_plan_cost_through_the_learned_sampler_matches_finite_differences():
@@ -139,7 +139,7 @@ def test_grad_of_the_plan_cost_through_the_learned_sampler_matches_finite_differ
     cfg = PlannerConfig(sampler="flowplan", num_samples=8, include_fallbacks=False)
 
     def cost(predictions, actor_state):
-        moved = dataclasses.replace(scene, predictions=predictions, actor_state=actor_state)
+        moved = scene.replace(predictions=predictions, actor_state=actor_state)
         p = plan(params, moved, jax.random.key(1), cfg)
         return p.cost, (p.index, p.cost_terms["obstacle"])
 
@@ -155,8 +155,9 @@ def test_grad_of_the_plan_cost_through_the_learned_sampler_matches_finite_differ
     assert not np.any(g_state[2:]) and not np.any(g_pred[2:])
 
     # Central differences, all in one vmapped call: the 8 actor-state coordinates of the two
-    # actors (step 0.1) and 4 random directions in prediction space (step 0.01).
-    h_state, h_pred = 0.1, 0.01
+    # actors (step 0.03) and 4 random directions in prediction space (step 0.003). The heading
+    # enters the encoder through cos/sin: a 0.1 rad step had a 7 % O(h^2) error there.
+    h_state, h_pred = 0.03, 0.003
     e_state = np.zeros((8, *x_state.shape), np.float32)
     for i in range(8):
         e_state[i, i // 4, i % 4] = 1.0
@@ -173,8 +174,8 @@ def test_grad_of_the_plan_cost_through_the_learned_sampler_matches_finite_differ
     fd_state, fd_pred = fd[:8], fd[8:]
     lin_state = g_state[:2].reshape(-1)
     lin_pred = (d_pred * g_pred).reshape(4, -1).sum(-1)
-    # Tolerance: float32 rounding of a cost ~1e2 is ~1e-5, i.e. ~1e-4 in a difference
-    # quotient with step 0.1 (~1e-3 with step 0.01), against gradients of norm ~1 (state)
+    # Tolerance: float32 rounding of a cost ~1e2 is ~1e-5, i.e. ~3e-4 in a difference
+    # quotient with step 0.03 (~2e-3 with step 0.003), against gradients of norm ~0.3 (state)
     # and ~10 (directional, predictions); the O(h^2) truncation measured ~0.2 % (state)
     # and ~0.05 % (predictions). 2 % of the norm leaves a 10x margin.
     assert np.linalg.norm(fd_state - lin_state) <= 0.02 * np.linalg.norm(lin_state), (
@@ -216,9 +217,11 @@ def test_refined_controls_stay_inside_the_bounds_and_reproduce_the_trajectory():
     # trajectory was rolled out from the clipped controls.
     from flowplan_jax.dynamics import initial_state_from, rollout_bicycle
 
+    # Refined from the fallbacks (constant speed / braking): Frenet candidates now arrive
+    # re-rolled inside the bounds and near-optimal, so refinement may not improve on them.
     empty = make_scene(num_actors=0, speed=5.0)
     cfg = PlannerConfig(
-        sampler="frenet_random",
+        sampler="fallback",
         num_samples=16,
         refine=RefineConfig(steps=10, top_m=2, learning_rate=1.0),
     )
