@@ -476,6 +476,16 @@ def box_circles(
 # -------------------------------------------------------------------------- rigid frames
 
 
+def frame_xy(xy: jnp.ndarray, origin_xy: jnp.ndarray, origin_heading: jnp.ndarray) -> jnp.ndarray:
+    """Points `(..., 2)` (m) in the frame at `origin_xy` `(2,)` with x along `origin_heading`:
+    `R(-origin_heading) (xy - origin_xy)`."""
+    xy = jnp.asarray(xy)
+    c, s = jnp.cos(origin_heading), jnp.sin(origin_heading)
+    dx = xy[..., 0] - origin_xy[..., 0]
+    dy = xy[..., 1] - origin_xy[..., 1]
+    return jnp.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+
 def to_frame(
     xy: jnp.ndarray,
     heading: jnp.ndarray,
@@ -493,11 +503,7 @@ def to_frame(
     Returns:
       xy `(..., 2)` and heading `(...)` in the new frame.
     """
-    xy = jnp.asarray(xy)
-    c, s = jnp.cos(origin_heading), jnp.sin(origin_heading)
-    dx = xy[..., 0] - origin_xy[..., 0]
-    dy = xy[..., 1] - origin_xy[..., 1]
-    out = jnp.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+    out = frame_xy(xy, origin_xy, origin_heading)
     return out, wrap_angle(jnp.asarray(heading) - origin_heading)
 
 

@@ -49,7 +49,7 @@ import numpy as np
 
 from flowplan_jax.data.scene_config import SceneConfig
 from flowplan_jax.dynamics import invert_bicycle
-from flowplan_jax.geometry import wrap_angle
+from flowplan_jax.geometry import frame_xy, wrap_angle
 from flowplan_jax.predict import predict_actors
 from flowplan_jax.types import EGO_LENGTH, EGO_WIDTH, NUM_SIDE_LANES, Observation, Trajectory
 
@@ -305,12 +305,6 @@ def _fill_forward(points: jnp.ndarray) -> jnp.ndarray:
     return jnp.where(jnp.any(ok), points[src], 0.0)
 
 
-def _rotate(xy: jnp.ndarray, origin: jnp.ndarray, theta: jnp.ndarray) -> jnp.ndarray:
-    c, s = jnp.cos(theta), jnp.sin(theta)
-    dx, dy = xy[..., 0] - origin[0], xy[..., 1] - origin[1]
-    return jnp.stack([c * dx + s * dy, -s * dx + c * dy], -1)
-
-
 def _project(points: jnp.ndarray, xy: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Arc length `()` of the closest point to `xy` `(2,)` on the polyline `(M, 2)`
     (segments clamped, zero-length segments never chosen) and the unit tangent `(2,)` of
@@ -362,7 +356,7 @@ def _observation(hist, route, lanes, act, sizes, amask, esize, limit, *, config:
     hist = _fill_forward(hist)
     origin, theta0 = hist[-1, :2], hist[-1, 2]
     heading = jnp.unwrap(hist[:, 2])
-    xy = _rotate(hist[:, :2], origin, theta0).at[-1].set(0.0)
+    xy = frame_xy(hist[:, :2], origin, theta0).at[-1].set(0.0)
     heading = (heading - heading[-1]).at[-1].set(0.0)
     speed = hist[:, 3]
     zeros = jnp.zeros_like(speed)
@@ -377,7 +371,7 @@ def _observation(hist, route, lanes, act, sizes, amask, esize, limit, *, config:
     behind = config.route_behind
     ahead = jnp.maximum(config.route_ahead_min, config.route_ahead_time * speed[-1])
     spacing = (behind + ahead) / (p - 1)
-    route_e = _rotate(_fill_forward(route), origin, theta0)
+    route_e = frame_xy(_fill_forward(route), origin, theta0)
     centerline, cmask, _ = _sample_lane(route_e, behind, ahead, spacing, p)
     side_lanes = jnp.zeros((NUM_SIDE_LANES, p, 2), jnp.float32)
     side_mask = jnp.zeros((NUM_SIDE_LANES, p), bool)
@@ -386,7 +380,7 @@ def _observation(hist, route, lanes, act, sizes, amask, esize, limit, *, config:
         foot_route = _at(route_e, _cum_length(route_e), s_route)
         pts, masks, offsets, valid = [], [], [], []
         for lane in lanes:
-            lane_e = _rotate(_fill_forward(lane), origin, theta0)
+            lane_e = frame_xy(_fill_forward(lane), origin, theta0)
             lp, lm, length = _sample_lane(lane_e, behind, ahead, spacing, p)
             s_lane, _ = _project(lane_e, jnp.zeros((2,)))
             foot = _at(lane_e, _cum_length(lane_e), s_lane) - foot_route
@@ -415,7 +409,7 @@ def _observation(hist, route, lanes, act, sizes, amask, esize, limit, *, config:
     keep = amask & finite & (dist <= config.actor_radius)
     order = jnp.argsort(jnp.where(keep, dist, jnp.inf), stable=True)[:num_a]
     a_mask = keep[order]
-    a_xy = _rotate(act[order, :2], origin, theta0)
+    a_xy = frame_xy(act[order, :2], origin, theta0)
     a_heading = wrap_angle(act[order, 2] - theta0)
     actor_state = jnp.concatenate([a_xy, a_heading[:, None], act[order, 3:4]], -1)
     actor_state = jnp.where(a_mask[:, None], actor_state, 0.0)

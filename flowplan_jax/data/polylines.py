@@ -17,6 +17,7 @@ __all__ = [
     "crop",
     "dedupe",
     "dense",
+    "frame_points",
     "project",
     "to_frame",
     "wrap_angle",
@@ -96,3 +97,10 @@ def to_frame(
     dx, dy = np.asarray(x) - origin[0], np.asarray(y) - origin[1]
     c, s = math.cos(theta0), math.sin(theta0)
     return c * dx + s * dy, -s * dx + c * dy
+
+
+def frame_points(points: np.ndarray, origin: np.ndarray, theta0: float) -> np.ndarray:
+    """`to_frame` of points `(..., 2)` (m), float64, returned stacked `(..., 2)`."""
+    pts = np.asarray(points, np.float64)
+    x, y = to_frame(pts[..., 0], pts[..., 1], (float(origin[0]), float(origin[1])), theta0)
+    return np.stack([x, y], -1)

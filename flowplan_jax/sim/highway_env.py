@@ -54,6 +54,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from flowplan_jax.data.polylines import frame_points
 from flowplan_jax.dynamics import BicycleConfig
 from flowplan_jax.predict import predict_actors
 from flowplan_jax.sim.control import ControlConfig, executed_control
@@ -259,12 +260,6 @@ def _lane_points(network: Any, lane_index: Any, position: np.ndarray, s: np.ndar
     return out
 
 
-def _frame(xy: np.ndarray, origin: np.ndarray, theta: float) -> np.ndarray:
-    c, s = math.cos(theta), math.sin(theta)
-    d = np.asarray(xy, np.float64) - origin
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
-
-
 def scene_from_env(
     env: Any, history: np.ndarray, history_controls: np.ndarray, config: HighwayConfig
 ) -> Scene:
@@ -287,7 +282,7 @@ def scene_from_env(
         )
     origin = np.asarray(history[-1, :2], np.float64)
     theta = float(history[-1, 2])
-    hxy = _frame(history[:, :2], origin, theta)
+    hxy = frame_points(history[:, :2], origin, theta)
     hist = Trajectory(
         x=hxy[:, 0], y=hxy[:, 1], heading=history[:, 2] - theta, speed=history[:, 3],
         acceleration=history[:, 4], curvature=history[:, 5],
@@ -301,14 +296,14 @@ def scene_from_env(
     lane = network.get_lane(ego.lane_index)
     s_ego, _ = lane.local_coordinates(ego.position)
     s = s_ego - config.route_behind + np.arange(p) * (config.route_behind + ahead) / (p - 1)
-    centerline = _frame(_lane_points(network, ego.lane_index, ego.position, s), origin, theta)
+    centerline = frame_points(_lane_points(network, ego.lane_index, ego.position, s), origin, theta)
     side_lanes = np.zeros((2, p, 2), np.float32)
     side_mask = np.zeros((2, p), bool)
     for index in side_lane_indices(network, ego.lane_index):
         side = network.get_lane(index)
         s_side, _ = side.local_coordinates(ego.position)
         ss = s_side - config.route_behind + np.arange(p) * (config.route_behind + ahead) / (p - 1)
-        pts = _frame(_lane_points(network, index, ego.position, ss), origin, theta)
+        pts = frame_points(_lane_points(network, index, ego.position, ss), origin, theta)
         slot = 0 if float(np.mean(pts[:, 1])) > 0.0 else 1  # left of the ego frame: +y
         side_lanes[slot] = pts
         side_mask[slot] = True
@@ -321,7 +316,7 @@ def scene_from_env(
     mask = np.zeros((a,), bool)
     for slot, i in enumerate(order):
         v = others[i]
-        xy = _frame(np.asarray(v.position), origin, theta)
+        xy = frame_points(np.asarray(v.position), origin, theta)
         hd = math.atan2(math.sin(_travel_heading(v) - theta), math.cos(_travel_heading(v) - theta))
         state[slot] = (xy[0], xy[1], hd, max(float(v.speed), 0.0))
         size[slot] = (float(v.LENGTH), float(v.WIDTH))

@@ -67,7 +67,7 @@ from flowplan_jax.data.scenes import (
     track_at,
 )
 from flowplan_jax.dynamics import BicycleConfig, InverseConfig, invert_bicycle, rollout_bicycle
-from flowplan_jax.geometry import project_to_centerline, resample_polyline
+from flowplan_jax.geometry import frame_xy, project_to_centerline, resample_polyline
 from flowplan_jax.predict import predict_actors
 from flowplan_jax.sim import reactive as reactive_agents
 from flowplan_jax.sim.control import ControlConfig, executed_control
@@ -534,12 +534,6 @@ def _wrap(angle: jnp.ndarray) -> jnp.ndarray:
     return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
 
 
-def _rotate(xy: jnp.ndarray, origin: jnp.ndarray, theta: jnp.ndarray) -> jnp.ndarray:
-    c, s = jnp.cos(theta), jnp.sin(theta)
-    dx, dy = xy[..., 0] - origin[0], xy[..., 1] - origin[1]
-    return jnp.stack([c * dx + s * dy, -s * dx + c * dy], -1)
-
-
 def _route_window(
     route: jnp.ndarray, route_mask: jnp.ndarray, ego_xy: jnp.ndarray, speed: jnp.ndarray,
     config: SimConfig,
@@ -589,7 +583,7 @@ def _side_windows(
     pts, m, inside = jax.vmap(one)(sides, smask)
     ok = has & inside
     m = m & ok[:, None]
-    local = jax.vmap(lambda p: _rotate(p, origin, theta))(pts)
+    local = jax.vmap(lambda p: frame_xy(p, origin, theta))(pts)
     return jnp.where(m[..., None], local, 0.0), m
 
 
@@ -618,13 +612,13 @@ def scene_at(
     origin, theta = ego[:2], ego[2]
 
     hist = jax.lax.dynamic_slice_in_dim(states_buf, step, h + 1, 0)
-    hxy = _rotate(hist[:, :2], origin, theta)
+    hxy = frame_xy(hist[:, :2], origin, theta)
     history = Trajectory(hxy[:, 0], hxy[:, 1], hist[:, 2] - theta, hist[:, 3], hist[:, 4],
                          hist[:, 5])
     hist_u = jax.lax.dynamic_slice_in_dim(controls_buf, step, h, 0)
 
     route, rmask = _route_window(episode.route, episode.route_mask, origin, ego[3], config)
-    centerline = jnp.where(rmask[:, None], _rotate(route, origin, theta), 0.0)
+    centerline = jnp.where(rmask[:, None], frame_xy(route, origin, theta), 0.0)
     side_lanes, side_mask = _side_windows(episode, origin, theta, ego[3], config)
     speed_limit = (jnp.zeros((), jnp.float32) if episode.speed_limit is None
                    else jnp.asarray(episode.speed_limit, jnp.float32))
@@ -644,7 +638,7 @@ def scene_at(
     sel_xyh = episode.actor_xyh[idx]  # (A, G, 3)
     sel_present = episode.actor_present[idx] & amask[:, None]
     now = xyh_now[idx]
-    axy = _rotate(now[:, :2], origin, theta)
+    axy = frame_xy(now[:, :2], origin, theta)
     raw_h = now[:, 2] - theta
     ah = _wrap(raw_h)
     shift = ah - raw_h
@@ -654,7 +648,7 @@ def scene_at(
     fut = jax.lax.dynamic_slice_in_dim(sel_xyh, col + 1, horizon, 1)  # (A, T, 3)
     fmask = jax.lax.dynamic_slice_in_dim(sel_present, col + 1, horizon, 1)
     fut = jnp.concatenate(
-        [_rotate(fut[..., :2], origin, theta), (fut[..., 2] - theta + shift[:, None])[..., None]],
+        [frame_xy(fut[..., :2], origin, theta), (fut[..., 2] - theta + shift[:, None])[..., None]],
         -1,
     )
     fut = jnp.where(fmask[..., None], fut, 0.0)
@@ -669,7 +663,7 @@ def scene_at(
 
     # Expert: the logged ego future from t0 + k, in the current frame.
     exp = jax.lax.dynamic_slice_in_dim(episode.expert_states, step, horizon + 1, 0)
-    exy = _rotate(exp[:, :2], origin, theta)
+    exy = frame_xy(exp[:, :2], origin, theta)
     expert = Trajectory(exy[:, 0], exy[:, 1], exp[:, 2] - theta, exp[:, 3], exp[:, 4], exp[:, 5])
     exp_u = jax.lax.dynamic_slice_in_dim(episode.expert_controls, step, horizon, 0)
 
