@@ -218,18 +218,7 @@ def _figure(path: Path, episodes: replay.Episode, metas: list[dict], rollouts: d
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    # Long episodes where the logged ego moved, spread over the files.
-    moved = [i for i in range(len(metas))
-             if np.hypot(*episodes.expert_states[i][metas[i]["num_steps"], :2]) > 10.0]
-    order = sorted(moved or range(len(metas)), key=lambda i: (-metas[i]["num_steps"], i))
-    picks, seen = [], set()
-    for i in order:
-        if metas[i]["file"] not in seen and len(picks) < num:
-            picks.append(i)
-            seen.add(metas[i]["file"])
-    for i in order:
-        if i not in picks and len(picks) < num:
-            picks.append(i)
+    picks = pick_episodes(episodes, metas, num)
     fig, axes = plt.subplots(len(picks), 1, figsize=(12, 2.8 * len(picks)), squeeze=False)
     colors = ["tab:red", "tab:blue", "tab:orange", "tab:purple"]
     for ax, i in zip(axes[:, 0], picks, strict=True):

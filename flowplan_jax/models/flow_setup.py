@@ -79,14 +79,25 @@ class FlowArchitecture:
         return cls(variant=variant, **overrides)
 
     def encoder_config(self) -> EncoderConfig:
-        return EncoderConfig(context_dim=self.context_dim, hidden=self.encoder_hidden,
-                             actor_hidden=self.actor_hidden)
+        return encoder_config_of(self)
 
     def flow_config(self, dim: int) -> flow_lib.FlowConfig:
-        return flow_lib.FlowConfig(dim=dim, num_layers=self.num_layers, hidden=self.hidden,
-                                   num_hidden_layers=self.num_hidden_layers,
-                                   num_components=self.num_components,
-                                   context_dim=self.context_dim)
+        return flow_config_of(self, dim)
+
+
+def encoder_config_of(arch: Any) -> EncoderConfig:
+    """The scene encoder's config from an architecture-like object (`FlowArchitecture` or
+    the trainer's `FlowTrainConfig`: context_dim, encoder_hidden, actor_hidden)."""
+    return EncoderConfig(context_dim=arch.context_dim, hidden=arch.encoder_hidden,
+                         actor_hidden=arch.actor_hidden)
+
+
+def flow_config_of(arch: Any, dim: int) -> flow_lib.FlowConfig:
+    """The flow's config for a D = `dim` variable from an architecture-like object."""
+    return flow_lib.FlowConfig(dim=dim, num_layers=arch.num_layers, hidden=arch.hidden,
+                               num_hidden_layers=arch.num_hidden_layers,
+                               num_components=arch.num_components,
+                               context_dim=arch.context_dim)
 
 
 def flow_dim(variant: str, vae: Any, horizon: int) -> int:

@@ -71,6 +71,7 @@ from flowplan_jax.costs import CostConfig, batched_planner_cost
 from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
 from flowplan_jax.metrics import best_of_n_curve
 from flowplan_jax.models import flow as flow_lib
+from flowplan_jax.models import flow_setup
 from flowplan_jax.models import vae as vae_lib
 from flowplan_jax.models.encoder import EncoderConfig
 from flowplan_jax.models.flow_setup import build_model, flow_dim, init_params
@@ -184,14 +185,10 @@ class FlowTrainConfig:
             raise ValueError("FlowTrainConfig.plateau_patience, reference_samples must be >= 0")
 
     def encoder_config(self) -> EncoderConfig:
-        return EncoderConfig(context_dim=self.context_dim, hidden=self.encoder_hidden,
-                             actor_hidden=self.actor_hidden)
+        return flow_setup.encoder_config_of(self)
 
     def flow_config(self, dim: int) -> flow_lib.FlowConfig:
-        return flow_lib.FlowConfig(dim=dim, num_layers=self.num_layers, hidden=self.hidden,
-                                   num_hidden_layers=self.num_hidden_layers,
-                                   num_components=self.num_components,
-                                   context_dim=self.context_dim)
+        return flow_setup.flow_config_of(self, dim)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
