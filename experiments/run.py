@@ -57,7 +57,7 @@ def versions() -> dict[str, str]:
     import importlib.metadata as md
 
     out = {"python": sys.version.split()[0]}
-    for pkg in ("jax", "jaxlib", "flax", "optax", "distrax", "chex", "numpy", "orbax-checkpoint"):
+    for pkg in ("jax", "jaxlib", "flax", "optax", "chex", "numpy", "orbax-checkpoint"):
         try:
             out[pkg] = md.version(pkg)
         except md.PackageNotFoundError:
