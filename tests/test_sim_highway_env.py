@@ -98,16 +98,22 @@ def test_max_braking_stops_without_reversing():
     env.close()
 
 
-def test_scene_from_env_is_valid(highway):
-    cfg, env = highway
-    base = env.unwrapped
-    ego = base.vehicle
-    h = cfg.history_steps
+def _straight_history(ego, h: int) -> np.ndarray:
+    """States `(H+1, 6)` of a constant-speed straight drive along +x ending at the ego now."""
     states = np.zeros((h + 1, 6))
     states[:, 0] = ego.position[0] - ego.speed * 0.1 * np.arange(h, -1, -1)
     states[:, 1] = ego.position[1]
     states[:, 2] = ego.heading
     states[:, 3] = ego.speed
+    return states
+
+
+def test_scene_from_env_is_valid(highway):
+    cfg, env = highway
+    base = env.unwrapped
+    ego = base.vehicle
+    h = cfg.history_steps
+    states = _straight_history(ego, h)
     scene = HW.scene_from_env(env, states, np.zeros((h, 2)), cfg)
     scene.validate()
     assert scene.history.x[-1] == 0.0 and scene.history.x[0] < 0.0
@@ -151,11 +157,7 @@ def test_scene_carries_the_adjacent_lanes(highway):
     base = env.unwrapped
     ego = base.vehicle
     h = cfg.history_steps
-    states = np.zeros((h + 1, 6))
-    states[:, 0] = ego.position[0] - ego.speed * 0.1 * np.arange(h, -1, -1)
-    states[:, 1] = ego.position[1]
-    states[:, 2] = ego.heading
-    states[:, 3] = ego.speed
+    states = _straight_history(ego, h)
     scene = HW.scene_from_env(env, states, np.zeros((h, 2)), cfg)
     scene.validate()
     network = base.road.network
