@@ -34,6 +34,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from flowplan_jax.geometry import wrap_angle
 from flowplan_jax.types import DT, Trajectory
 
 __all__ = [
@@ -145,12 +146,16 @@ def initial_state_from(traj: Trajectory, step: int = -1) -> jnp.ndarray:
 
 
 def _step(
-    state: jnp.ndarray, control: jnp.ndarray, config: BicycleConfig
-) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """One exact step of the unbatched model; `state (4,)` = x, y, theta, v; `control (2,)`."""
-    x, y, theta, v = state[0], state[1], state[2], state[3]
-    a, delta = control[0], control[1]
-    dt = config.dt
+    x: jnp.ndarray,
+    y: jnp.ndarray,
+    theta: jnp.ndarray,
+    v: jnp.ndarray,
+    a: jnp.ndarray,
+    kappa: jnp.ndarray,
+    dt: float,
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """One exact step, elementwise over any shape: pose (m, m, rad), speed (m/s),
+    acceleration (m/s^2) and curvature tan(delta) / L (1/m) -> the next pose and speed."""
     v = jnp.maximum(v, 0.0)
     v_free = v + a * dt
     stops = v_free < 0.0
@@ -158,25 +163,39 @@ def _step(
     # Double-where keeps both branches (and their gradients) finite.
     decel = jnp.where(stops, -a, 1.0)
     ds = jnp.where(stops, v * v / (2.0 * decel), 0.5 * (v + v_next) * dt)
-    kappa = jnp.tan(delta) / config.wheelbase
     dtheta = kappa * ds
     chord = ds * jnp.sinc(dtheta / (2.0 * jnp.pi))  # jnp.sinc(u) = sin(pi u) / (pi u)
     mid = theta + 0.5 * dtheta
-    new = jnp.stack([x + chord * jnp.cos(mid), y + chord * jnp.sin(mid), theta + dtheta, v_next])
-    return new, kappa
+    return x + chord * jnp.cos(mid), y + chord * jnp.sin(mid), theta + dtheta, v_next
+
+
+def _rollout_states(
+    state4: jnp.ndarray, controls: jnp.ndarray, config: BicycleConfig
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Unclipped rollout of M trajectories: `state4 (M, 4)`, `controls (M, T, 2)` ->
+    states `(M, T, 4)`, curvatures `(M, T)`.
+
+    The scan carries x, y, theta, v as separate `(M,)` rows (structure of arrays) and
+    takes the controls time-major: on XLA:CPU this is ~10x faster at M = 1024 than a
+    vmapped scan over `(4,)` state vectors, whose per-step stack/slice defeats fusion.
+    """
+    kappas = jnp.tan(controls[..., 1]) / config.wheelbase  # (M, T)
+
+    def body(carry, inputs):
+        new = _step(*carry, *inputs, config.dt)
+        return new, new
+
+    init = tuple(state4[:, i] for i in range(4))
+    _, states = jax.lax.scan(body, init, (controls[..., 0].T, kappas.T))
+    return jnp.stack(states, axis=-1).swapaxes(0, 1), kappas
 
 
 def _rollout_core(
     state4: jnp.ndarray, controls: jnp.ndarray, config: BicycleConfig
 ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Unclipped, unbatched rollout: `state4 (4,)`, `controls (T, 2)` -> `(T, 4)`, `(T,)`."""
-
-    def body(carry, control):
-        new, kappa = _step(carry, control, config)
-        return new, (new, kappa)
-
-    _, (states, kappas) = jax.lax.scan(body, state4, controls)
-    return states, kappas
+    states, kappas = _rollout_states(state4[None], controls[None], config)
+    return states[0], kappas[0]
 
 
 def rollout_bicycle(
@@ -216,9 +235,7 @@ def rollout_bicycle(
     num_steps = controls.shape[-2]
     flat_state = initial_state.reshape(-1, 6)
     flat_controls = clipped.reshape(-1, num_steps, 2)
-    states, kappas = jax.vmap(lambda s, u: _rollout_core(s[:4], u, config))(
-        flat_state, flat_controls
-    )
+    states, kappas = _rollout_states(flat_state[:, :4], flat_controls, config)
     states = states.reshape(*batch, num_steps, 4)
     kappas = kappas.reshape(*batch, num_steps)
     s0 = initial_state[..., None, :]
@@ -233,17 +250,13 @@ def rollout_bicycle(
     )
 
 
-def _wrap(angle: jnp.ndarray) -> jnp.ndarray:
-    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
-
-
 def _initial_guess(
     pos: jnp.ndarray, theta: jnp.ndarray, speed: jnp.ndarray, bic: BicycleConfig, inv: InverseConfig
 ) -> jnp.ndarray:
     """Closed-form controls `(T, 2)` from one logged sequence (`(T+1, 2)`, `(T+1,)`, `(T+1,)`)."""
     chord = pos[1:] - pos[:-1]
     chord_len = jnp.sqrt(jnp.sum(chord * chord, axis=-1) + 1e-12)
-    dtheta = _wrap(theta[1:] - theta[:-1])
+    dtheta = wrap_angle(theta[1:] - theta[:-1])
     ds = chord_len / jnp.sinc(dtheta / (2.0 * jnp.pi))
     kappa = dtheta * ds / (ds * ds + inv.min_distance**2)
     steer = jnp.arctan(kappa * bic.wheelbase)
@@ -281,7 +294,7 @@ def _invert_one(
         u = flat_u.reshape(num_steps, 2)
         states, _ = _rollout_core(state0, u, bic)
         err = states - target
-        err = err.at[:, 2].set(_wrap(err[:, 2]))
+        err = err.at[:, 2].set(wrap_angle(err[:, 2]))
         parts = [(err * w).reshape(-1)]
         if inv.smoothness_weight > 0:
             parts.append((inv.smoothness_weight * jnp.diff(u, axis=0) / scale).reshape(-1))
@@ -339,7 +352,7 @@ def invert_bicycle(
     # Make the logged heading continuous so that the re-roll (unwrapped) can match it.
     s4 = s4.at[..., 2].set(
         s4[..., :1, 2] + jnp.concatenate(
-            [jnp.zeros_like(s4[..., :1, 2]), jnp.cumsum(_wrap(jnp.diff(s4[..., 2])), -1)], -1
+            [jnp.zeros_like(s4[..., :1, 2]), jnp.cumsum(wrap_angle(jnp.diff(s4[..., 2])), -1)], -1
         )
     )
     flat = s4.reshape(-1, n, 4)
