@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from flowplan_jax.geometry import wrap_angle
 from flowplan_jax.types import DT, HORIZON_STEPS
 
 __all__ = [
@@ -35,10 +36,6 @@ MODE_PROBS = (0.6, 0.2, 0.2)  # constant velocity, braking, constant turn rate
 BRAKE_DECEL = 3.0  # m/s^2
 MAX_YAW_RATE = 0.6  # rad/s
 MAX_LATERAL_ACCEL = 4.0  # m/s^2
-
-
-def _wrap(angle: jnp.ndarray) -> jnp.ndarray:
-    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
 
 
 def estimate_yaw_rate(
@@ -70,7 +67,7 @@ def estimate_yaw_rate(
     best_lag = jnp.max(jnp.where(valid, lag, 0.0), axis=-1)
     idx = (window - best_lag).astype(jnp.int32)
     earliest = jnp.take_along_axis(recent, idx[..., None], axis=-1)[..., 0]
-    change = _wrap(recent[..., -1] - earliest)
+    change = wrap_angle(recent[..., -1] - earliest)
     return jnp.where(best_lag > 0, change / (jnp.maximum(best_lag, 1.0) * dt), 0.0)
 
 

@@ -67,7 +67,12 @@ from flowplan_jax.data.scenes import (
     track_at,
 )
 from flowplan_jax.dynamics import BicycleConfig, InverseConfig, invert_bicycle, rollout_bicycle
-from flowplan_jax.geometry import frame_xy, project_to_centerline, resample_polyline
+from flowplan_jax.geometry import (
+    frame_xy,
+    project_to_centerline,
+    resample_polyline,
+    wrap_angle,
+)
 from flowplan_jax.predict import predict_actors
 from flowplan_jax.sim import reactive as reactive_agents
 from flowplan_jax.sim.control import ControlConfig, executed_control
@@ -530,10 +535,6 @@ def stack_episodes(batches: Sequence[Episode]) -> Episode:
 # --------------------------------------------------------------------------- device side
 
 
-def _wrap(angle: jnp.ndarray) -> jnp.ndarray:
-    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
-
-
 def _route_window(
     route: jnp.ndarray, route_mask: jnp.ndarray, ego_xy: jnp.ndarray, speed: jnp.ndarray,
     config: SimConfig,
@@ -640,7 +641,7 @@ def scene_at(
     now = xyh_now[idx]
     axy = frame_xy(now[:, :2], origin, theta)
     raw_h = now[:, 2] - theta
-    ah = _wrap(raw_h)
+    ah = wrap_angle(raw_h)
     shift = ah - raw_h
     speed_now = jax.lax.dynamic_index_in_dim(episode.actor_speed, col, 1, keepdims=False)[idx]
     actor_state = jnp.concatenate([axy, ah[:, None], speed_now[:, None]], -1)
