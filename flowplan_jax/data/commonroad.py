@@ -19,9 +19,13 @@ import dataclasses
 import math
 import re
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
+
+from flowplan_jax.data.polylines import arc_length, at_fractions, dedupe
 
 __all__ = [
     "CommonRoadError",
@@ -157,36 +161,11 @@ def location_of(name: str) -> str:
     return map_id_of(name).rsplit("-", 1)[0]
 
 
-def _remove_duplicates(points: np.ndarray, tol: float = 1e-6) -> np.ndarray:
-    """Drop consecutive points closer than `tol` (m). `(N, 2)` -> `(M, 2)`, M >= 1."""
-    if len(points) < 2:
-        return points
-    step = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    keep = np.concatenate([[True], step > tol])
-    return points[keep]
-
-
 def _derivative(values: np.ndarray, times: np.ndarray) -> np.ndarray:
     """d values / d t by central differences (one-sided at the ends); zeros for one sample."""
     if len(values) < 2:
         return np.zeros_like(values)
     return np.gradient(values, times)
-
-
-def _arc_length(points: np.ndarray) -> np.ndarray:
-    """Cumulative arc length `(N,)` of a polyline `(N, 2)`, starting at 0."""
-    step = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(step)])
-
-
-def _resample_fraction(points: np.ndarray, fractions: np.ndarray) -> np.ndarray:
-    """Points at the given fractions `(F,)` in [0, 1] of the polyline's arc length."""
-    s = _arc_length(points)
-    total = s[-1]
-    if total <= 0.0:
-        return np.repeat(points[:1], len(fractions), axis=0)
-    target = fractions * total
-    return np.stack([np.interp(target, s, points[:, 0]), np.interp(target, s, points[:, 1])], -1)
 
 
 def centerline_from_bounds(left: np.ndarray, right: np.ndarray, spacing: float = 1.0) -> np.ndarray:
@@ -196,11 +175,11 @@ def centerline_from_bounds(left: np.ndarray, right: np.ndarray, spacing: float =
     every `spacing` m along the longer bound, at least the bounds' own vertex count) and
     averaged pointwise.
     """
-    length = max(_arc_length(left)[-1], _arc_length(right)[-1])
+    length = max(arc_length(left)[-1], arc_length(right)[-1])
     num = max(len(left), len(right), int(math.ceil(length / spacing)) + 1, 2)
     fractions = np.linspace(0.0, 1.0, num)
-    center = 0.5 * (_resample_fraction(left, fractions) + _resample_fraction(right, fractions))
-    return _remove_duplicates(center)
+    center = 0.5 * (at_fractions(left, fractions) + at_fractions(right, fractions))
+    return dedupe(center)
 
 
 _STATE_FIELDS = ("x", "y", "orientation", "velocity", "acceleration", "time")
@@ -271,8 +250,8 @@ class _Reader:
     def lanelet(self, elem: ET.Element) -> Lanelet:
         lid = self.elem_id(elem, "<lanelet>")
         where = f"<lanelet id={lid}>"
-        left = _remove_duplicates(self.polyline(self.child(elem, "leftBound", where), where))
-        right = _remove_duplicates(self.polyline(self.child(elem, "rightBound", where), where))
+        left = dedupe(self.polyline(self.child(elem, "leftBound", where), where))
+        right = dedupe(self.polyline(self.child(elem, "rightBound", where), where))
         if len(left) < 2 or len(right) < 2:
             raise self.fail(where, "a bound has zero length")
         adj = {}
@@ -448,6 +427,22 @@ def skip_file(path: str | Path, err: BaseException) -> dict[str, str]:
     return {"file": path.name, "error": text}
 
 
+_Item = TypeVar("_Item", Lanelet, Track)
+
+
+def _by_id(
+    reader: _Reader, root: ET.Element, tag: str, parse: Callable[[ET.Element], _Item], what: str
+) -> dict[int, _Item]:
+    """id -> parsed element for every `<tag>` child of `root`; a repeated id is an error."""
+    items: dict[int, _Item] = {}
+    for elem in root.findall(tag):
+        item = parse(elem)
+        if item.id in items:
+            raise reader.fail(f"<{tag} id={item.id}>", f"duplicate {what} id")
+        items[item.id] = item
+    return items
+
+
 def read_recording(path: str | Path) -> Recording:
     """Parse one CommonRoad 2020a XML file into a `Recording`.
 
@@ -476,20 +471,10 @@ def read_recording(path: str | Path) -> Recording:
     reader.dt = dt
     reader.speed_limits = _speed_limit_signs(root)
     benchmark_id = root.get("benchmarkID") or path.stem
-    lanelets = {}
-    for elem in root.findall("lanelet"):
-        lanelet = reader.lanelet(elem)
-        if lanelet.id in lanelets:
-            raise reader.fail(f"<lanelet id={lanelet.id}>", "duplicate lanelet id")
-        lanelets[lanelet.id] = lanelet
+    lanelets = _by_id(reader, root, "lanelet", reader.lanelet, "lanelet")
     if not lanelets:
         raise reader.fail("<commonRoad>", "missing required element <lanelet>")
-    vehicles = {}
-    for elem in root.findall("dynamicObstacle"):
-        track = reader.obstacle(elem)
-        if track.id in vehicles:
-            raise reader.fail(f"<dynamicObstacle id={track.id}>", "duplicate obstacle id")
-        vehicles[track.id] = track
+    vehicles = _by_id(reader, root, "dynamicObstacle", reader.obstacle, "obstacle")
     return Recording(
         path=path,
         benchmark_id=benchmark_id,
