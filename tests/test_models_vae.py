@@ -423,3 +423,100 @@ def test_lateral_accel_steer_output_gives_speed_independent_lateral_accel(norm):
     assert np.all(np.abs(big[..., 1]) <= cfg.max_steer)
     with pytest.raises(ValueError, match="speed"):
         V.squash(u, norm, cfg)
+
+
+# ----------------------------------------------------------------------------- split decoder
+
+
+def _split_decode_reference(model: V.VAEModel, z: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """float64 numpy forward of the "split" decoder for one context `(H, 3)`: the conv
+    stack (SAME padding, eval BatchNorm, ReLU) on the normalised history, then
+    relu(W_c h_c + b_c + W_z z) -> hidden layers -> output; squashed by `V.squash`."""
+    cfg = model.config
+    p = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), model.params["decoder"])
+    bs = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), model.batch_stats["decoder"])
+    _, cs = V._prepare(None, jnp.asarray(c[None]), cfg)
+    c_n = (np.asarray(cs, np.float64)[0] - np.asarray(model.norm.c_mean)) / np.asarray(
+        model.norm.c_std)
+    h = c_n  # (H, C)
+    k = cfg.kernel_size
+    for i in range(len(cfg.conv_channels)):
+        w = p["_ConvStack_0"][f"Conv_{i}"]["kernel"]  # (k, in, out)
+        padded = np.pad(h, ((k // 2, k - 1 - k // 2), (0, 0)))
+        out = np.stack([np.einsum("ki,kio->o", padded[t:t + k], w) for t in range(h.shape[0])])
+        out = out + p["_ConvStack_0"][f"Conv_{i}"]["bias"]
+        bn_p, bn_s = p["_ConvStack_0"][f"BatchNorm_{i}"], bs["_ConvStack_0"][f"BatchNorm_{i}"]
+        out = (out - bn_s["mean"]) / np.sqrt(bn_s["var"] + 1e-5) * bn_p["scale"] + bn_p["bias"]
+        h = np.maximum(out, 0.0)
+    hc = h.reshape(-1) @ p["context_proj"]["kernel"] + p["context_proj"]["bias"]
+    hid = np.maximum(hc[None] + np.asarray(z, np.float64) @ p["latent_proj"]["kernel"], 0.0)
+    for i in range(cfg.decoder_layers - 1):
+        hid = np.maximum(hid @ p[f"hidden_{i}"]["kernel"] + p[f"hidden_{i}"]["bias"], 0.0)
+    u = hid @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"]
+    u = u.reshape(len(z), cfg.horizon, 2).astype(np.float32)
+    speed = jnp.full((len(z),), cs[0, -1, 2])
+    return np.asarray(V.squash(jnp.asarray(u), model.norm, cfg, speed))
+
+
+@pytest.fixture(scope="module")
+def split_model(norm):
+    config = V.VAEConfig(latent_dim=5, decoder="split", decoder_layers=2, **SMALL)
+    model = V.init_vae(config, norm, key=jax.random.PRNGKey(3))
+    # Non-trivial BatchNorm statistics, so the reference checks they are applied.
+    rng = np.random.default_rng(0)
+    stats = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(np.abs(rng.normal(size=a.shape)) + 0.5, jnp.float32),
+        model.batch_stats)
+    return model.replace(batch_stats=stats)
+
+
+def test_split_decoder_matches_numpy_reference_and_the_per_sample_path(split_model, data):
+    _, c = data
+    z = np.asarray(jax.random.normal(jax.random.PRNGKey(5), (7, 5)))
+    shared = np.asarray(V.decode_for_context(split_model, jnp.asarray(z), jnp.asarray(c[2])))
+    np.testing.assert_allclose(shared, _split_decode_reference(split_model, z, c[2]),
+                               rtol=1e-4, atol=1e-5)
+    per_sample = V.decode(split_model, jnp.asarray(z), jnp.broadcast_to(c[2], (7, H, 3)))
+    np.testing.assert_allclose(shared, per_sample, rtol=1e-5, atol=1e-6)
+    # The latent changes the output (the head is not a constant of the context).
+    assert np.max(np.abs(shared[0] - shared[1])) > 1e-4
+
+
+def test_tiled_decoder_for_context_equals_broadcast_decode(model, data):
+    _, c = data
+    z = jax.random.normal(jax.random.PRNGKey(6), (9, 5))
+    np.testing.assert_allclose(
+        V.decode_for_context(model, z, c[1]), V.decode(model, z, jnp.broadcast_to(c[1], (9, H, 3))),
+        rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="context"):
+        V.decode_for_context(model, z, c[:2])
+
+
+def test_split_decoder_costs_a_fraction_of_the_tiled_per_sample(norm, data):
+    """XLA's FLOP count of decoding 1024 latents of one scene (paper-sized decoders)."""
+    _, c = data
+
+    def flops(config: V.VAEConfig) -> float:
+        m = V.init_vae(config, norm, key=jax.random.PRNGKey(0))
+        z = jnp.zeros((1024, 5))
+        lowered = jax.jit(lambda zz: V.decode_for_context(m, zz, c[0])).lower(z).compile()
+        analysis = lowered.cost_analysis()
+        analysis = analysis[0] if isinstance(analysis, list | tuple) else analysis
+        return float(analysis["flops"])
+
+    tiled = flops(V.VAEConfig(latent_dim=5))
+    split = flops(V.VAEConfig(latent_dim=5, decoder="split"))
+    assert split < tiled / 5, (split, tiled)
+
+
+def test_split_decoder_round_trips_and_config_is_checked(split_model, data, tmp_path):
+    _, c = data
+    V.save_vae(split_model, tmp_path / "m")
+    loaded = V.load_vae(tmp_path / "m")
+    assert loaded.config.decoder == "split"
+    z = jnp.ones((3, 5))
+    np.testing.assert_array_equal(V.decode(loaded, z, c[:3]), V.decode(split_model, z, c[:3]))
+    with pytest.raises(ValueError, match="decoder"):
+        V.VAEConfig(decoder="mlp")
+    with pytest.raises(ValueError, match="decoder_layers"):
+        V.VAEConfig(decoder="split", decoder_layers=0)

@@ -92,6 +92,9 @@ _STD_FLOOR = 1e-3
 STEER_TARGETS = ("angle", "lateral_accel")
 
 
+DECODERS = ("tiled", "split")
+
+
 @dataclasses.dataclass(frozen=True)
 class VAEConfig:
     """Static hyperparameters of the conditional sigma-VAE.
@@ -140,6 +143,13 @@ class VAEConfig:
       position_weight: weight of a position NLL through the differentiable bicycle
         rollout from the snippet's step-0 state: x and y (m, ego frame: y is the lateral
         offset) of the reconstruction's rollout against the target's; 0 disables.
+      decoder: "tiled" (the paper's layout: the Conv1D stack runs over the history with z
+        tiled along time, so every sample pays the convolutions) or "split" (the Conv1D
+        stack and the first Dense layer's context half run on the history alone, once per
+        scene; each sample then costs `latent_dim x hidden` plus `decoder_layers - 1`
+        hidden x hidden layers and the `hidden x 2T` output: ~20x fewer FLOPs per sample
+        with the defaults, see `decode_for_context`).
+      decoder_layers: hidden Dense layers of the "split" decoder (>= 1).
     """
 
     latent_dim: int = 5
@@ -162,6 +172,8 @@ class VAEConfig:
     steer_output: str = "angle"
     max_lateral_accel: float = 4.0
     kl_weight: float = 1.0
+    decoder: str = "tiled"
+    decoder_layers: int = 2
 
     def __post_init__(self) -> None:
         if self.latent_dim < 1:
@@ -188,6 +200,11 @@ class VAEConfig:
         if self.steer_output not in STEER_TARGETS:
             raise ValueError(f"VAEConfig.steer_output must be one of {STEER_TARGETS}, got "
                              f"{self.steer_output!r}")
+        if self.decoder not in DECODERS:
+            raise ValueError(f"VAEConfig.decoder must be one of {DECODERS}, got "
+                             f"{self.decoder!r}")
+        if self.decoder_layers < 1:
+            raise ValueError(f"VAEConfig.decoder_layers must be >= 1, got {self.decoder_layers}")
         if self.min_steer_speed < 0 or self.position_weight < 0 or not self.wheelbase > 0:
             raise ValueError("VAEConfig: min_steer_speed, position_weight must be >= 0 and "
                              "wheelbase > 0")
@@ -366,16 +383,27 @@ class _Encoder(nn.Module):
 
 
 class _Decoder(nn.Module):
+    """`(z (B, D), c_n (Bc, H, 3))` -> raw `u (B, T, 2)`; Bc is B, or 1 for one scene's
+    context shared by B samples (the "split" layout then runs the context part once)."""
+
     config: VAEConfig
 
     @nn.compact
     def __call__(self, z: jnp.ndarray, c_n: jnp.ndarray, train: bool) -> jnp.ndarray:
         cfg = self.config
-        tiled = jnp.broadcast_to(z[:, None, :], (z.shape[0], cfg.history, cfg.latent_dim))
-        seq = jnp.concatenate([c_n, tiled], axis=-1)  # (B, H, 3 + D)
-        h = _ConvStack(cfg.conv_channels, cfg.kernel_size, cfg.bn_momentum)(seq, train)
-        h = jnp.concatenate([h, z], axis=-1)
-        h = nn.relu(nn.Dense(cfg.hidden)(h))
+        conv = _ConvStack(cfg.conv_channels, cfg.kernel_size, cfg.bn_momentum)
+        if cfg.decoder == "split":
+            # relu(W_c conv(c) + W_z z + b): the context half is computed per context row.
+            hc = nn.Dense(cfg.hidden, name="context_proj")(conv(c_n, train))  # (Bc, hidden)
+            h = nn.relu(hc + nn.Dense(cfg.hidden, use_bias=False, name="latent_proj")(z))
+            for i in range(cfg.decoder_layers - 1):
+                h = nn.relu(nn.Dense(cfg.hidden, name=f"hidden_{i}")(h))
+        else:
+            c_n = jnp.broadcast_to(c_n, (z.shape[0], *c_n.shape[1:]))
+            tiled = jnp.broadcast_to(z[:, None, :], (z.shape[0], cfg.history, cfg.latent_dim))
+            seq = jnp.concatenate([c_n, tiled], axis=-1)  # (B, H, 3 + D)
+            h = jnp.concatenate([conv(seq, train), z], axis=-1)
+            h = nn.relu(nn.Dense(cfg.hidden)(h))
         u = nn.Dense(cfg.horizon * 2, kernel_init=nn.initializers.variance_scaling(
             0.1, "fan_in", "truncated_normal"))(h)
         return u.reshape(z.shape[0], cfg.horizon, 2)
@@ -489,6 +517,22 @@ def decode(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray
     return squash(u, model.norm, cfg, c[:, -1, 2]).reshape(*bz, cfg.horizon, 2)
 
 
+def decode_for_context(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray:
+    """`decode` of N latents `z (N, D)` that share one context `(H, 3)`: controls
+    `(N, T, 2)`. Equals `decode(model, z, broadcast(context))`; with the "split" decoder
+    the context's convolutions run once instead of N times."""
+    cfg = model.config
+    _check_last("z", z, (cfg.latent_dim,))
+    if jnp.shape(context) != (cfg.history, 3):
+        raise ValueError(f"context: expected shape ({cfg.history}, 3), got {jnp.shape(context)}")
+    if z.ndim != 2:
+        raise ValueError(f"z: expected shape (N, {cfg.latent_dim}), got {z.shape}")
+    _, c = _prepare(None, context[None], cfg)
+    c_n = _normalize_c(c, model.norm)
+    u = CVAE(cfg).apply(model.variables, z, c_n, False, method=CVAE.decode)
+    return squash(u, model.norm, cfg, c[:, -1, 2])
+
+
 def reconstruct(model: VAEModel, controls: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray:
     """decode(encode(x).mean): controls `(..., T, 2)` in physical units."""
     mean, _ = encode(model, controls, context)
@@ -503,8 +547,7 @@ def sample_controls(
     Returns (z `(N, D)`, controls `(N, T, 2)`).
     """
     z = jax.random.normal(key, (num_samples, model.config.latent_dim), jnp.float32)
-    ctx = jnp.broadcast_to(context, (num_samples, *jnp.shape(context)))
-    return z, decode(model, z, ctx)
+    return z, decode_for_context(model, z, jnp.asarray(context, jnp.float32))
 
 
 def init_vae(config: VAEConfig, norm: Normalizer, *, key: jax.Array) -> VAEModel:

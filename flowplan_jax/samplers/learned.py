@@ -102,7 +102,7 @@ def latent_ops(
     vctx = vae_lib.vae_context(scene)
 
     def decode(z: jnp.ndarray) -> jnp.ndarray:
-        return vae_lib.decode(vae, z, jnp.broadcast_to(vctx, (z.shape[0], *vctx.shape)))
+        return vae_lib.decode_for_context(vae, z, vctx)
 
     if sampler == "vae":
         dim = vae.config.latent_dim
