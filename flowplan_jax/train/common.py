@@ -5,11 +5,20 @@
 - `TrainState`: one pytree (step, params, opt_state, model_state such as batch_stats, base
   PRNG key, non-finite step counters) checkpointed as a whole.
 - `make_mesh`, `shard_batch`, `replicate`: data parallelism with `jax.sharding`. A 1-D
-  `Mesh` over all local devices with the axis "data"; batches are placed with
-  `NamedSharding(mesh, P("data"))` (split over the leading batch axis), the state with
-  `NamedSharding(mesh, P())` (replicated). The jitted step is written for the global batch;
-  XLA's SPMD partitioner inserts the cross-device reductions (batch means, batch-norm
-  statistics, gradient sums), so the same code runs on 1 or N devices.
+  `Mesh` over all devices of all processes (`jax.devices()`) with the axis "data"; batches
+  are placed with `NamedSharding(mesh, P("data"))` (split over the leading batch axis), the
+  state with `NamedSharding(mesh, P())` (replicated). The jitted step is written for the
+  global batch; XLA's SPMD partitioner inserts the cross-device reductions (batch means,
+  batch-norm statistics, gradient sums), so the same code runs on 1 or N devices and on 1 or
+  K processes (`flowplan_jax.distributed`).
+- Several processes: every process holds the whole (host) training set and computes the
+  same global data order; each places only the rows of the global batch that its own
+  devices hold (`jax.make_array_from_callback`), so a K-process run sees the same global
+  batches as a single-process one. Every process calls orbax (it coordinates the
+  multi-process save / restore itself); only process 0 writes `metrics.jsonl`, shows the
+  bar and logs. `batched_apply` gathers its outputs to every process
+  (`multihost_utils.process_allgather`). The run folder must be on a filesystem all
+  processes share.
 - `make_train_step`: the jitted step with the non-finite guard: a step whose loss or
   gradients are not all finite leaves params, opt state and model state unchanged and is
   counted (`num_skipped`, `last_skipped`); `check_nonfinite` raises a `RuntimeError` naming
@@ -46,9 +55,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm.auto import tqdm
+
+from flowplan_jax import distributed
 
 __all__ = [
     "LoopConfig",
@@ -65,6 +77,7 @@ __all__ = [
     "read_metrics",
     "replicate",
     "shard_batch",
+    "take_batch",
 ]
 
 DATA_AXIS = "data"
@@ -179,8 +192,9 @@ def create_train_state(
 
 
 def make_mesh(devices: Any = None) -> Mesh:
-    """A 1-D mesh with axis "data" over `devices` (default: all local devices)."""
-    devs = list(jax.local_devices() if devices is None else devices)
+    """A 1-D mesh with axis "data" over `devices` (default: every device of every process,
+    `jax.devices()`; the local devices when single-process)."""
+    devs = list(jax.devices() if devices is None else devices)
     if not devs:
         raise ValueError("make_mesh: no devices")
     return Mesh(np.asarray(devs), (DATA_AXIS,))
@@ -191,20 +205,52 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
     return jax.device_put(tree, NamedSharding(mesh, P()))
 
 
+def _check_divisible(sizes: Any, n_dev: int, what: str) -> None:
+    for path, size in sizes:
+        if size is None or size % n_dev:
+            raise ValueError(
+                f"{what}: leaf {jax.tree_util.keystr(path)} has leading size {size}, "
+                f"not divisible by {n_dev} devices"
+            )
+
+
 def shard_batch(batch: Any, mesh: Mesh) -> Any:
     """Split every leaf of `batch` over its leading axis across the "data" axis of `mesh`.
 
-    Raises ValueError when the leading size is not divisible by the number of devices.
+    `batch` is the global batch (the same on every process); with several processes each
+    places only the rows its own devices hold. Raises ValueError when the leading size is
+    not divisible by the number of devices.
     """
-    n_dev = mesh.devices.size
-    for path, leaf in jax.tree_util.tree_flatten_with_path(batch)[0]:
-        size = np.shape(leaf)[0] if np.ndim(leaf) else None
-        if size is None or size % n_dev:
-            raise ValueError(
-                f"shard_batch: leaf {jax.tree_util.keystr(path)} has leading size {size}, "
-                f"not divisible by {n_dev} devices"
-            )
-    return jax.device_put(batch, NamedSharding(mesh, P(DATA_AXIS)))
+    leaves = jax.tree_util.tree_flatten_with_path(batch)[0]
+    _check_divisible([(p, np.shape(x)[0] if np.ndim(x) else None) for p, x in leaves],
+                     mesh.devices.size, "shard_batch")
+    sharding = NamedSharding(mesh, P(DATA_AXIS))
+    if mesh.is_multi_process:
+        return jax.tree.map(
+            lambda a: jax.make_array_from_callback(np.shape(a), sharding,
+                                                   lambda index: np.asarray(a[index])),
+            batch)
+    return jax.device_put(batch, sharding)
+
+
+def take_batch(data: Any, idx: np.ndarray, mesh: Mesh) -> Any:
+    """`shard_batch` of the rows `idx` of the host pytree `data` (the global batch); with
+    several processes each process gathers only the rows its devices hold."""
+    idx = np.asarray(idx)
+    if not mesh.is_multi_process:
+        return shard_batch(jax.tree.map(lambda a: np.asarray(a)[idx], data), mesh)
+    leaves = jax.tree_util.tree_flatten_with_path(data)[0]
+    _check_divisible([(p, len(idx)) for p, _ in leaves], mesh.devices.size, "take_batch")
+    sharding = NamedSharding(mesh, P(DATA_AXIS))
+
+    def put(a: Any) -> jax.Array:
+        a = np.asarray(a)
+        shape = (len(idx),) + a.shape[1:]
+        return jax.make_array_from_callback(shape, sharding,
+                                            lambda index: a[idx[index[0]]][(slice(None),)
+                                                                           + index[1:]])
+
+    return jax.tree.map(put, data)
 
 
 # ----------------------------------------------------------------------------- step
@@ -420,9 +466,11 @@ def fit(
         "epochs": config.epochs,
         **(meta or {}),
     }
-    if not resume:
+    primary = distributed.is_primary()
+    if not resume and primary:
         shutil.rmtree(out_dir / CHECKPOINT_DIR, ignore_errors=True)
         (out_dir / METRICS_FILE).unlink(missing_ok=True)
+    distributed.barrier("fit-start")
     mngr = _manager(out_dir, config.keep_checkpoints)
     state = replicate(state, mesh)
     start_epoch = 0
@@ -444,7 +492,9 @@ def fit(
         state = restored["state"]
         start_epoch = int(saved["epoch"])
         kept = [r for r in read_metrics(out_dir) if r["epoch"] <= start_epoch]
-        (out_dir / METRICS_FILE).write_text("".join(json.dumps(r) + "\n" for r in kept))
+        distributed.barrier("fit-resume")  # every process read it first
+        if primary:
+            (out_dir / METRICS_FILE).write_text("".join(json.dumps(r) + "\n" for r in kept))
     last_epoch = config.epochs if stop_after_epoch is None else min(config.epochs,
                                                                     stop_after_epoch)
     for epoch in range(start_epoch, last_epoch):
@@ -453,11 +503,10 @@ def fit(
         records: list[dict[str, np.ndarray]] = []
         pending: list[dict[str, Any]] = []
         bar = tqdm(total=steps_per_epoch, desc=f"{desc} {epoch + 1}/{config.epochs}",
-                   disable=not config.progress, leave=False)
+                   disable=not (config.progress and primary), leave=False)
         for i in range(steps_per_epoch):
             idx = perm[i * config.batch_size:(i + 1) * config.batch_size]
-            batch = shard_batch(jax.tree.map(lambda a, idx=idx: np.asarray(a)[idx], train_data),
-                                mesh)
+            batch = take_batch(train_data, idx, mesh)
             state, metrics = train_step(state, batch)
             pending.append(metrics)
             if len(pending) >= config.log_every or i == steps_per_epoch - 1:
@@ -486,10 +535,12 @@ def fit(
             ),
         )
         mngr.wait_until_finished()
-        with open(out_dir / METRICS_FILE, "a") as f:
-            f.write(json.dumps(record) + "\n")
-        tqdm.write(_log_line(desc, record, config.epochs))
+        if primary:
+            with open(out_dir / METRICS_FILE, "a") as f:
+                f.write(json.dumps(record) + "\n")
+            tqdm.write(_log_line(desc, record, config.epochs))
     mngr.close()
+    distributed.barrier("fit-end")  # metrics.jsonl complete for every reader
     return state, _history(read_metrics(out_dir))
 
 
@@ -513,14 +564,16 @@ def batched_apply(
     """Apply jitted `fn(batch) -> pytree of arrays with leading batch axis` over all of
     `data` (host pytree, leading axis N) in sharded batches of `batch_size`; the last batch
     is padded by repeating the final example and trimmed. Returns host numpy arrays with
-    leading axis N."""
+    leading axis N. With several processes every process gets all N rows."""
     n = _num_examples(data)
     n_dev = mesh.devices.size
     bs = max(n_dev, int(math.ceil(batch_size / n_dev)) * n_dev)
     outs = []
     for start in range(0, n, bs):
         idx = np.minimum(np.arange(start, start + bs), n - 1)
-        batch = shard_batch(jax.tree.map(lambda a, idx=idx: np.asarray(a)[idx], data), mesh)
-        outs.append(jax.device_get(fn(batch)))
+        out = fn(take_batch(data, idx, mesh))
+        if mesh.is_multi_process:  # rows live on every process: gather them to each
+            out = multihost_utils.process_allgather(out, tiled=True)
+        outs.append(jax.device_get(out))
     cat = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *outs)
     return jax.tree.map(lambda a: a[:n], cat)
