@@ -437,13 +437,15 @@ def train_flow(
             done = now
     sizes = ObservationSizes.of(_first(train))  # stored with the model: loading needs no scene
     model = jax.device_get(build_model(state.params, config, dim, sizes))
-    # The whole model folder at once: an interrupted save leaves the old folder or none.
-    atomic_replace_dir(lambda d: flow_lib.save_flow_model(model, d), out_dir / "model")
-    atomic_write_json(out_dir / "train_config.json", config.to_dict())
-    atomic_write_json(out_dir / "stopping.json", {
-        "epochs_run": len(history.get("epoch", [])), "max_epochs": config.epochs,
-        "monitor": monitor, "stopped_on_plateau": bool(plateau),
-        "plateau_patience": config.plateau_patience, "plateau_min_rel": config.plateau_min_rel})
+    if jax.process_index() == 0:  # several processes (flowplan_jax.distributed): one writer
+        # The whole model folder at once: an interrupted save leaves the old folder or none.
+        atomic_replace_dir(lambda d: flow_lib.save_flow_model(model, d), out_dir / "model")
+        atomic_write_json(out_dir / "train_config.json", config.to_dict())
+        atomic_write_json(out_dir / "stopping.json", {
+            "epochs_run": len(history.get("epoch", [])), "max_epochs": config.epochs,
+            "monitor": monitor, "stopped_on_plateau": bool(plateau),
+            "plateau_patience": config.plateau_patience,
+            "plateau_min_rel": config.plateau_min_rel})
     return model, history
 
 

@@ -284,8 +284,9 @@ def train_vae(
         stop_after_epoch=stop_after_epoch, desc=f"vae D={config.latent_dim}",
     )
     model = jax.device_get(to_model(state))
-    # The whole model folder at once: an interrupted save leaves the old folder or none.
-    atomic_replace_dir(lambda d: save_vae(model, d), out_dir / "model")
+    if jax.process_index() == 0:  # several processes (flowplan_jax.distributed): one writer
+        # The whole model folder at once: an interrupted save leaves the old folder or none.
+        atomic_replace_dir(lambda d: save_vae(model, d), out_dir / "model")
     return model, history
 
 
