@@ -48,8 +48,10 @@ __all__ = [
     "SAMPLER_MODELS",
     "ModelFileError",
     "init_planner_params",
+    "load_flow_checkpoint",
     "load_model",
     "load_planner_params",
+    "load_vae_checkpoint",
     "model_dir",
     "save_model_dir",
     "saved_models",
@@ -139,6 +141,24 @@ def save_model_dir(save: Callable[[Path], Any], directory: str | Path) -> Path:
     """Write a model folder atomically: `save(tmp)` (e.g. `lambda d: save_vae(model, d)`)
     fills a temporary sibling that then replaces `directory` (`paths.atomic_replace_dir`)."""
     return atomic_replace_dir(save, directory)
+
+
+def load_vae_checkpoint(path: str | Path) -> vae_lib.VAEModel:
+    """A sigma-VAE from a VAE training run folder (`RUN/model`) or a model folder itself."""
+    path = Path(path)
+    if (path / "model" / "vae_config.json").is_file():
+        path = path / "model"
+    return vae_lib.load_vae(path)
+
+
+def load_flow_checkpoint(
+    path: str | Path, example_scene: Scene | Observation | None = None
+) -> flow_lib.ConditionalFlowModel:
+    """A flow model from a flow training run folder (`RUN/model`) or a model folder itself
+    (`example_scene` only for folders without stored input sizes)."""
+    path = Path(path)
+    return flow_lib.load_flow_model(path / "model" if (path / "model").is_dir() else path,
+                                    example_scene)
 
 
 def load_model(directory: str | Path, example_scene: Scene | Observation | None = None) -> Any:

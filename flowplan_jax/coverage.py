@@ -13,7 +13,7 @@ proposal per scene (VAE prior samples plus random Frenet trajectories mapped int
 by the bicycle inverse and the VAE encoder's mean), the within-scene Spearman correlation
 between log q(z) and -cost(decode(z)) (positive = denser plans are cheaper), the calibration
 slope of log q against -energy (energy = cost / temperature, normalised per scene as in
-training, `train.flow.normalised_energy`; slope 1 = the Boltzmann density), for each
+training, `candidates.normalised_energy`; slope 1 = the Boltzmann density), for each
 density (a flow's, and the VAE prior N(0, I) as the null), and CEM on each density from
 N(0, I) (the "null CEM" on the VAE prior tells how much of "CEM on density lowers the cost"
 any concentrated prior would give).
@@ -140,7 +140,7 @@ def sampler_rollouts(name: str, params: Any, scenes: Scene, n: int, *, key: jax.
     "naf" with `samplers.learned.SamplerParams`, or "frenet" with params None):
     {"y_T", "heading_T": `(N, n)`, "xy_T": `(N, n, 2)`} of the bicycle rollouts from the
     scene's current state (Frenet: its trajectories as they are)."""
-    from flowplan_jax.train.flow import sample_candidates
+    from flowplan_jax.candidates import rollout_candidates, sample_candidates
 
     def one(scene, k):
         if name == "frenet":
@@ -149,8 +149,7 @@ def sampler_rollouts(name: str, params: Any, scenes: Scene, n: int, *, key: jax.
             traj = frenet_random(scene, n, key=k)
         else:
             controls, _, _ = sample_candidates(name, params, scene, key=k, n=n, bicycle=bicycle)
-            s0 = jnp.broadcast_to(initial_state_from(scene.history), (n, 6))
-            traj = rollout_bicycle(s0, controls, bicycle)
+            traj = rollout_candidates(controls, scene, bicycle)
         return {"y_T": traj.y[:, -1], "heading_T": traj.heading[:, -1],
                 "xy_T": traj.xy[:, -1]}
 
@@ -322,11 +321,11 @@ def density_cost(
     The proposal per scene: `num_prior` z ~ N(0, I) and `num_frenet` random Frenet
     trajectories mapped to z = encoder mean of their bicycle-inverse controls; all costed
     as decode(z) rolled out (what the density is a density of). The energy is
-    `train.flow.normalised_energy(cost, prior costs, temperature, temperature_mode)`.
+    `candidates.normalised_energy(cost, prior costs, temperature, temperature_mode)`.
     """
+    from flowplan_jax.candidates import normalised_energy, scene_costs
     from flowplan_jax.cem import CEMConfig, run_cem
     from flowplan_jax.samplers.frenet import frenet_random
-    from flowplan_jax.train.flow import normalised_energy, scene_costs
 
     vae = params.vae
     cem = CEMConfig(iterations=cem_iterations, num_samples=cem_samples, num_elites=cem_elites,
@@ -436,8 +435,9 @@ def main(argv: list[str] | None = None) -> int:
     import time
     from pathlib import Path
 
+    from flowplan_jax.checkpoints import load_flow_checkpoint, load_vae_checkpoint
+    from flowplan_jax.data.dataset import load_cli_dataset
     from flowplan_jax.samplers.learned import SamplerParams
-    from flowplan_jax.train.flow import _load_data, load_vae_checkpoint
 
     p = argparse.ArgumentParser(prog="python -m flowplan_jax.coverage",
                                 description="coverage and density-cost numbers of issue 12")
@@ -459,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     t0 = time.perf_counter()
-    dataset = _load_data(args.data, args.max_files, 0)
+    dataset = load_cli_dataset(args.data, args.max_files)
     split = getattr(dataset, args.split)
     scenes = jax.tree.map(np.asarray, split.scenes)
     meta = list(split.meta)
@@ -473,8 +473,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("flowplan", "il"):
         run = getattr(args, name)
         if run is not None:
-            path = Path(run) / "model" if (Path(run) / "model").is_dir() else Path(run)
-            flows[name] = flow_lib.load_flow_model(path, example)
+            flows[name] = load_flow_checkpoint(run, example)
     params = SamplerParams(vae=vae, **flows)
     samplers: dict[str, Any] = {"vae": params, **{k: params for k in flows}}
     if args.frenet:

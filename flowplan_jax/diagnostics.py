@@ -13,23 +13,24 @@ all computed in log space (no weight is exponentiated on its own). KL_hat >= 0 u
 sampling noise (Jensen); ESS = 1 means q is the target exactly. Z_hat is unbiased, log Z_hat
 biased low for small n, so KL_hat is biased low too. The functions take `(..., n)` arrays
 (any leading scene axes) and return `(...)`; `partition_diagnostics` adds the means over
-scenes. `scene_diagnostics` samples a sampler of `train.flow` on a batch of scenes.
+scenes.
 
 Self-reference: with q's own samples, a q that covers only part of the target's mass looks
-perfect (equal weights: ESS = 1, KL_hat = 0). So `scene_diagnostics` also estimates log Z
-from proposals that do not rely on q's coverage (`reference_diagnostics`):
+perfect (equal weights: ESS = 1, KL_hat = 0). So log Z is also estimated from proposals that
+do not rely on q's coverage (the trainer's validation, `train.flow`, uses the prior one):
 
 - "prior": m samples of the sampler's base N(0, I) (for the latent samplers the VAE prior),
   log Z_prior = logsumexp(-C_j / T - log p0(z_j)) - log m; independent of q, but biased low
   where the target is much narrower than the prior.
 - "mixture": the n samples of q pooled with the m prior samples, weighted against the
   mixture density q_mix = (n q + m p0) / (n + m) (deterministic-mixture / defensive
-  importance sampling): unbiased for any q, and the prior part finds the mass q misses.
+  importance sampling, `mixture_log_partition`): unbiased for any q, and the prior part
+  finds the mass q misses.
 
-and reports against log Z_ref (the mixture estimate): reverse_kl_ref = mean_q(log q + C / T)
-+ log Z_ref, mass = Z_q_hat / Z_ref (the fraction of the target's mass q's own estimate
-sees; about 1 when q covers the target, 0.5 when it misses half), ess_ref = ESS * min(1,
-mass).
+and `reference_diagnostics` reports against such a log Z_ref: reverse_kl_ref = mean_q(log q
++ C / T) + log Z_ref, mass = Z_q_hat / Z_ref (the fraction of the target's mass q's own
+estimate sees; about 1 when q covers the target, 0.5 when it misses half), ess_ref = ESS *
+min(1, mass).
 """
 
 from __future__ import annotations
@@ -39,10 +40,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-
-from flowplan_jax.costs import CostConfig
-from flowplan_jax.dynamics import BicycleConfig
-from flowplan_jax.types import Scene
 
 
 def _check(cost: jnp.ndarray, log_q: jnp.ndarray, temperature: float) -> None:
@@ -132,65 +129,3 @@ def reference_diagnostics(
         "ess_ref": effective_sample_size(cost, log_q, temperature) * jnp.minimum(1.0, mass),
     }
 
-
-def scene_diagnostics(
-    variant: str,
-    params: Any,
-    scenes: Scene,
-    *,
-    key: jax.Array,
-    n: int = 256,
-    temperature: float = 1.0,
-    bicycle: BicycleConfig = BicycleConfig(),
-    cost: CostConfig = CostConfig(),
-    reference_samples: int = 0,
-    temperature_mode: str = "fixed",
-) -> dict[str, Any]:
-    """`partition_diagnostics` of a sampler (`train.flow.sample_candidates`; `params` a
-    `samplers.learned.SamplerParams`) on a batch of scenes (leading axis B), n samples each;
-    the target is exp(-energy) over the sampler's variable z, energy =
-    `train.flow.normalised_energy(cost, prior costs, temperature, temperature_mode)` ("fixed":
-    cost / temperature).
-
-    With `reference_samples` m > 0, m samples of the sampler's base N(0, I) (the VAE prior
-    for the latent samplers), decoded the same way, give "log_z_prior", "log_z_mixture" and
-    `reference_diagnostics` against the mixture (each per scene, plus `mean_*`). The
-    normalised modes need m > 0 (their scale comes from the prior samples).
-    """
-    from flowplan_jax.models.flow import standard_normal_log_prob
-    from flowplan_jax.samplers import learned
-    from flowplan_jax.train.flow import normalised_energy, scene_costs
-
-    if temperature_mode != "fixed" and reference_samples < 2:
-        raise ValueError("scene_diagnostics: a normalised temperature_mode needs "
-                         "reference_samples >= 2")
-
-    def one(scene: Scene, k: jax.Array) -> dict[str, jnp.ndarray]:
-        ops = learned.latent_ops(variant, params, scene, bicycle)
-        k_q, k_p = jax.random.split(k)
-        z, log_q = ops.sample(k_q, n)
-        c = scene_costs(ops.decode(z), scene, bicycle, cost)[0]
-        if reference_samples <= 0:
-            return {"cost": c / temperature, "log_q": log_q}
-        z0 = jax.random.normal(k_p, (reference_samples, ops.dim), jnp.float32)
-        c0 = scene_costs(ops.decode(z0), scene, bicycle, cost)[0]
-        e = normalised_energy(c, c0, temperature, temperature_mode)
-        e0 = normalised_energy(c0, c0, temperature, temperature_mode)
-        return {"cost": e, "log_q": log_q, "cost0": e0,
-                "log_p0": standard_normal_log_prob(z0), "log_q0": ops.log_prob(z0),
-                "log_p0_q": standard_normal_log_prob(z)}
-
-    keys = jax.random.split(key, scenes.actor_mask.shape[0])
-    r = jax.jit(jax.vmap(one))(scenes, keys)
-    out = partition_diagnostics(r["cost"], r["log_q"], 1.0)
-    if reference_samples > 0:
-        pooled_cost = jnp.concatenate([r["cost"], r["cost0"]], -1)
-        pooled_q = jnp.concatenate([r["log_q"], r["log_q0"]], -1)
-        pooled_p0 = jnp.concatenate([r["log_p0_q"], r["log_p0"]], -1)
-        extra = {"log_z_prior": log_partition(r["cost0"], r["log_p0"], 1.0),
-                 "log_z_mixture": mixture_log_partition(pooled_cost, pooled_q, pooled_p0, n,
-                                                        1.0)}
-        extra.update(reference_diagnostics(r["cost"], r["log_q"], extra["log_z_mixture"], 1.0))
-        extra.update({f"mean_{k}": float(jnp.mean(v)) for k, v in list(extra.items())})
-        out.update(extra)
-    return out

@@ -68,7 +68,7 @@ from flowplan_jax.data.scenes import (
 )
 from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
 from flowplan_jax.geometry import project_to_centerline
-from flowplan_jax.paths import atomic_write_bytes, atomic_write_json, cache_dir
+from flowplan_jax.paths import atomic_write_bytes, atomic_write_json, cache_dir, default_data_dir
 from flowplan_jax.types import TRAJECTORY_FIELDS, Scene, Trajectory
 
 __all__ = [
@@ -80,6 +80,7 @@ __all__ = [
     "data_hash",
     "dataset_stats",
     "snippet_metrics",
+    "load_cli_dataset",
     "load_dataset",
     "select_files",
 ]
@@ -504,6 +505,20 @@ def load_dataset(
         if cache:
             _save(cache_path, dataset, headings)
     return dataset
+
+
+def load_cli_dataset(
+    data: Path | str | None, max_files: int | None = None, synthetic: int = 0
+) -> Dataset:
+    """The dataset a command line asks for (cached): `synthetic` > 0 built-in synthetic
+    scenes (that many train scenes, an eighth of it, at least 8, each for val and test),
+    else the CommonRoad folder `data` (default `paths.default_data_dir()`), `max_files`
+    of it (all if None)."""
+    if synthetic > 0:
+        n_va = max(8, synthetic // 8)
+        return load_dataset(None, DatasetConfig(max_files=max_files,
+                                                synthetic_sizes=(synthetic, n_va, n_va)))
+    return load_dataset(data or default_data_dir(), DatasetConfig(max_files=max_files))
 
 
 @functools.lru_cache(maxsize=4)

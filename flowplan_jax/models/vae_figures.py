@@ -219,10 +219,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
 
-    from flowplan_jax.train.vae import load_data
+    from flowplan_jax.data.dataset import load_cli_dataset
 
     model = load_vae(args.model)
-    batch = getattr(load_data(args.data), args.split)
+    batch = getattr(load_cli_dataset(args.data), args.split)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     idx = pick_scenes(batch, args.num_scenes, args.seed)

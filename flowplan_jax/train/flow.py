@@ -67,8 +67,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flowplan_jax.candidates import (
+    TEMPERATURE_MODES,
+    VARIANTS,
+    normalised_energy,
+    sample_candidates,
+    scene_costs,
+)
+from flowplan_jax.checkpoints import load_flow_checkpoint, load_vae_checkpoint
 from flowplan_jax.costs import CostConfig, batched_planner_cost
-from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
+from flowplan_jax.data.dataset import load_cli_dataset
+from flowplan_jax.diagnostics import (
+    effective_sample_size,
+    log_partition,
+    partition_diagnostics,
+    reference_diagnostics,
+    reverse_kl,
+)
+from flowplan_jax.dynamics import BicycleConfig
 from flowplan_jax.metrics import best_of_n_curve
 from flowplan_jax.models import flow as flow_lib
 from flowplan_jax.models import flow_setup
@@ -109,10 +125,8 @@ __all__ = [
     "train_flow",
 ]
 
-VARIANTS = ("flowplan", "naf", "vae", "il")
 TRAINABLE = ("flowplan", "naf", "il")
 BEST_OF_NS = (1, 4, 16, 64, 256)
-TEMPERATURE_MODES = ("fixed", "prior_iqr", "prior_std")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,65 +212,9 @@ def _sampler_params(variant: str, model: Any, vae: Any) -> learned.SamplerParams
     return learned.SamplerParams(vae=vae, **({variant: model} if variant != "vae" else {}))
 
 
-def sample_candidates(
-    variant: str,
-    params: learned.SamplerParams,
-    scene: Scene,
-    *,
-    key: jax.Array,
-    n: int,
-    bicycle: BicycleConfig = BicycleConfig(),
-) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
-    """`n` candidates of one sampler for one scene: (controls `(n, T, 2)`, log q `(n,)`,
-    z `(n, D)`). `log q` is the density of the sampler's own variable z (the VAE latent, or
-    the unsquashed controls for "naf"). The planner's `samplers.learned.latent_ops`."""
-    if variant not in VARIANTS:
-        raise ValueError(f"sample_candidates: variant must be one of {VARIANTS}, got {variant!r}")
-    ops = learned.latent_ops(variant, params, scene, bicycle)
-    z, log_q = ops.sample(key, n)
-    return ops.decode(z), log_q, z
-
-
-def scene_costs(
-    controls: jnp.ndarray, scene: Scene, bicycle: BicycleConfig, cost: CostConfig
-) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
-    """Roll `controls` `(n, T, 2)` out from the scene's current state and cost them: `(n,)`."""
-    state0 = initial_state_from(scene.history)
-    traj = rollout_bicycle(jnp.broadcast_to(state0, (controls.shape[0], 6)), controls, bicycle)
-    return batched_planner_cost(traj, scene, cost)
-
-
 def boundary_penalty(z: jnp.ndarray, boundary: float) -> jnp.ndarray:
     """sum_d relu(|z_d| - boundary)^2 over the last axis: `(..., D)` -> `(...)`."""
     return jnp.sum(jax.nn.relu(jnp.abs(z) - boundary) ** 2, axis=-1)
-
-
-def normalised_energy(
-    cost: jnp.ndarray, prior_cost: jnp.ndarray, temperature: float, mode: str = "fixed",
-    min_spread: float = 0.1,
-) -> jnp.ndarray:
-    """The energy E of the reverse-KL target exp(-E) for costs `(..., n)` of one scene.
-
-    "fixed": cost / temperature. "prior_iqr" / "prior_std": (cost - median(prior_cost)) /
-    (temperature * max(spread(prior_cost), min_spread)) with the IQR (p75 - p25) or the std
-    of the scene's prior sample costs `(..., m)` (the same leading shape), both under
-    stop_gradient: shifting or scaling the scene's cost (cost and prior_cost together)
-    leaves E unchanged (while the spread is above `min_spread`).
-    """
-    cost = jnp.asarray(cost, jnp.float32)
-    if mode == "fixed":
-        return cost / temperature
-    if mode not in TEMPERATURE_MODES:
-        raise ValueError(f"normalised_energy: mode must be one of {TEMPERATURE_MODES}, got "
-                         f"{mode!r}")
-    ref = jax.lax.stop_gradient(jnp.asarray(prior_cost, jnp.float32))
-    centre = jnp.median(ref, axis=-1, keepdims=True)
-    if mode == "prior_iqr":
-        q75, q25 = jnp.percentile(ref, jnp.array([75.0, 25.0]), axis=-1, keepdims=True)
-        spread = q75 - q25
-    else:
-        spread = jnp.std(ref, axis=-1, keepdims=True)
-    return (cost - centre) / (temperature * jnp.maximum(spread, min_spread))
 
 
 def plateau_reached(values: list[float] | np.ndarray, patience: int,
@@ -335,14 +293,6 @@ def flow_loss(
 
     losses, metrics = jax.vmap(one)(scenes, keys)
     return jnp.mean(losses), jax.tree.map(jnp.mean, metrics)
-
-
-def load_vae_checkpoint(path: str | Path) -> vae_lib.VAEModel:
-    """A sigma-VAE from a VAE run folder (`RUN/model`) or a model folder itself."""
-    path = Path(path)
-    if (path / "model" / "vae_config.json").is_file():
-        path = path / "model"
-    return vae_lib.load_vae(path)
 
 
 def _scenes_of(split: Any, name: str) -> Scene:
@@ -460,8 +410,6 @@ def _val_energy(ops, scene: Scene, cost: jnp.ndarray, z: jnp.ndarray, key: jax.A
 def _reference_log_z(batch: dict, config: FlowTrainConfig, dim: int, vae) -> jnp.ndarray:
     """Per val scene log Z of the target from `reference_samples` samples of the flow
     variable's N(0, I) (independent of the flow), `diagnostics.log_partition`."""
-    from flowplan_jax.diagnostics import log_partition
-
     def one(scene, key):
         if config.variant == "naf":  # N(0, I) over the 2T unbounded controls
             def decode(z):
@@ -482,12 +430,6 @@ def _eval_batch(params, batch, config, dim, vae):
     """Per-scene validation metrics with `eval_samples` samples (the scene's fixed key):
     mean / best cost, entropy, and for the reverse-KL variants objective, reverse_kl, ess
     (+ reverse_kl_ref, mass against `log_z_ref`); nll of the expert latent for "il"."""
-    from flowplan_jax.diagnostics import (
-        effective_sample_size,
-        reference_diagnostics,
-        reverse_kl,
-    )
-
     model = build_model(params, config, dim)
     sp = _sampler_params(config.variant, model, vae)
     log_z_ref = batch.get("log_z_ref")
@@ -541,7 +483,6 @@ def evaluate_best_of_n(
     ESS of `diagnostics` at `temperature`, from the same samples; not for "frenet", which
     has no density}).
     """
-    from flowplan_jax.diagnostics import partition_diagnostics
     from flowplan_jax.samplers.frenet import FrenetConfig, frenet_candidates
 
     n_max = max(ns)
@@ -591,20 +532,6 @@ def format_table(table: dict[str, list[float]], ns: tuple[int, ...] = BEST_OF_NS
 # ----------------------------------------------------------------------------- CLI
 
 
-def _load_data(data: str | None, max_files: int | None, synthetic: int) -> Any:
-    if synthetic > 0:
-        from flowplan_jax.data.dataset import DatasetConfig, load_dataset
-
-        n_va = max(8, synthetic // 8)
-        return load_dataset(None, DatasetConfig(synthetic_sizes=(synthetic, n_va, n_va)))
-    from flowplan_jax.data.dataset import DatasetConfig, load_dataset
-    from flowplan_jax.paths import default_data_dir
-
-    kwargs = {} if max_files is None else {"max_files": max_files}
-    return load_dataset(data if data is not None else default_data_dir(),
-                        DatasetConfig(**kwargs), cache=True)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flowplan_jax.train.flow", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -640,7 +567,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-frenet", action="store_true", help="(eval) skip the Frenet row")
     args = p.parse_args(argv)
 
-    dataset = _load_data(args.data, args.max_files, args.synthetic)
+    dataset = load_cli_dataset(args.data, args.max_files, args.synthetic)
     vae = None if args.vae_checkpoint is None else load_vae_checkpoint(args.vae_checkpoint)
     if args.eval:
         return _main_eval(args, dataset, vae)
@@ -675,8 +602,7 @@ def _main_eval(args: argparse.Namespace, dataset: Any, vae: Any) -> int:
     for name in ("flowplan", "naf", "il"):
         run = getattr(args, name)
         if run is not None:
-            path = Path(run) / "model" if (Path(run) / "model").is_dir() else Path(run)
-            models[name] = flow_lib.load_flow_model(path, example)
+            models[name] = load_flow_checkpoint(run, example)
     if "flowplan" in models:
         samplers["flowplan"] = learned.SamplerParams(vae=vae, flowplan=models["flowplan"])
     if vae is not None:

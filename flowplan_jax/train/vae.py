@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flowplan_jax.data.dataset import DatasetConfig, load_cli_dataset
 from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
 from flowplan_jax.models.vae import (
     VAEConfig,
@@ -306,16 +307,6 @@ SUMMARY_KEYS = (
 )
 
 
-def load_data(data: str | None, max_files: int | None = None, synthetic: bool = False) -> Any:
-    """The dataset for the CLI: `data.dataset.load_dataset` on the folder `data` (default
-    `paths.default_data_dir()`), or its built-in synthetic scenes with `synthetic=True`."""
-    from flowplan_jax.data.dataset import DatasetConfig, load_dataset
-    from flowplan_jax.paths import default_data_dir
-
-    folder = None if synthetic else (data or default_data_dir())
-    return load_dataset(folder, DatasetConfig(max_files=max_files), cache=True)
-
-
 def _summary(history: dict[str, list[Any]], wall: float, latent_dim: int,
              num_train: int) -> dict[str, Any]:
     out: dict[str, Any] = {"latent_dim": latent_dim, "wall_time_s": wall,
@@ -354,7 +345,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
 
-    dataset = load_data(args.data, args.max_files, args.synthetic)
+    synthetic = DatasetConfig().synthetic_sizes[0] if args.synthetic else 0
+    dataset = load_cli_dataset(args.data, args.max_files, synthetic)
     dims = [args.latent_dim] if args.sweep is None else [int(s) for s in args.sweep.split(",")]
     out = Path(args.out)
     results = []
