@@ -109,6 +109,38 @@ def test_dsf_transform_matches_float64_reference():
     np.testing.assert_allclose(ld, np.log(dy_ref), rtol=1e-5, atol=1e-5)
 
 
+def _dsf_log_space_float64(x, raw_a, b, wl, delta):
+    """float64 log-space reference (log-sum-exps only: no sigmoid is formed)."""
+    x, raw_a, b, wl = (np.asarray(v, np.float64) for v in (x, raw_a, b, wl))
+    a = np.logaddexp(0.0, raw_a) + F.A_MIN
+    u = a * x[..., None] + b
+    log_w = wl - np.logaddexp.reduce(wl, axis=-1, keepdims=True)
+    ls_pos, ls_neg = -np.logaddexp(0.0, -u), -np.logaddexp(0.0, u)
+    log_s = np.logaddexp.reduce(log_w + ls_pos, axis=-1)
+    log_1ms = np.logaddexp.reduce(log_w + ls_neg, axis=-1)
+    log_ds = np.logaddexp.reduce(log_w + np.log(a) + ls_pos + ls_neg, axis=-1)
+    log_p = np.logaddexp(np.log1p(-delta) + log_s, np.log(delta / 2))
+    log_1mp = np.logaddexp(np.log1p(-delta) + log_1ms, np.log(delta / 2))
+    return log_p - log_1mp, np.log1p(-delta) + log_ds - log_p - log_1mp
+
+
+def test_dsf_saturated_components_match_log_space_float64():
+    """Every component far in a sigmoid tail (|u| up to ~600): the linear-space form
+    must keep s, 1 - s and log ds/dx accurate, as the log-sum-exp form does."""
+    rng = np.random.default_rng(1)
+    x = (rng.choice([-1.0, 1.0], size=(200,)) * rng.uniform(5, 150, size=(200,))).astype(
+        np.float32)
+    raw_a = rng.normal(1.0, 1.0, size=(200, 8)).astype(np.float32)
+    b = rng.normal(0.0, 3.0, size=(200, 8)).astype(np.float32)
+    wl = rng.normal(0.0, 2.0, size=(200, 8)).astype(np.float32)
+    y, ld = F.dsf_transform(jnp.asarray(x), raw_a, b, wl, 1e-6)
+    y_ref, ld_ref = _dsf_log_space_float64(x, raw_a, b, wl, 1e-6)
+    np.testing.assert_allclose(y, y_ref, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(ld, ld_ref, rtol=1e-4, atol=2e-3)
+    # ds/dx below float32's smallest normal (~1e-38): a naive product of sigmoids underflows.
+    assert np.min(ld_ref) < -90
+
+
 def test_dsf_finite_for_extreme_inputs_and_gradients():
     x = jnp.array([-1e6, -50.0, 0.0, 50.0, 1e6])
     raw = jnp.array([[-200.0, 0.0], [30.0, 1.0], [0.0, 0.0], [-5.0, 80.0], [1.0, 1.0]])

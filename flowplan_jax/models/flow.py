@@ -247,26 +247,48 @@ def dsf_transform(
     """Deep sigmoidal flow, elementwise: `x` `(...,)`, parameters `(..., K)`.
 
     Returns `(y, log_dy_dx)`, both shaped like `x`; formulas in the module docstring.
-    Finite for every finite input (all terms are log-sum-exps of finite log-sigmoids).
+    Finite for every finite input. With `delta > 0` (the default) the mixture is evaluated
+    in linear space, scaled per element so that nothing underflows where it matters: with
+    `m = min_k |u_k|` and `e_k = exp(m - |u_k|)` (<= 1, one exp per component),
+    sigmoid(+-u_k) are `1 / (1 + E e_k)` and `E e_k / (1 + E e_k)` with `E = exp(-m)`, and
+
+        ds/dx = E * sum_k w_k a_k e_k / (1 + E e_k)^2,   log ds/dx = -m + log(sum ...),
+
+    where the sum holds the k = argmin term `w_k a_k / (1 + E)^2`, so its log is finite.
+    s and 1 - s are both sums of sigmoids (never `1 - s`), so neither loses precision near
+    0 or 1, and the delta-squeeze bounds log p and log(1 - p). This costs 4 transcendentals
+    per component instead of the 9 of the log-sum-exp form (which `delta = 0` still uses,
+    because there an underflowing s would give an infinite y); on a CPU the sampler's DSF
+    layers were the bottleneck of planning with 1024 samples.
     """
     a = jax.nn.softplus(raw_a) + A_MIN
-    log_w = jax.nn.log_softmax(w_logits, axis=-1)
     u = a * x[..., None] + b
-    ls_pos = _log_sigmoid(u)
-    ls_neg = ls_pos - u  # log sigmoid(-u) = log sigmoid(u) - u: one softplus fewer per term
-    log_s = jax.nn.logsumexp(log_w + ls_pos, axis=-1)  # log s
-    log_1ms = jax.nn.logsumexp(log_w + ls_neg, axis=-1)  # log (1 - s)
-    log_ds = jax.nn.logsumexp(log_w + jnp.log(a) + ls_pos + ls_neg, axis=-1)  # log ds/dx
-    if delta > 0:
-        log_scale = math.log1p(-delta)
-        log_half_delta = math.log(delta / 2)
-        log_p = jnp.logaddexp(log_scale + log_s, log_half_delta)
-        log_1mp = jnp.logaddexp(log_scale + log_1ms, log_half_delta)
-    else:
-        log_scale = 0.0
-        log_p, log_1mp = log_s, log_1ms
+    if delta <= 0:
+        log_w = jax.nn.log_softmax(w_logits, axis=-1)
+        ls_pos = _log_sigmoid(u)
+        ls_neg = ls_pos - u  # log sigmoid(-u) = log sigmoid(u) - u
+        log_p = jax.nn.logsumexp(log_w + ls_pos, axis=-1)  # log s
+        log_1mp = jax.nn.logsumexp(log_w + ls_neg, axis=-1)  # log (1 - s)
+        log_ds = jax.nn.logsumexp(log_w + jnp.log(a) + ls_pos + ls_neg, axis=-1)
+        return log_p - log_1mp, log_ds - log_p - log_1mp
+    w = jax.nn.softmax(w_logits, axis=-1)
+    abs_u = jnp.abs(u)
+    m = jnp.min(abs_u, axis=-1)  # (...,)
+    big_e = jnp.exp(-m)[..., None]
+    e = jnp.exp(m[..., None] - abs_u)  # (..., K), in (0, 1]
+    ee = big_e * e  # exp(-|u|)
+    r = 1.0 / (1.0 + ee)
+    sig_far = ee * r  # sigmoid(-|u|)
+    pos = u >= 0.0
+    s = jnp.sum(w * jnp.where(pos, r, sig_far), axis=-1)
+    one_minus_s = jnp.sum(w * jnp.where(pos, sig_far, r), axis=-1)
+    ds_scaled = jnp.sum(w * a * e * r * r, axis=-1)  # ds/dx / E
+    scale = 1.0 - delta
+    log_p = jnp.log(scale * s + 0.5 * delta)
+    log_1mp = jnp.log(scale * one_minus_s + 0.5 * delta)
+    log_ds = jnp.log(jnp.maximum(ds_scaled, jnp.finfo(jnp.float32).tiny)) - m
     y = log_p - log_1mp
-    log_det = log_scale + log_ds - log_p - log_1mp
+    log_det = math.log1p(-delta) + log_ds - log_p - log_1mp
     return y, log_det
 
 
