@@ -6,7 +6,8 @@ never imports `train/`.
 
 - `flow_dim`: D of a variant's flow variable (the VAE latent, or 2T controls for "naf").
 - `FlowArchitecture`: the network sizes (flow + scene encoder) of a flow model; the
-  trainer's `FlowTrainConfig` has the same fields (and methods) plus the training ones.
+  trainer's `FlowTrainConfig` derives from it (its fields and methods, plus the training
+  ones).
 - `init_params` / `build_model`: parameters for an example observation, and the
   `ConditionalFlowModel` of given parameters (direction "maf" for "il", else "iaf").
 """
@@ -14,7 +15,7 @@ never imports `train/`.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Protocol
+from typing import Any
 
 import jax
 
@@ -34,20 +35,12 @@ __all__ = [
 FLOW_VARIANTS = ("flowplan", "naf", "il")
 
 
-class _HasArchitecture(Protocol):
-    variant: str
-
-    def flow_config(self, dim: int) -> flow_lib.FlowConfig: ...
-
-    def encoder_config(self) -> EncoderConfig: ...
-
-
 @dataclasses.dataclass(frozen=True)
 class FlowArchitecture:
     """Network sizes of one flow model (see `models.flow.FlowConfig`, `EncoderConfig`).
 
-    `variant` is one of `FLOW_VARIANTS`; the other fields carry the names (and defaults)
-    of the trainer's `FlowTrainConfig`.
+    `variant` is one of `FLOW_VARIANTS`. The trainer's `FlowTrainConfig` is a subclass:
+    these fields (and defaults) are its architecture fields.
     """
 
     variant: str = "flowplan"
@@ -79,25 +72,16 @@ class FlowArchitecture:
         return cls(variant=variant, **overrides)
 
     def encoder_config(self) -> EncoderConfig:
-        return encoder_config_of(self)
+        """The scene encoder's config (context_dim, encoder_hidden, actor_hidden)."""
+        return EncoderConfig(context_dim=self.context_dim, hidden=self.encoder_hidden,
+                             actor_hidden=self.actor_hidden)
 
     def flow_config(self, dim: int) -> flow_lib.FlowConfig:
-        return flow_config_of(self, dim)
-
-
-def encoder_config_of(arch: Any) -> EncoderConfig:
-    """The scene encoder's config from an architecture-like object (`FlowArchitecture` or
-    the trainer's `FlowTrainConfig`: context_dim, encoder_hidden, actor_hidden)."""
-    return EncoderConfig(context_dim=arch.context_dim, hidden=arch.encoder_hidden,
-                         actor_hidden=arch.actor_hidden)
-
-
-def flow_config_of(arch: Any, dim: int) -> flow_lib.FlowConfig:
-    """The flow's config for a D = `dim` variable from an architecture-like object."""
-    return flow_lib.FlowConfig(dim=dim, num_layers=arch.num_layers, hidden=arch.hidden,
-                               num_hidden_layers=arch.num_hidden_layers,
-                               num_components=arch.num_components,
-                               context_dim=arch.context_dim)
+        """The flow's config for a D = `dim` variable."""
+        return flow_lib.FlowConfig(dim=dim, num_layers=self.num_layers, hidden=self.hidden,
+                                   num_hidden_layers=self.num_hidden_layers,
+                                   num_components=self.num_components,
+                                   context_dim=self.context_dim)
 
 
 def flow_dim(variant: str, vae: Any, horizon: int) -> int:
@@ -114,7 +98,7 @@ def direction_of(variant: str) -> str:
     return "maf" if variant == "il" else "iaf"
 
 
-def init_params(config: _HasArchitecture, dim: int, scene: Any, *, key: jax.Array) -> dict:
+def init_params(config: FlowArchitecture, dim: int, scene: Any, *, key: jax.Array) -> dict:
     """`{"flow": ..., "encoder": ...}` for one unbatched example `scene` (a Scene or an
     Observation; `ObservationSizes(...).zeros()` when there is none)."""
     k1, k2 = jax.random.split(key)
@@ -123,7 +107,7 @@ def init_params(config: _HasArchitecture, dim: int, scene: Any, *, key: jax.Arra
 
 
 def build_model(
-    params: dict, config: _HasArchitecture, dim: int, sizes: ObservationSizes | None = None
+    params: dict, config: FlowArchitecture, dim: int, sizes: ObservationSizes | None = None
 ) -> flow_lib.ConditionalFlowModel:
     """The `ConditionalFlowModel` of `params`; `sizes` (the observation sizes the encoder
     was built for) is stored with it by `save_flow_model`."""

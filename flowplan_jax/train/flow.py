@@ -87,10 +87,14 @@ from flowplan_jax.diagnostics import (
 from flowplan_jax.dynamics import BicycleConfig
 from flowplan_jax.metrics import best_of_n_curve
 from flowplan_jax.models import flow as flow_lib
-from flowplan_jax.models import flow_setup
 from flowplan_jax.models import vae as vae_lib
-from flowplan_jax.models.encoder import EncoderConfig
-from flowplan_jax.models.flow_setup import build_model, flow_dim, init_params
+from flowplan_jax.models.flow_setup import (
+    FLOW_VARIANTS,
+    FlowArchitecture,
+    build_model,
+    flow_dim,
+    init_params,
+)
 from flowplan_jax.models.inputs import ObservationSizes
 from flowplan_jax.paths import atomic_replace_dir, atomic_write_json
 from flowplan_jax.samplers import learned
@@ -125,35 +129,29 @@ __all__ = [
     "train_flow",
 ]
 
-TRAINABLE = ("flowplan", "naf", "il")
+TRAINABLE = FLOW_VARIANTS
 BEST_OF_NS = (1, 4, 16, 64, 256)
 
 
 @dataclasses.dataclass(frozen=True)
-class FlowTrainConfig:
+class FlowTrainConfig(FlowArchitecture):
     """Static settings of a flow training run.
 
-    Flow (`models.flow.FlowConfig`): `num_layers`, `hidden` x `num_hidden_layers` (paper 3 x
-    256 ELU), `num_components` K, `context_dim` C. Encoder (`models.encoder.EncoderConfig`):
-    `encoder_hidden`, `actor_hidden`. Objective: `num_samples` L per scene, `temperature`
-    and `temperature_mode` with `temperature_samples`, `min_cost_spread` (see
-    `normalised_energy`), `boundary` and `boundary_weight` (soft penalty, see the module
-    docstring). Optimisation: `epochs` (the most), `batch_size` (scenes), AdamW
-    `learning_rate`, `weight_decay`, `warmup_epochs`, `end_lr_factor`, `clip_norm`; stop on
-    a plateau of the val objective (`plateau_patience` epochs without a relative
+    The architecture fields are those of `models.flow_setup.FlowArchitecture` (this class
+    derives from it): flow (`models.flow.FlowConfig`) `num_layers`, `hidden` x
+    `num_hidden_layers` (paper 3 x 256 ELU), `num_components` K, `context_dim` C; encoder
+    (`models.encoder.EncoderConfig`) `encoder_hidden`, `actor_hidden`. Objective:
+    `num_samples` L per scene, `temperature` and `temperature_mode` with
+    `temperature_samples`, `min_cost_spread` (see `candidates.normalised_energy`),
+    `boundary` and `boundary_weight` (soft penalty, see the module docstring).
+    Optimisation: `epochs` (the most), `batch_size` (scenes), AdamW `learning_rate`,
+    `weight_decay`, `warmup_epochs`, `end_lr_factor`, `clip_norm`; stop on a plateau of
+    the val objective (`plateau_patience` epochs without a relative
     improvement of `plateau_min_rel`; 0 = run all `epochs`). Validation: `eval_scenes`,
     `eval_samples`, `reference_samples` (prior samples per val scene for the reference
     log Z; 0 = none).
     """
 
-    variant: str = "flowplan"
-    num_layers: int = 4
-    hidden: int = 256
-    num_hidden_layers: int = 3
-    num_components: int = 8
-    context_dim: int = 64
-    encoder_hidden: int = 128
-    actor_hidden: int = 64
     num_samples: int = 16
     temperature: float = 1.0
     temperature_mode: str = "prior_iqr"
@@ -197,12 +195,6 @@ class FlowTrainConfig:
                              "normalised temperature_mode")
         if self.plateau_patience < 0 or self.reference_samples < 0:
             raise ValueError("FlowTrainConfig.plateau_patience, reference_samples must be >= 0")
-
-    def encoder_config(self) -> EncoderConfig:
-        return flow_setup.encoder_config_of(self)
-
-    def flow_config(self, dim: int) -> flow_lib.FlowConfig:
-        return flow_setup.flow_config_of(self, dim)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
