@@ -287,3 +287,35 @@ def test_train_flow_stops_on_a_plateau_and_logs_reverse_kl_and_ess(tmp_path):
     assert 0 < hist["val_ess"][-1] <= 1.0 + 1e-5
     stop = json.loads((tmp_path / "run" / "stopping.json").read_text())
     assert stop["stopped_on_plateau"] and stop["epochs_run"] == 2
+
+
+def test_naf_energy_is_normalised_by_the_vae_prior_costs_of_the_scene(synth):
+    """NAF's reverse-KL target uses the sigma-VAE prior's cost spread (as FlowPlan's does),
+    not the spread of its own N(0, I) over squashed controls."""
+    from flowplan_jax.costs import batched_planner_cost
+    from flowplan_jax.dynamics import initial_state_from, rollout_bicycle
+
+    scene, vae = synth
+    cfg = TF.FlowTrainConfig(variant="naf", temperature_mode="prior_iqr", temperature=2.0,
+                             temperature_samples=32, **SMALL)
+    dim = TF.flow_dim("naf", vae, scene.expert_controls.shape[0])
+    model = TF.build_model(TF.init_params(cfg, dim, scene, key=jax.random.PRNGKey(8)), cfg, dim)
+    sp = TF._sampler_params("naf", model, vae)
+    ops = TF.learned.latent_ops("naf", sp, scene, cfg.bicycle)
+    cost = jnp.array([1.0, 5.0, 20.0])
+    key = jax.random.PRNGKey(9)
+    energy = TF._scene_energy(TF._energy_prior(ops, scene, cfg, vae), scene, cost, key, cfg)
+
+    # Independent reference: decode the VAE prior draws, roll out, cost, IQR in numpy.
+    z0 = jax.random.normal(key, (32, 3), jnp.float32)
+    controls = V.decode(vae, z0, jnp.broadcast_to(V.vae_context(scene), (32, *V.vae_context(
+        scene).shape)))
+    state0 = jnp.broadcast_to(initial_state_from(scene.history), (32, 6))
+    c0 = np.asarray(batched_planner_cost(rollout_bicycle(state0, controls, cfg.bicycle),
+                                         scene, cfg.cost)[0], np.float64)
+    spread = max(np.percentile(c0, 75) - np.percentile(c0, 25), cfg.min_cost_spread)
+    ref = (np.asarray(cost) - np.median(c0)) / (2.0 * spread)
+    np.testing.assert_allclose(energy, ref, rtol=1e-4, atol=1e-4)
+    # Without a VAE the variant's own prior is the only one there is.
+    own = TF._scene_energy(TF._energy_prior(ops, scene, cfg, None), scene, cost, key, cfg)
+    assert not np.allclose(own, energy)

@@ -240,10 +240,22 @@ def reverse_kl_objective(
                   "boundary": jnp.mean(pen)}
 
 
+def _energy_prior(ops, scene: Scene, config: FlowTrainConfig, vae) -> learned.LatentOps:
+    """The prior whose decoded samples set a scene's energy normalisation: the sigma-VAE
+    prior whenever a VAE is given, so every variant targets the same exp(-E) of a scene.
+    NAF's own "prior" (N(0, I) over 2T squashed controls) is no plan distribution: its
+    cost spread is in the thousands, and normalising by it left NAF's target nearly flat
+    (its paper-profile table cost was ~4000)."""
+    if vae is None or config.variant in ("flowplan", "vae"):
+        return ops
+    return learned.latent_ops("vae", learned.SamplerParams(vae=vae), scene, config.bicycle)
+
+
 def _scene_energy(ops, scene: Scene, cost: jnp.ndarray, key: jax.Array,
                   config: FlowTrainConfig) -> jnp.ndarray:
     """`normalised_energy` of one scene's costs, the prior costs from
-    `config.temperature_samples` decoded N(0, I) samples (drawn with `key`)."""
+    `config.temperature_samples` decoded N(0, I) samples (drawn with `key`) of `ops`: the
+    sigma-VAE prior's wherever a VAE is given (see `flow_loss`)."""
     if config.temperature_mode == "fixed":
         return cost / config.temperature
     z0 = jax.random.normal(key, (config.temperature_samples, ops.dim), jnp.float32)
@@ -278,7 +290,7 @@ def flow_loss(
         k_q, k_e = (k, k) if config.temperature_mode == "fixed" else jax.random.split(k)
         z, log_q = ops.sample(k_q, config.num_samples)
         cost, _ = scene_costs(ops.decode(z), scene, config.bicycle, config.cost)
-        energy = _scene_energy(ops, scene, cost, k_e, config)
+        energy = _scene_energy(_energy_prior(ops, scene, config, vae), scene, cost, k_e, config)
         return reverse_kl_objective(cost, log_q, z, temperature=config.temperature,
                                     boundary=config.boundary,
                                     boundary_weight=config.boundary_weight, energy=energy)
@@ -391,11 +403,12 @@ def train_flow(
     return model, history
 
 
-def _val_energy(ops, scene: Scene, cost: jnp.ndarray, z: jnp.ndarray, key: jax.Array,
+def _val_energy(prior_ops, scene: Scene, cost: jnp.ndarray, z: jnp.ndarray, key: jax.Array,
                 config: FlowTrainConfig) -> jnp.ndarray:
-    """Energy of the full target at validation: `_scene_energy` with the scene's fixed
-    normalisation key, plus the boundary penalty."""
-    e = _scene_energy(ops, scene, cost, jax.random.fold_in(key, 1), config)
+    """Energy of the full target at validation: `_scene_energy` (normalised by
+    `prior_ops`, see `_energy_prior`) with the scene's fixed normalisation key, plus the
+    boundary penalty."""
+    e = _scene_energy(prior_ops, scene, cost, jax.random.fold_in(key, 1), config)
     return e + config.boundary_weight * boundary_penalty(z, config.boundary)
 
 
@@ -412,7 +425,7 @@ def _reference_log_z(batch: dict, config: FlowTrainConfig, dim: int, vae) -> jnp
         ops = learned.LatentOps(dim, None, decode, flow_lib.standard_normal_log_prob)
         z0 = jax.random.normal(jax.random.fold_in(key, 2), (config.reference_samples, dim))
         c0, _ = scene_costs(ops.decode(z0), scene, config.bicycle, config.cost)
-        e0 = _val_energy(ops, scene, c0, z0, key, config)
+        e0 = _val_energy(_energy_prior(ops, scene, config, vae), scene, c0, z0, key, config)
         return log_partition(e0, flow_lib.standard_normal_log_prob(z0), 1.0)
 
     return jax.vmap(one)(batch["scene"], batch["key"])
@@ -436,7 +449,7 @@ def _eval_batch(params, batch, config, dim, vae):
             z_exp, _ = vae_lib.encode(vae, scene.expert_controls, vae_lib.vae_context(scene))
             out["nll"] = -model.log_prob(z_exp, model.context(scene))
             return out
-        e = _val_energy(ops, scene, cost, z, k, config)
+        e = _val_energy(_energy_prior(ops, scene, config, vae), scene, cost, z, k, config)
         out.update(objective=jnp.mean(e + log_q), reverse_kl=reverse_kl(e, log_q, 1.0),
                    ess=effective_sample_size(e, log_q, 1.0))
         if lz is not None:
