@@ -35,6 +35,7 @@ import numpy as np
 
 from experiments import evaluation as ev
 from experiments.profiles import PROFILES, Profile
+from flowplan_jax import distributed
 from flowplan_jax.cem import CEMConfig
 from flowplan_jax.checkpoints import load_planner_params
 from flowplan_jax.cli import add_debug_flag, main_guard, warn
@@ -279,8 +280,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="refuse a data folder with an unreadable file (default: skip it)")
     parser.add_argument("--no-resume", action="store_true",
                         help="recompute every section (default: reuse OUT/eval-sections)")
+    distributed.add_distributed_flags(parser)
     add_debug_flag(parser)
     args = parser.parse_args(argv)
+    distributed.initialize_from_args(args)  # before any JAX computation; no-op if single
+    if not distributed.is_primary():  # the evaluation runs on process 0 (README: Scale out)
+        distributed.barrier("evaluate-end")
+        return 0
     from experiments.report import write_outputs
 
     profile = PROFILES[args.profile]
@@ -305,6 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     results["config"] = {"profile": profile.to_dict(), "checkpoint": str(args.checkpoint)}
     write_outputs(results, args.out, vae=params.vae, scenes=scenes)
     print(f"wrote {args.out / 'results.json'} and {args.out / 'report.md'}")
+    distributed.barrier("evaluate-end")
     return 0
 
 

@@ -42,6 +42,7 @@ from experiments.evaluate import (
     sweep_cost,
 )
 from experiments.profiles import PROFILES, Profile
+from flowplan_jax import distributed
 from flowplan_jax import provenance as prov
 from flowplan_jax.checkpoints import model_dir
 from flowplan_jax.cli import add_debug_flag, main_guard
@@ -98,6 +99,11 @@ class Stages:
 
     def _stage(self, name: str, folder: Path, config, upstream: Path | None, marker: str,
                load, train) -> Any:
+        # Several processes (flowplan_jax.distributed): all train, process 0 writes. The
+        # barrier (host-side, no time limit) holds the others while process 0 evaluates
+        # between stages, and lets every process read the same files before any write.
+        distributed.barrier("stage-start")
+        primary = distributed.is_primary()
         cfg_hash = prov.config_hash(config)
         up_hash = prov.model_hash(upstream) if upstream is not None else None
         decision = prov.decide(folder / "model", cfg_hash, up_hash, self.data_hash,
@@ -117,11 +123,17 @@ class Stages:
             same_run = json.loads(pending.read_text()) == intent
         except (OSError, ValueError):
             same_run = False
-        folder.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(pending, intent)
+        distributed.barrier("stage-read")
+        if primary:
+            folder.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(pending, intent)
         model = self._timed(name, lambda: train(self.resume and same_run))
-        rec = prov.write(folder / "model", name, cfg_hash, up_hash, self.data_hash)
-        pending.unlink(missing_ok=True)
+        distributed.barrier("stage-trained")  # process 0 wrote the model folder
+        if primary:
+            rec = prov.write(folder / "model", name, cfg_hash, up_hash, self.data_hash)
+            pending.unlink(missing_ok=True)
+        else:
+            rec = {"model_hash": prov.model_hash(folder / "model")}
         self.provenance[name] = {"action": "trained", **entry, "model_hash": rec["model_hash"],
                                  "reason": decision.reason}
         return model
@@ -170,7 +182,9 @@ def run(
     `strict`."""
     from experiments.report import write_outputs
 
-    out.mkdir(parents=True, exist_ok=True)
+    primary = distributed.is_primary()
+    if primary:
+        out.mkdir(parents=True, exist_ok=True)
     marker = out / "run_profile.json"
     if marker.is_file():
         previous = json.loads(marker.read_text())
@@ -180,7 +194,9 @@ def run(
                 f"{previous.get('data')!r}; use another --out for profile {profile.name!r} "
                 f"on {str(data)!r}"
             )
-    marker.write_text(json.dumps({"profile": profile.name, "data": str(data)}))
+    distributed.barrier("run-start")
+    if primary:
+        marker.write_text(json.dumps({"profile": profile.name, "data": str(data)}))
 
     start = time.perf_counter()
     dataset, test = load_split(data, profile, "test", strict=strict)
@@ -209,12 +225,17 @@ def run(
             f_d = stages.flow(f"sweep/D{d}/flowplan", folder / "flowplan", fcfg, v_d,
                               folder / "vae")
             p_d = SamplerParams(vae=v_d, flowplan=f_d)
+        if not primary:  # evaluation runs on process 0 only
+            continue
         costs = sweep_cost(p_d, test, profile, dataset.test.meta)
         sweep["latent_dim"].append(d)
         sweep["flowplan_cost"].append(costs["flowplan"])
         sweep["vae_cost"].append(costs["vae"])
         sweep["vae_pos_err_2s_median"].append(_vae_val_metric(models, d, profile))
 
+    if not primary:  # trained its share; evaluation and report are process 0's
+        distributed.barrier("run-end")
+        return {}
     eval_start = time.perf_counter()
     sections = out / SECTIONS_DIR
     if not resume:
@@ -249,6 +270,7 @@ def run(
     results["skipped_stages"] = stages.skipped
     results["provenance"] = stages.provenance
     write_outputs(results, out, vae=vae, scenes=test)
+    distributed.barrier("run-end")
     return results
 
 
@@ -294,13 +316,17 @@ def main(argv: list[str] | None = None) -> int:
                         help="retrain interrupted stages and recompute evaluation sections")
     parser.add_argument("--strict", action="store_true",
                         help="refuse a data folder with an unreadable file (default: skip it)")
+    distributed.add_distributed_flags(parser)
     add_debug_flag(parser)
     args = parser.parse_args(argv)
+    distributed.initialize_from_args(args)  # before any JAX computation; no-op if single
     out = args.out or Path("outputs") / f"run-{args.profile}"
     if args.data is not None and not args.data.is_dir():
         raise ValueError(f"--data: no folder {args.data}")
     results = run(args.data, out, PROFILES[args.profile], resume=not args.no_resume,
                   strict=args.strict)  # user errors: one `error:` line, exit 2 (main_guard)
+    if not distributed.is_primary():
+        return 0
     print(f"wrote {out / 'results.json'} and {out / 'report.md'} "
           f"({results['timing_s']['total']:.0f} s)")
     return 0
