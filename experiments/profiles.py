@@ -1,4 +1,5 @@
-"""Experiment profiles: "quick" (CI, minutes) and "paper" (the full setup, under an hour here).
+"""Experiment profiles: "quick" (CI, minutes), "paper" (the full setup, under an hour here)
+and "fast" (the paper's setup with models sized for a planning budget).
 
 A profile fixes every setting of a run (data subset, model sizes, epochs, evaluation
 budgets, seeds); `results.json` records it, so a report says exactly what produced it.
@@ -18,7 +19,7 @@ class Profile:
     """Everything a run does.
 
     Attributes:
-      name: "quick" or "paper".
+      name: "quick", "paper" or "fast".
       max_files: real-data subset (None = every file); synthetic_sizes: scenes per split
         when running without data.
       vae, flowplan, naf, il: training configs.
@@ -113,4 +114,20 @@ PAPER = Profile(
     num_seeds=3,
 )
 
-PROFILES = {"quick": QUICK, "paper": PAPER}
+# The paper's setup with models sized for the planning budget (issue 14), chosen on the
+# validation split with `benchmarks.latency --curve` (quality against latency): the
+# sigma-VAE's "split" decoder (its convolutions run once per scene, not once per sample)
+# and 64-unit flow conditioners (the paper's are 256). Flows train until their validation
+# objective plateaus (at most 10 epochs) instead of a fixed 2. The latent sweep is the
+# paper profile's business; here it only re-reports D = 5.
+FAST = dataclasses.replace(
+    PAPER,
+    name="fast",
+    vae=VAETrainConfig(epochs=30, decoder="split"),
+    flowplan=_flow("flowplan", epochs=10, hidden=64),
+    naf=_flow("naf", epochs=10, hidden=64),
+    il=_flow("il", epochs=4, hidden=64),
+    latent_sweep=(5,),
+)
+
+PROFILES = {"quick": QUICK, "paper": PAPER, "fast": FAST}

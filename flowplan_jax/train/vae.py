@@ -100,6 +100,8 @@ class VAETrainConfig:
     position_weight: float = 1.0
     steer_output: str = VAEConfig().steer_output
     kl_weight: float = VAEConfig().kl_weight
+    decoder: str = VAEConfig().decoder
+    decoder_layers: int = VAEConfig().decoder_layers
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
     keep_checkpoints: int = 3
@@ -120,6 +122,8 @@ class VAETrainConfig:
             position_weight=self.position_weight,
             steer_output=self.steer_output,
             kl_weight=self.kl_weight,
+            decoder=self.decoder,
+            decoder_layers=self.decoder_layers,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -339,6 +343,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kl-weight", type=float, default=VAETrainConfig.kl_weight)
     p.add_argument("--steer-output", default=VAETrainConfig.steer_output,
                    choices=("angle", "lateral_accel"))
+    p.add_argument("--decoder", default=VAETrainConfig.decoder, choices=("tiled", "split"),
+                   help="models.vae.VAEConfig.decoder")
+    p.add_argument("--decoder-layers", type=int, default=VAETrainConfig.decoder_layers)
     p.add_argument("--max-files", type=int, default=None, help="use only the first N files")
     p.add_argument("--synthetic", action="store_true", help="built-in synthetic scenes")
     p.add_argument("--no-resume", action="store_true", help="start over in --out")
@@ -358,6 +365,7 @@ def main(argv: list[str] | None = None) -> int:
                              per_channel_sigma=bool(args.per_channel_sigma),
                              position_weight=args.position_weight,
                              steer_output=args.steer_output, kl_weight=args.kl_weight,
+                             decoder=args.decoder, decoder_layers=args.decoder_layers,
                              progress=not args.no_progress)
         run_dir = out if args.sweep is None else out / f"D{d}"
         t0 = time.perf_counter()
