@@ -10,6 +10,13 @@ once per trip, so for the scanned parts (the flow's layers, the bicycle rollout,
 fallbacks) `gflop_per_call` is a lower bound and `achieved_gflops` with it. Random weights
 cost the same FLOPs as trained ones, so no checkpoint is needed; `--checkpoint` uses
 trained weights and the first test scene of the data instead of a synthetic scene.
+
+Quality against latency (`--curve NAME=RUN_MODELS,... --data DIR`): for each trained model
+folder, the median ms of one FlowPlan `plan()` call (batch 1) and the mean best-of-N plan
+cost (no fallbacks, the paper's protocol) with its 95 % bootstrap interval over a seeded
+sample of `--curve-scenes` **validation** scenes, at every N of `--curve-ns`; written to
+the JSON as `quality_latency: [{"model", "n", "ms", "cost", "ci95", "flow", "vae"}]`.
+Model sizes are chosen on this curve, so it reads the validation split, never the test split.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from benchmarks.common import device_info, measure_matmul_gflops, median_time, write_json
 from flowplan_jax.checkpoints import init_planner_params, load_planner_params
@@ -68,6 +76,67 @@ def bench_one(params: Any, scenes: Any, sampler: str, n: int, batch: int, repeat
     }
 
 
+def _model_sizes(params: Any) -> tuple[dict, dict]:
+    flow = params.flowplan.flow_config
+    vae = params.vae.config
+    return (
+        {"num_layers": flow.num_layers, "hidden": flow.hidden,
+         "num_hidden_layers": flow.num_hidden_layers, "num_components": flow.num_components},
+        {"decoder": vae.decoder, "hidden": vae.hidden, "conv_channels": list(vae.conv_channels)},
+    )
+
+
+def parse_curve_spec(spec: str) -> list[tuple[str, Path]]:
+    """"NAME=MODELS_DIR,..." -> [(name, folder)]; every folder must exist."""
+    out = []
+    for item in spec.split(","):
+        name, _, folder = item.partition("=")
+        if not name or not folder:
+            raise ValueError(f"--curve: expected NAME=MODELS_DIR, got {item!r}")
+        if not Path(folder).is_dir():
+            raise ValueError(f"--curve: model folder {folder} of {name!r} does not exist")
+        out.append((name, Path(folder)))
+    return out
+
+
+def quality_latency_curve(
+    spec: str, data: Path, ns: tuple[int, ...], num_scenes: int, repeats: int, seed: int = 0
+) -> list[dict]:
+    """Rows `{"model", "n", "ms", "cost", "ci95", "flow", "vae"}` for `spec` = "NAME=DIR,...".
+
+    Every model plans the same seeded sample of validation scenes with the same key.
+    """
+    from experiments import evaluation as ev
+    from experiments.evaluate import load_split
+    from experiments.profiles import PAPER
+    from flowplan_jax import stats
+
+    models = parse_curve_spec(spec)
+    dataset, scenes = load_split(data, PAPER, "val")
+    scenes = ev.select_scenes(scenes, ev.split_meta(dataset, "val"), num_scenes, seed)[0]
+    example = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), scenes)
+    key = jax.random.key(seed + 1000)
+    out = []
+    for name, folder in models:
+        params = load_planner_params(folder, samplers=("flowplan",))
+        flow_sizes, vae_sizes = _model_sizes(params)
+        for n in ns:
+            config = PlannerConfig(sampler="flowplan", num_samples=n, include_fallbacks=False)
+            per = ev.planner_per_scene(params, scenes, config, [key])
+            fn = jax.jit(lambda p, s, k, c=config: plan(p, s, k, c).cost)
+            ms = 1e3 * median_time(fn, params, example, key, repeats=repeats)
+            row = {
+                "model": name, "n": n, "ms": ms,
+                "cost": float(np.mean(per["cost"])),
+                "ci95": stats.paired_bootstrap_ci(per["cost"][0], seed=seed).tolist(),
+                "flow": flow_sizes, "vae": vae_sizes,
+            }
+            out.append(row)
+            print(f"curve {name:12s} n={n:5d} {ms:8.2f} ms  best-of-N cost {row['cost']:8.3f} "
+                  f"[{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]", flush=True)
+    return out
+
+
 @main_guard
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -78,6 +147,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batches", type=str, default=",".join(map(str, BATCHES)))
     parser.add_argument("--samplers", type=str, default=",".join(SAMPLERS))
     parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--curve", type=str, default=None,
+                        help="NAME=MODELS_DIR,...: quality-latency curve (needs --data)")
+    parser.add_argument("--curve-ns", type=str, default="16,64,1024")
+    parser.add_argument("--curve-scenes", type=int, default=128)
     parser.add_argument("--flow-layers", type=int, default=None,
                         help="random-weight flows with this many DSF layers")
     parser.add_argument("--flow-hidden", type=int, default=None,
@@ -122,8 +195,16 @@ def main(argv: list[str] | None = None) -> int:
                     f"{row['achieved_gflops']:7.2f} GFLOP/s",
                     flush=True,
                 )
+    curve = []
+    if args.curve:
+        if args.data is None:
+            parser.error("--curve needs --data (validation scenes)")
+        ns_curve = tuple(int(v) for v in args.curve_ns.split(","))
+        curve = quality_latency_curve(args.curve, args.data, ns_curve, args.curve_scenes,
+                                      args.repeats)
     payload = {
         "rows": rows,
+        "quality_latency": curve,
         "matmul_gflops": matmul,
         "device": device_info(),
         "weights": "trained" if args.checkpoint else "random",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from benchmarks.latency import xla_flops
+from benchmarks.latency import parse_curve_spec, xla_flops
 from benchmarks.samples_per_budget import (
     NS,
     WALL_CLOCK_BUDGETS_MS,
@@ -74,3 +74,12 @@ def test_wall_clock_table_layout():
     assert fp["ci95"][3] == [90 / 1024, 110 / 1024]
     assert grid["n"] == [None, 16, 64, 64] and grid["cost"][0] is None
     assert grid["ci95"][0] is None
+
+
+def test_curve_spec_names_models_and_rejects_bad_entries(tmp_path):
+    (tmp_path / "a").mkdir()
+    assert parse_curve_spec(f"small={tmp_path / 'a'}") == [("small", tmp_path / "a")]
+    with pytest.raises(ValueError, match="NAME=MODELS_DIR"):
+        parse_curve_spec(str(tmp_path / "a"))
+    with pytest.raises(ValueError, match="does not exist"):
+        parse_curve_spec(f"x={tmp_path / 'missing'}")
