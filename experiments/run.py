@@ -132,8 +132,9 @@ class Stages:
         if primary:
             rec = prov.write(folder / "model", name, cfg_hash, up_hash, self.data_hash)
             pending.unlink(missing_ok=True)
-        else:
-            rec = {"model_hash": prov.model_hash(folder / "model")}
+        distributed.barrier("stage-recorded")  # no reader while process 0 writes the record
+        if not primary:
+            rec = prov.read(folder / "model") or {"model_hash": None}
         self.provenance[name] = {"action": "trained", **entry, "model_hash": rec["model_hash"],
                                  "reason": decision.reason}
         return model
