@@ -210,7 +210,12 @@ def evaluate_models(
     results["partition"] = timed(
         "partition", ev.partition_estimates, params, scenes, key=key,
         samplers=tuple(s for s in ("flowplan", "vae", "il", "naf") if s in rows.values()),
-        n=profile.diag_samples, temperature=temperature, base=base,
+        n=profile.diag_samples, temperature=temperature,
+        temperature_mode=profile.flowplan.temperature_mode,
+        temperature_samples=profile.flowplan.temperature_samples,
+        min_cost_spread=profile.flowplan.min_cost_spread,
+        boundary=profile.flowplan.boundary, boundary_weight=profile.flowplan.boundary_weight,
+        base=base,
     )
     results["timing_eval_s"] = timing
     if sections_dir is not None:

@@ -589,14 +589,45 @@ def partition_estimates(
     samplers: tuple[str, ...] = ("flowplan", "vae", "il", "naf"),
     n: int = 256,
     temperature: float = 1.0,
+    temperature_mode: str = "fixed",
+    temperature_samples: int = 16,
+    min_cost_spread: float = 0.1,
+    boundary: float = 3.0,
+    boundary_weight: float = 10.0,
     base: PlannerConfig = PlannerConfig(),
 ) -> dict[str, dict[str, float]]:
-    """log Z (importance sampling, the sampler as proposal), reverse KL and ESS per sampler.
+    """log Z, reverse KL and ESS per sampler, against the target the flows are trained on.
 
-    "flowplan", "vae" and "il" share the sigma-VAE latent as their variable, so their log Z
-    estimate the same quantity; "naf" lives in the unsquashed control space (not comparable).
+    The target is exp(-E) with E = `candidates.normalised_energy(cost, prior costs,
+    temperature, temperature_mode)` + `boundary_weight * boundary_penalty(z, boundary)`,
+    the prior costs from `temperature_samples` decoded sigma-VAE prior draws of the scene,
+    exactly as in training (`train.flow`), so a flow trained with a normalised temperature
+    is judged against its own target. (Without the boundary term exp(-E) does not decay in
+    z, since decoded controls saturate, and Z is not finite.) Two estimates per sampler:
+    self-normalised, with the sampler as its own proposal (`log_z`, `reverse_kl`, `ess`),
+    and against a reference log Z that does not depend on the sampler: `n` draws of the
+    N(0, I) prior of the sampler's variable (`log_z_ref`; `reverse_kl_ref`, `mass` =
+    Z_q / Z_ref, `ess_ref`; `diagnostics.reference_diagnostics`). "flowplan", "vae" and
+    "il" share the sigma-VAE latent, so their `log_z_ref` is one number; "naf" lives in the
+    unsquashed control space (its log Z is not comparable with theirs).
     """
-    from flowplan_jax.diagnostics import partition_diagnostics
+    from flowplan_jax.candidates import boundary_penalty, normalised_energy
+    from flowplan_jax.diagnostics import partition_diagnostics, reference_diagnostics
+    from flowplan_jax.models.flow import standard_normal_log_prob
+
+    vae_params = learned.SamplerParams(vae=getattr(params, "vae", None))
+
+    def energy_fn(scene: Scene, k: jax.Array):
+        def edge(z):
+            return boundary_weight * boundary_penalty(z, boundary)
+
+        if temperature_mode == "fixed" or vae_params.vae is None:
+            return lambda c, z: c / temperature + edge(z)
+        prior = learned.latent_ops("vae", vae_params, scene, base.bicycle)
+        z0 = jax.random.normal(k, (temperature_samples, prior.dim), jnp.float32)
+        c0 = _decode_cost(prior, scene, z0, base)
+        return lambda c, z: normalised_energy(c, c0, temperature, temperature_mode,
+                                              min_cost_spread) + edge(z)
 
     out = {}
     for sampler in samplers:
@@ -604,20 +635,41 @@ def partition_estimates(
             continue
 
         def one(scene: Scene, k: jax.Array, sampler=sampler):
+            k_q, k_ref, k_e = jax.random.split(k, 3)
             ops = learned.latent_ops(sampler, params, scene, base.bicycle)
-            z, log_q = ops.sample(k, n)
-            return _decode_cost(ops, scene, z, base), log_q
+            energy = energy_fn(scene, k_e)
+            z, log_q = ops.sample(k_q, n)
+            z_ref = jax.random.normal(k_ref, (n, ops.dim), jnp.float32)
+            return (energy(_decode_cost(ops, scene, z, base), z), log_q,
+                    energy(_decode_cost(ops, scene, z_ref, base), z_ref),
+                    standard_normal_log_prob(z_ref))
 
-        cost, log_q = map_chunks(jax.jit(jax.vmap(one)), scenes, key)
-        diag = partition_diagnostics(jnp.asarray(cost), jnp.asarray(log_q), temperature)
+        e, log_q, e_ref, log_p_ref = (
+            jnp.asarray(a) for a in map_chunks(jax.jit(jax.vmap(one)), scenes, key))
+        diag = partition_diagnostics(e, log_q, 1.0)
+        log_z_ref = log_partition_of(e_ref, log_p_ref)
+        ref = reference_diagnostics(e, log_q, log_z_ref, 1.0)
         out[sampler] = {
             "log_z": diag["mean_log_z"],
             "reverse_kl": diag["mean_reverse_kl"],
             "ess": diag["mean_ess"],
+            "log_z_ref": float(jnp.mean(log_z_ref)),
+            "reverse_kl_ref": float(jnp.mean(ref["reverse_kl_ref"])),
+            "mass": float(jnp.median(ref["mass"])),
+            "ess_ref": float(jnp.mean(ref["ess_ref"])),
             "num_samples": n,
             "temperature": temperature,
+            "temperature_mode": temperature_mode,
         }
     return out
+
+
+def log_partition_of(energy: jnp.ndarray, log_p: jnp.ndarray) -> jnp.ndarray:
+    """Per-scene log Z `(S,)` of exp(-energy) from proposal draws `(S, n)` with log-density
+    `log_p` (`diagnostics.log_partition` at temperature 1)."""
+    from flowplan_jax.diagnostics import log_partition
+
+    return log_partition(energy, log_p, 1.0)
 
 
 def select_scenes(

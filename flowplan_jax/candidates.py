@@ -25,6 +25,7 @@ from flowplan_jax.types import Observation, Scene, Trajectory
 __all__ = [
     "TEMPERATURE_MODES",
     "VARIANTS",
+    "boundary_penalty",
     "normalised_energy",
     "rollout_candidates",
     "sample_candidates",
@@ -68,6 +69,13 @@ def scene_costs(
     """Roll `controls` `(n, T, 2)` out from the scene's current state and cost them: `(n,)`
     (and the cost terms, `costs.batched_planner_cost`)."""
     return batched_planner_cost(rollout_candidates(controls, scene, bicycle), scene, cost)
+
+
+def boundary_penalty(z: jnp.ndarray, boundary: float) -> jnp.ndarray:
+    """sum_d relu(|z_d| - boundary)^2 over the last axis: `(..., D)` -> `(...)`. The
+    decoded controls saturate far out in z, so without it exp(-E) would not decay and the
+    reverse-KL target would not be normalisable."""
+    return jnp.sum(jax.nn.relu(jnp.abs(z) - boundary) ** 2, axis=-1)
 
 
 def normalised_energy(

@@ -70,6 +70,7 @@ import numpy as np
 from flowplan_jax.candidates import (
     TEMPERATURE_MODES,
     VARIANTS,
+    boundary_penalty,
     normalised_energy,
     sample_candidates,
     scene_costs,
@@ -202,11 +203,6 @@ class FlowTrainConfig(FlowArchitecture):
 
 def _sampler_params(variant: str, model: Any, vae: Any) -> learned.SamplerParams:
     return learned.SamplerParams(vae=vae, **({variant: model} if variant != "vae" else {}))
-
-
-def boundary_penalty(z: jnp.ndarray, boundary: float) -> jnp.ndarray:
-    """sum_d relu(|z_d| - boundary)^2 over the last axis: `(..., D)` -> `(...)`."""
-    return jnp.sum(jax.nn.relu(jnp.abs(z) - boundary) ** 2, axis=-1)
 
 
 def plateau_reached(values: list[float] | np.ndarray, patience: int,
