@@ -11,7 +11,8 @@ planning-problem vehicle), so a vehicle already taken from another file of the s
 id (same id, t0 and start position) is skipped. Planners at the same sample budget:
 FlowPlan and sigma-VAE (when `--checkpoint` holds them), the Frenet grid, fallback-only,
 and the logged ego (its logged controls replayed: the noise floor); every planner keeps
-the safety fallbacks in its candidate set. Each row runs in both replay modes: the other
+the safety fallbacks in its candidate set (max braking, keep-lane and lane-keeping at
+-3, -1 and +1.5 m/s^2: `FALLBACK`). Each row runs in both replay modes: the other
 vehicles replaying their logs (non-reactive) and reactive IDM agents on their logged paths
 (`SimConfig.reactive`, `sim.reactive`). The planner cost is `costs.DRIVING_COST`
 (`--cost paper`: the paper's `CostConfig()`); the plan's first control is executed with the
@@ -23,8 +24,11 @@ for `--gif-episodes` episodes (the first planner row, reactive, with its candida
 `sim.animation`).
 
 With `--highway-seeds K` (needs the `[sim]` extra) the same planners also drive highway-v0
-and merge-v0 for seeds 0..K-1 (`--highway-steps` policy steps each, reactive IDM/MOBIL
-traffic): `highway_env.json` and a second table in `report.md`.
+and merge-v0 (`--highway-envs`) for seeds F..F+K-1 (`--highway-first-seed F`, default 0;
+`--highway-steps` policy steps each, reactive IDM/MOBIL traffic), next to the IDM baseline
+row (highway-env's own IDMVehicle drives the ego on the same seeds, target speed the
+driving cost's desired speed; `sim.highway_env`): `highway_env.json` and a second table in
+`report.md`. `--planners` also picks the highway rows (`IDM` names the baseline).
 `--no-replay` skips the NGSIM part.
 
 A scene file that cannot be read is skipped with one warning line and listed under
@@ -49,6 +53,7 @@ from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.data.commonroad import read_recording, skip_file
 from flowplan_jax.data.dataset import SPLITS, assign_splits
 from flowplan_jax.data.scenes import prepare_recording
+from flowplan_jax.fallbacks import FallbackConfig
 from flowplan_jax.paths import default_data_dir
 from flowplan_jax.planner import PlannerConfig
 from flowplan_jax.sim import metrics as sim_metrics
@@ -56,6 +61,11 @@ from flowplan_jax.sim import replay
 from flowplan_jax.sim.control import CONTROL_MODES, ControlConfig
 
 MODES = ("non-reactive", "reactive")
+IDM_ROW = "IDM"  # highway-env's IDMVehicle drives the ego (highway table only)
+# Every closed-loop planner row: max braking and keep-lane plus lane-keeping at -3, -1 and
+# +1.5 m/s^2 (a planner whose samples lose to the fallbacks can still slow down gently and
+# speed up again; chosen on highway-env seeds 100-104, never on the reported ones).
+FALLBACK = FallbackConfig(lane_accels=(-3.0, -1.0, 1.5))
 MODE_COLUMNS = (
     ("collision_rate", "collision", "{:.3f}"),
     ("off_route_rate", "off-route", "{:.3f}"),
@@ -198,13 +208,14 @@ def _planners(args: argparse.Namespace, episodes: replay.Episode, config: replay
             needed = ("flowplan", "vae") if sampler == "flowplan" else ("vae",)
             if all(getattr(params, f) is not None for f in needed):
                 cfg = PlannerConfig(sampler=sampler, num_samples=n, cost=cost,
-                                    return_candidates=candidates)
+                                    return_candidates=candidates, fallback=FALLBACK)
                 out.append((name, replay.planner_fn(params, cfg), f"{sampler}, N={n}"))
-    cfg = PlannerConfig(sampler="frenet_grid", cost=cost, return_candidates=candidates)
+    cfg = PlannerConfig(sampler="frenet_grid", cost=cost, return_candidates=candidates,
+                        fallback=FALLBACK)
     out.append(("Frenet (grid)", replay.planner_fn(None, cfg),
                 f"frenet_grid, N={cfg.frenet.grid_size}"))
     cfg = PlannerConfig(sampler="fallback", num_samples=1, cost=cost,
-                        return_candidates=candidates)
+                        return_candidates=candidates, fallback=FALLBACK)
     out.append(("fallback only", replay.planner_fn(None, cfg), "fallback"))
     if not candidates:
         out.append(("logged ego", replay.replay_fn, "log replay, the noise floor"))
@@ -262,27 +273,44 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
 
     cost = cost_config(args.cost)
     planners = [
-        ("Frenet (grid)", None, PlannerConfig(sampler="frenet_grid", cost=cost)),
-        ("fallback only", None, PlannerConfig(sampler="fallback", num_samples=1, cost=cost)),
+        ("Frenet (grid)", None, PlannerConfig(sampler="frenet_grid", cost=cost,
+                                              fallback=FALLBACK)),
+        ("fallback only", None, PlannerConfig(sampler="fallback", num_samples=1, cost=cost,
+                                              fallback=FALLBACK)),
     ]
     if params is not None:
         for name, sampler in (("FlowPlan", "flowplan"), ("sigma-VAE", "vae")):
             needed = ("flowplan", "vae") if sampler == "flowplan" else ("vae",)
             if all(getattr(params, f) is not None for f in needed):
-                planners.insert(0, (name, params, PlannerConfig(sampler=sampler, num_samples=n,
-                                                                cost=cost)))
-    seeds = list(range(args.highway_seeds))
-    out: dict = {"seeds": seeds, "steps": args.highway_steps, "results": {}}
-    steps = {name: hw.jitted_plan_step(p, pcfg) for name, p, pcfg in planners}  # one compile
-    for env_id in hw.ENV_IDS:
+                planners.insert(0, (name, params, PlannerConfig(
+                    sampler=sampler, num_samples=n, cost=cost, fallback=FALLBACK)))
+    # The baseline: highway-env's own IDMVehicle (IDM + MOBIL) drives the ego, target speed
+    # the driving cost's desired speed on these roads (no map limit: default_speed_limit).
+    idm_speed = min(costs.DRIVING_COST.default_speed_limit, costs.DRIVING_COST.desired_speed)
+    planners.append((IDM_ROW, None, None))
+    wanted = {p.strip() for p in getattr(args, "planners", "").split(",") if p.strip()}
+    planners = [p for p in planners if not wanted or p[0] in wanted]
+    first = getattr(args, "highway_first_seed", 0)
+    seeds = list(range(first, first + args.highway_seeds))
+    out: dict = {"seeds": seeds, "steps": args.highway_steps, "cost": args.cost,
+                 "control": args.control, "idm_target_speed": idm_speed, "results": {}}
+    steps = {name: hw.jitted_plan_step(p, pcfg) if pcfg is not None else None
+             for name, p, pcfg in planners}  # one compile per planner
+    env_ids = [e.strip() for e in getattr(args, "highway_envs", ",".join(hw.ENV_IDS)).split(",")
+               if e.strip()]
+    for env_id in env_ids:
         cfg = hw.HighwayConfig(env_id=env_id, duration=args.highway_steps * 0.1,
                                control=ControlConfig(mode=args.control))
         for name, _, pcfg in planners:
             t = time.perf_counter()
-            res = hw.evaluate(steps[name], cfg, seeds,
-                              key=jax.random.PRNGKey(args.seed), max_steps=args.highway_steps)
+            res = hw.evaluate(steps[name], cfg, seeds, key=jax.random.PRNGKey(args.seed),
+                              max_steps=args.highway_steps, idm_target_speed=idm_speed)
             res["seconds"] = round(time.perf_counter() - t, 1)
-            res["planner"] = pcfg.sampler + (f", N={n}" if pcfg.sampler != "fallback" else "")
+            if pcfg is None:
+                res["planner"] = f"highway-env IDMVehicle, v0={idm_speed:g} m/s"
+            else:
+                res["planner"] = pcfg.sampler + (f", N={n}" if pcfg.sampler != "fallback"
+                                                 else "")
             out["results"].setdefault(env_id, {})[name] = res
             a = res["aggregate"]
             print(f"{env_id} {name}: collision={a['collision_rate']:.2f} "
@@ -306,6 +334,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--highway-seeds", type=int, default=0, help="highway-env seeds (0: skip)")
     ap.add_argument("--highway-steps", type=int, default=200, help="0.1 s policy steps")
+    ap.add_argument("--highway-first-seed", type=int, default=0,
+                    help="first highway-env seed (seeds first .. first + K - 1)")
+    ap.add_argument("--highway-envs", default="highway-v0,merge-v0",
+                    help="comma-separated highway-env ids")
     ap.add_argument("--no-replay", action="store_true", help="skip the NGSIM log replay")
     ap.add_argument("--strict", action="store_true",
                     help="refuse a data folder with an unreadable file (default: skip it)")
@@ -352,13 +384,17 @@ def main(argv: list[str] | None = None) -> int:
             "## highway-env (reactive IDM/MOBIL traffic)",
             "",
             f"Seeds {hw_out['seeds']}, up to {args.highway_steps} steps of 0.1 s "
-            "(simulation 20 Hz, policy 10 Hz, ContinuousAction). Min time gap: bumper gap to "
-            "the leader in the ego's lane / ego speed, the minimum over all episodes "
-            "(median of the per-episode minima).",
+            f"(simulation 20 Hz, policy 10 Hz, ContinuousAction); cost {args.cost}, control "
+            f"{args.control}. Min time gap: bumper gap to the leader in the ego's lane / ego "
+            "speed while the ego is settled in its lane, from 2 s on (the spawn spacing is "
+            "not the policy's), the minimum over all episodes (median of the per-episode "
+            "minima); 'from 0 s' counts every step. IDM: highway-env's IDMVehicle drives the "
+            "ego.",
             "",
             "| env | planner | collision rate | mean speed (m/s) | progress (m) | "
-            "min time gap (s) | lane changes / ep. | off-road | fallback replans | time (s) |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "min time gap (s) | from 0 s | lane changes / ep. | off-road | fallback replans | "
+            "time (s) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for env_id, per in hw_out["results"].items():
             for name, r in per.items():
@@ -367,6 +403,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"| {env_id} | {name} ({r['planner']}) | {a['collision_rate']:.2f} | "
                     f"{a['mean_speed']:.1f} | {a['progress_mean']:.0f} | "
                     f"{a['min_time_gap_min']:.2f} ({a['min_time_gap_median']:.2f}) | "
+                    f"{a['min_time_gap_all_min']:.2f} | "
                     f"{a['lane_changes_mean']:.2f} | {a['off_road_rate']:.2f} | "
                     f"{a['fallback_fraction_mean']:.2f} | {r['seconds']} |"
                 )

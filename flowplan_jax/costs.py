@@ -120,15 +120,24 @@ class CostConfig:
       optimum sits `dt / (2 w_speed_over)` above `v_des`.
     - headway: for step t and actor/mode (a, k), with (lon, lat) the predicted actor
       centre in the frame of the ego pose at step t, the gap is `lon - (L_ego + L_a) / 2`
-      and the penalty `relu(v_t time_headway + min_gap - gap)^2` (m^2), weighted by
-      `p_{a,k}`, the actor mask and a gate `g = S(lon / (2 sigma) + 1/2)
-      S((half + W_a / 2 - |lat|) / (2 sigma) + 1/2)` that is 1 for an actor ahead whose box
+      and the penalty `relu(s* - gap)^2` (m^2) with the wanted gap
+      `s* = v_t time_headway + min_gap + relu(v_t^2 - u^2) / (2 headway_closing_decel)`
+      (the last part, on when `headway_closing_decel > 0`: the extra distance needed to
+      brake at that deceleration to the actor's predicted speed u, finite differences of
+      its predicted positions), weighted by `p_{a,k}`, the actor mask and a gate
+      `g = S((lon + (L_ego + L_a) / 2) / (2 sigma) + 1/2) G_lat`, with
+      `G_lat = S((half + W_a / 2 - |lat|) / (2 sigma) + 1/2)` 1 for an actor whose box
       reaches into the ego's lane corridor (`half = headway_half_lane` either side of
-      the ego, W_a the actor width) and 0 behind or in the next lane, blended over
+      the ego, W_a the actor width) and 0 in the next lane, blended over
       `sigma = headway_softness` m by the C1 smoothstep `S(u) = 3u^2 - 2u^3` on [0, 1]
-      (so the term is differentiable). Every actor ahead in the corridor counts, but
-      only ones within `v time_headway + min_gap` of the front bumper pay, which in
-      practice is the leader.
+      (so the term is differentiable). The longitudinal gate is on until the actor's rear
+      is behind the ego's rear, so an actor that overlaps the ego keeps paying (a
+      trajectory cannot end the penalty by driving through its leader). With
+      `headway_adjacent_weight = w > 0`, `G_lat` becomes `G_lat + w (G_wide - G_lat)`,
+      `G_wide` the same gate widened by `headway_adjacent_reach` (one lane): a cut-in
+      hypothesis that makes passing a much slower car in the next lane cost a fraction
+      w of following it. Every actor ahead in the corridor counts, but only ones within
+      `s*` of the front bumper pay, which in practice is the leader.
     - bounds: per step t >= 1, `(relu(a - max_accel) / max_accel)^2 + (relu(min_accel - a)
       / |min_accel|)^2 + (relu(|kappa| - max_curvature) / max_curvature)^2 +
       (relu(v^2 |kappa| - max_lateral_accel) / max_lateral_accel)^2` (relative, unitless),
@@ -137,9 +146,26 @@ class CostConfig:
       so bicycle rollouts never pay them; candidates that were not rolled out (Frenet
       polynomials) do.
 
-    `DRIVING_COST` gains: `w_speed_over = 0.5` (a constant-speed optimum 0.1 m/s above
-    `v_des`), `w_speed_under = 0` (the progress reward already pulls towards `v_des`; an
-    under-speed gain makes slow traffic pay hundreds and rewards accelerating into it),
+    `DRIVING_COST` closed-loop options (chosen in highway-env on seeds 100-104, never the
+    reported seeds; `experiments.closed_loop`): `headway_closing_decel = 6` m/s^2,
+    `headway_adjacent_weight = 0.02`, `w_speed_under = 0.02`. With the constant time
+    headway alone FlowPlan drove at 28-29 m/s past 15-20 m/s traffic, and a car cutting in
+    10 m ahead (closing at 10 m/s) could not be avoided even by braking at -8 m/s^2; the
+    closing term makes a slow leader within braking range pay before it is close, the
+    cut-in hypothesis removes the merge-v0 crash of seed 100 (without it 1/5 crash), and
+    the under-speed gain (0.02: 20 m/s under v_des costs 8 per step) makes staying behind
+    slow traffic cost enough for a lane change into a faster lane to win within 2 s
+    (mean speed on seeds 100-104 of highway-v0 21.9 -> 22.9 m/s, IDM 22.8; min settled
+    time gap >= 1.1 s). Tried on the same seeds: closing 4 (21.1 m/s), adjacent weight
+    0.05 (20.2 m/s), 0 (merge crash). Before these options, `w_speed_under` was 0 because
+    an under-speed gain rewarded accelerating into slow traffic; the closing term now
+    charges that. On NGSIM with the protocol below (600 train / 300 val snippets,
+    2020a files as built now), the expert costs less than (before -> with these options,
+    train; val): brake 64 -> 70 %; 56 -> 74 %, swerve 84 -> 79 %; 79 -> 78 %, +2.5
+    87 -> 91 %; 85 -> 88 %, +1.5 80 -> 86 %; 80 -> 80 %, jitter 98 -> 97 %; 94 -> 93 %
+    (`w_speed_under = 0` alone: brake 51 %; 39 %). The gains before:
+    `w_speed_over = 0.5` (a constant-speed optimum 0.1 m/s above
+    `v_des`),
     `w_headway = 0.1` with `time_headway = 1.0` s and `min_gap = 2` m (a 5 m violation held
     for 2 s costs 50 m of progress, more than braking), `w_bounds = 100` (a 10 % violation
     at one step costs 1) with `max_lateral_accel = 4` m/s^2. Chosen by the reasoning above
@@ -164,7 +190,9 @@ class CostConfig:
       obstacle_radius: r (m), the distance below which an actor is penalised.
       num_circles: covering circles per box (ego and actors) for the distance.
       desired_speed, default_speed_limit: m/s (see speed above).
-      time_headway (s), min_gap (m), headway_half_lane (m), headway_softness (m): headway.
+      time_headway (s), min_gap (m), headway_half_lane (m), headway_softness (m),
+        headway_closing_decel (m/s^2, 0 = off), headway_adjacent_weight (0 = off),
+        headway_adjacent_reach (m): headway.
       min_accel, max_accel (m/s^2), max_curvature (1/m), max_lateral_accel (m/s^2): bounds.
       dt: the step (s) of the trajectories.
     """
@@ -186,6 +214,9 @@ class CostConfig:
     min_gap: float = 2.0
     headway_half_lane: float = 1.8
     headway_softness: float = 0.25
+    headway_closing_decel: float = 0.0
+    headway_adjacent_weight: float = 0.0
+    headway_adjacent_reach: float = 3.6
     min_accel: float = _BIKE.min_accel
     max_accel: float = _BIKE.max_accel
     max_curvature: float = math.tan(_BIKE.max_steer) / _BIKE.wheelbase
@@ -203,7 +234,8 @@ class CostConfig:
         for name in positive:
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"CostConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("time_headway", "min_gap"):
+        for name in ("time_headway", "min_gap", "headway_closing_decel",
+                     "headway_adjacent_weight", "headway_adjacent_reach"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"CostConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not self.min_accel < 0.0:
@@ -223,11 +255,13 @@ DEFAULT_COST_CONFIG = PAPER_COST
 # Gains chosen and calibrated on NGSIM train/val snippets as described in `CostConfig`.
 DRIVING_COST = CostConfig(
     w_speed_over=0.5,
-    w_speed_under=0.0,
+    w_speed_under=0.02,
     w_headway=0.1,
     w_bounds=100.0,
     time_headway=1.0,
     min_gap=2.0,
+    headway_closing_decel=6.0,
+    headway_adjacent_weight=0.02,
     max_lateral_accel=4.0,
 )
 
@@ -384,15 +418,35 @@ def _headway_penalty(
     act_len: jnp.ndarray,
     act_wid: jnp.ndarray,
     config: CostConfig,
+    lead_speed: jnp.ndarray | None = None,
 ) -> jnp.ndarray:
     """Gated time-headway violation (m^2) of an actor centre at (lon, |lat|) in the ego
-    pose frame (elementwise, broadcasting); see `CostConfig` (headway)."""
+    pose frame (elementwise, broadcasting); see `CostConfig` (headway). `lead_speed` (the
+    actor's predicted speed) is read only when `headway_closing_decel > 0`."""
     inv = 0.5 / config.headway_softness
-    gate = _smoothstep(lon * inv + 0.5) * _smoothstep(
-        (config.headway_half_lane + 0.5 * act_wid - abs_lat) * inv + 0.5
-    )
-    gap = lon - 0.5 * (ego_len + act_len)
-    return gate * jax.nn.relu(speed * config.time_headway + config.min_gap - gap) ** 2
+    half_len = 0.5 * (ego_len + act_len)
+    # On from the moment the actor's rear is ahead of the ego's rear (lon > -half_len):
+    # an actor overlapping the ego in the corridor keeps paying, so driving through a
+    # leader never ends the penalty sooner than braking behind it.
+    edge = config.headway_half_lane + 0.5 * act_wid - abs_lat
+    lateral = _smoothstep(edge * inv + 0.5)
+    if config.headway_adjacent_weight > 0.0:  # the cut-in hypothesis: the next lane, weighted
+        wide = _smoothstep((edge + config.headway_adjacent_reach) * inv + 0.5)
+        lateral = lateral + config.headway_adjacent_weight * (wide - lateral)
+    gate = _smoothstep((lon + half_len) * inv + 0.5) * lateral
+    gap = lon - half_len
+    want = speed * config.time_headway + config.min_gap
+    if config.headway_closing_decel > 0.0:
+        want = want + jax.nn.relu(speed * speed - lead_speed * lead_speed) / (
+            2.0 * config.headway_closing_decel)
+    return gate * jax.nn.relu(want - gap) ** 2
+
+
+def _lead_speed(pred: jnp.ndarray, dt: float) -> jnp.ndarray:
+    """Predicted actor speed per step `(A, K, T)` from the predicted positions `(A, K, T, 3)`
+    (finite differences; the first step repeats the second)."""
+    step = jnp.sqrt(jnp.sum(jnp.square(pred[..., 1:, :2] - pred[..., :-1, :2]), -1) + 1e-12) / dt
+    return jnp.concatenate([step[..., :1], step], -1)
 
 
 def _driving_terms(
@@ -460,6 +514,7 @@ def cost_terms_raw(
             scene.actor_size[:, 0, None, None],
             scene.actor_size[:, 1, None, None],
             config,
+            _lead_speed(pred, config.dt),
         )
         headway = jnp.sum(weight * jnp.sum(pen, axis=-1))
     else:
@@ -609,6 +664,8 @@ def batched_cost_terms_raw(
 
     if config.w_headway > 0.0:
         speed = trajs.speed[:, 1:].T[:, None, :]  # (T, 1, N)
+        lead = step_major(_lead_speed(pred, config.dt)) if config.headway_closing_decel > 0.0 \
+            else None  # (T, AK, 1)
         pen = _headway_penalty(
             -(dx * ecos + dy * esin),
             jnp.abs(dy * ecos - dx * esin),
@@ -617,6 +674,7 @@ def batched_cost_terms_raw(
             act_len,
             act_wid,
             config,
+            lead,
         )  # (T, AK, N)
         headway = weight @ pen.reshape(horizon * ak, -1)
     else:

@@ -55,6 +55,10 @@ class FallbackConfig:
       max_lateral_accel: (m/s^2) bound of the corrective lateral acceleration v^2 (kappa -
         kappa_ref).
       min_speed: (m/s) speed floor in the law (at rest steering does not move the car).
+      lane_accels: extra lane-keeping fallbacks, one per constant acceleration (m/s^2),
+        after `FALLBACK_NAMES` (default none: the two fallbacks). Closed loop uses a few
+        (a gentle brake, a gentle acceleration): with only max braking and constant speed a
+        planner whose samples lose to the fallbacks can slow down but never speed up again.
     """
 
     lateral_time: float = 1.0
@@ -62,6 +66,7 @@ class FallbackConfig:
     max_lateral_speed: float = 1.0
     max_lateral_accel: float = 2.0
     min_speed: float = 1.0
+    lane_accels: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         for name in ("lateral_time", "heading_time", "max_lateral_speed", "max_lateral_accel",
@@ -107,7 +112,8 @@ def fallback_controls(
     config: FallbackConfig = FallbackConfig(),
     horizon: int = HORIZON_STEPS,
 ) -> jnp.ndarray:
-    """Controls of the fallbacks, `(F, horizon, 2)` in `FALLBACK_NAMES` order (F = 2)."""
+    """Controls of the fallbacks, `(F, horizon, 2)` in `FALLBACK_NAMES` order, then one per
+    `config.lane_accels` (F = 2 + len(lane_accels))."""
     obs = observation_of(scene)
     state = initial_state_from(obs.history, -1)
     accels = jnp.stack(
@@ -115,6 +121,7 @@ def fallback_controls(
             jnp.full((horizon,), bicycle.min_accel, jnp.float32),
             jnp.zeros((horizon,), jnp.float32),
         ]
+        + [jnp.full((horizon,), a, jnp.float32) for a in config.lane_accels]
     )
     return jax.vmap(lambda a: _track_lane(state, a, obs, bicycle, config))(accels)
 

@@ -115,7 +115,8 @@ class PlannerConfig:
 
     @property
     def num_fallbacks(self) -> int:
-        return len(fb.FALLBACK_NAMES) if self.include_fallbacks else 0
+        n = len(fb.FALLBACK_NAMES) + len(self.fallback.lane_accels)
+        return n if self.include_fallbacks else 0
 
 
 class _Candidates(NamedTuple):

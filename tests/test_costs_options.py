@@ -4,6 +4,8 @@ flowplan_jax.costs: hand cases, ordering on hand-made scenes, batched == vmap(re
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -262,14 +264,19 @@ def test_headway_prefers_braking_behind_a_slow_leader():
 
 def test_headway_zero_without_leader_in_lane():
     names, trajs = _ego_plans()
+    # DRIVING_COST's cut-in hypothesis charges a slow car in the next lane a fraction of a
+    # leader (tests/test_costs_headway.py); without it the next lane never pays.
+    drive = dataclasses.replace(DRIVE, headway_adjacent_weight=0.0)
     for scene in (
         make_scene(0, speed=15.0).observation,  # nobody
         _leader_scene(y0=LANE),  # a slow car in the next lane
         _leader_scene(y0=-LANE),
-        _leader_scene(x0=-12.0, v=15.0),  # a follower behind
+        # A follower behind (-20 m: braking at -4 m/s^2 it does not reach the ego's rear
+        # in 2 s; an actor overlapping the ego's box from behind pays, as a collision).
+        _leader_scene(x0=-20.0, v=15.0),
         _leader_scene(x0=80.0, v=15.0),  # a leader far ahead (gap > v h + g_min)
     ):
-        raw = raw_many(trajs, scene, DRIVE)
+        raw = raw_many(trajs, scene, drive)
         np.testing.assert_allclose(raw["headway"], 0.0, atol=1e-6)
     # A padded actor (mask False) sitting in the lane is ignored.
     pad = _leader_scene().replace(actor_mask=np.zeros(16, bool))

@@ -192,3 +192,63 @@ def test_tracking_control_runs_an_episode():
     run = out["runs"][0]
     assert run["off_road"] == 0.0 and run["lane_changes"] == 0.0
     assert "lane_changes_mean" in out["aggregate"] and "off_road_rate" in out["aggregate"]
+
+
+def test_idm_baseline_follows_the_idm_law_on_an_empty_road():
+    """`run_episode(None)`: highway-env's IDMVehicle drives the ego. On an empty road its
+    speed follows the free-road IDM law v' = a_max (1 - (v / v0)^delta), integrated here
+    with the environment's 20 Hz Euler step (an independent reference)."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    cfg = HW.HighwayConfig(env_overrides=(("vehicles_count", 0),))
+    steps = 40
+    run = HW.run_episode(None, cfg, seed=0, key=jax.random.PRNGKey(0), max_steps=steps,
+                         idm_target_speed=29.0)
+    assert run["collision"] == 0.0 and run["steps"] == steps and run["fallback_fraction"] == 0
+    env = HW.make_env(cfg)
+    env.reset(seed=0)
+    v = float(env.unwrapped.vehicle.speed)
+    env.close()
+    speeds = [v]
+    for _ in range(steps):
+        for _ in range(2):  # two 0.05 s sub-steps per policy step
+            v += 0.05 * IDMVehicle.COMFORT_ACC_MAX * (1.0 - (v / 29.0) ** IDMVehicle.DELTA)
+        speeds.append(v)
+    np.testing.assert_allclose(run["mean_speed"], np.mean(speeds), rtol=1e-6)
+    assert run["mean_speed"] > speeds[0] + 0.5  # it did accelerate towards 29 m/s
+    # The planner row on the same road keeps its own ego (no IDM swap).
+    keep = HW.run_episode(lambda s, k: Decision(jnp.zeros((s.expert_controls.shape[0], 2)),
+                                                jnp.asarray(False), jnp.float32(0.0)),
+                          cfg, seed=0, key=jax.random.PRNGKey(0), max_steps=5)
+    np.testing.assert_allclose(keep["mean_speed"], speeds[0], rtol=1e-6)
+
+
+def test_static_road_objects_are_actors_and_the_planner_brakes_for_them():
+    """merge-v0 ends its ramp lane with a static Obstacle (in `road.objects`, not
+    `road.vehicles`): the scene must carry it, or the planner drives into it."""
+    from highway_env.vehicle.objects import Obstacle
+
+    from flowplan_jax import costs
+    from flowplan_jax.planner import PlannerConfig
+
+    cfg = HW.HighwayConfig(env_overrides=(("vehicles_count", 0),))
+    env = HW.make_env(cfg)
+    env.reset(seed=0)
+    base = env.unwrapped
+    ego = base.vehicle
+    lane = base.road.network.get_lane(ego.lane_index)
+    s_ego, _ = lane.local_coordinates(ego.position)
+    base.road.objects.append(Obstacle(base.road, lane.position(s_ego + 30.0, 0.0)))
+    h = cfg.history_steps
+    scene = HW.scene_from_env(env, _straight_history(ego, h), np.zeros((h, 2)), cfg)
+    assert int(scene.actor_mask.sum()) == 1
+    np.testing.assert_allclose(scene.actor_state[0, :2], [30.0, -lane.local_coordinates(
+        ego.position)[1]], atol=0.05)
+    assert scene.actor_state[0, 3] == 0.0
+    np.testing.assert_allclose(scene.actor_size[0], [Obstacle.LENGTH, Obstacle.WIDTH])
+    # 30 m ahead at 25 m/s: the fallback-only planner with the driving cost brakes.
+    step = HW.jitted_plan_step(None, PlannerConfig(sampler="fallback", num_samples=1,
+                                                   cost=costs.DRIVING_COST))
+    dec = step(scene, jax.random.PRNGKey(0))
+    assert float(dec.controls[0, 0]) < -5.0
+    env.close()

@@ -6,9 +6,10 @@ the states after each step, constant-velocity backwards before the first), the c
 lane's centerline (continued into the next lane where it ends), the lane options beside it
 (`side_lanes`: the lanes of the same road segment with index +-1 that exist, each sampled
 like the centerline from the ego's own lane coordinate and assigned to left / right by the
-side it lies on in the ego frame), the nearest vehicles within
-`actor_radius` with `predict.predict_actors` hypotheses (no heading history: the turn-rate
-mode equals constant velocity), no logged futures (masks False) and no expert (the current
+side it lies on in the ego frame), the nearest vehicles and static road objects
+(merge-v0's obstacle at the end of its ramp lane) within `actor_radius` with
+`predict.predict_actors` hypotheses (no heading history: the turn-rate mode equals
+constant velocity), no logged futures (masks False) and no expert (the current
 state repeated). The first control of the plan is applied as a `ContinuousAction`
 (`HighwayConfig.control`: as is, or with the bounded lane-tracking correction of
 `sim.control`).
@@ -39,9 +40,17 @@ Metrics per episode (`run_episode`): collision (`vehicle.crashed`), steps driven
 speed (m/s), progress (m, the ego's longitudinal displacement along +x, the road direction
 of both environments), and the minimum time gap to the vehicle ahead in the ego's lane:
 bumper-to-bumper gap / ego speed (s), over steps with a leader within `gap_range` m while
-the ego is settled in its lane (|offset| <= `settled_offset`); completed lane changes (the
+the ego is settled in its lane (|offset| <= `settled_offset`), after `gap_warmup` s
+(`min_time_gap_all`: from the first step); completed lane changes (the
 ego's lane index, highway-env's nearest lane, changes and the new lane is held for 1 s);
 off-road (`vehicle.on_road` False at some step).
+
+Baseline (`run_episode(None, ...)`, `IDM_BASELINE`): highway-env's own `IDMVehicle` (IDM
+longitudinal control, MOBIL lane changes, its own steering controller) replaces the ego
+after the seeded reset, at the same position, heading and speed, with target speed
+`idm_target_speed` (default: the driving cost's desired speed on these roads,
+min(`CostConfig.default_speed_limit`, `desired_speed`) = 29 m/s, below the roads' 30 m/s
+limit); the metrics are measured exactly as for a planner.
 """
 
 from __future__ import annotations
@@ -70,6 +79,7 @@ from flowplan_jax.types import (
 
 __all__ = [
     "ENV_IDS",
+    "IDM_TARGET_SPEED",
     "HighwayConfig",
     "controls_to_action",
     "evaluate",
@@ -81,6 +91,7 @@ __all__ = [
 
 ENV_IDS = ("highway-v0", "merge-v0")
 ENV_LENGTH = 5.0  # m, highway-env Vehicle.LENGTH (the slip-angle model's length)
+IDM_TARGET_SPEED = 29.0  # m/s, the driving cost's v_des where the map gives no limit
 
 
 def _require() -> Any:
@@ -119,6 +130,10 @@ class HighwayConfig:
       bicycle: our planner's dynamics (wheelbase for the curvature conversion).
       control: how a plan's first control is executed (`sim.control`).
       lane_change_hold: a new lane counts as a completed lane change once held this long (s).
+      gap_warmup: the time gap counts from this time on (s; one planning horizon): the
+        spawn spacing of highway-env is not the policy's (seed 100 of highway-v0 starts
+        0.55 s behind its leader whatever drives the ego); `min_time_gap_all` keeps every
+        step.
     """
 
     env_id: str = "highway-v0"
@@ -141,6 +156,7 @@ class HighwayConfig:
     bicycle: BicycleConfig = BicycleConfig()
     control: ControlConfig = ControlConfig()
     lane_change_hold: float = 1.0
+    gap_warmup: float = 2.0
 
     def __post_init__(self) -> None:
         if self.env_id not in ENV_IDS:
@@ -230,7 +246,8 @@ def controls_to_action(
 
 def _travel_heading(vehicle: Any) -> float:
     """Direction of travel of the body centre: heading + beta(current steering)."""
-    delta = float(vehicle.action.get("steering", 0.0)) if isinstance(vehicle.action, dict) else 0.0
+    action = getattr(vehicle, "action", None)  # static road objects have none
+    delta = float(action.get("steering", 0.0)) if isinstance(action, dict) else 0.0
     return float(vehicle.heading) + math.atan(0.5 * math.tan(delta))
 
 
@@ -308,7 +325,9 @@ def scene_from_env(
         side_lanes[slot] = pts
         side_mask[slot] = True
 
-    others = [v for v in base.road.vehicles if v is not ego]
+    # Vehicles and static road objects (merge-v0's obstacle at the end of the ramp lane):
+    # both collide with the ego, so both are actors.
+    others = [v for v in list(base.road.vehicles) + list(base.road.objects) if v is not ego]
     dist = np.array([np.hypot(*(np.asarray(v.position) - origin)) for v in others])
     order = [i for i in np.argsort(dist, kind="stable") if dist[i] <= config.actor_radius][:a]
     state = np.zeros((a, 4), np.float32)
@@ -384,16 +403,30 @@ def _time_gap(base: Any, config: HighwayConfig) -> float:
 PlanStep = Callable[[Scene, jax.Array], Decision]
 
 
+def _idm_ego(base: Any, target_speed: float) -> Any:
+    """Replace the ego by highway-env's `IDMVehicle` in the same state (the baseline)."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    ego = base.vehicle
+    idm = IDMVehicle(base.road, ego.position, heading=ego.heading, speed=ego.speed,
+                     target_speed=target_speed)
+    base.road.vehicles[base.road.vehicles.index(ego)] = idm
+    base.vehicle = idm  # controlled_vehicles = [idm]; ContinuousAction acts on it (ignored)
+    return idm
+
+
 def run_episode(
-    plan_step: PlanStep,
+    plan_step: PlanStep | None,
     config: HighwayConfig = HighwayConfig(),
     *,
     seed: int,
     key: jax.Array,
     max_steps: int | None = None,
     env: Any = None,
+    idm_target_speed: float = IDM_TARGET_SPEED,
 ) -> dict[str, float]:
-    """Drive one episode (seeded reset) with `plan_step(scene, key) -> Decision` (jit it).
+    """Drive one episode (seeded reset) with `plan_step(scene, key) -> Decision` (jit it);
+    `plan_step=None`: highway-env's IDMVehicle drives the ego (the baseline, module doc).
 
     Returns:
       dict: collision (0/1), steps, duration (s), mean_speed (m/s), progress (m),
@@ -403,6 +436,8 @@ def run_episode(
     env = env if env is not None else make_env(config)
     env.reset(seed=seed)
     base = env.unwrapped
+    if plan_step is None:
+        _idm_ego(base, idm_target_speed)
     h, wb = config.history_steps, config.bicycle.wheelbase
     s0 = _ego_state(base.vehicle)
     t = np.arange(-h, 1) * config.dt
@@ -418,14 +453,18 @@ def run_episode(
     crashed = off_road = False
     lanes = [base.vehicle.lane_index]
     for step in range(limit):
-        scene = scene_from_env(env, states[-(h + 1):], controls[-h:], config)
-        dec = plan_step(scene, jax.random.fold_in(key, step))
-        if config.control.mode == "plan":
-            u = np.asarray(dec.controls, np.float64)[0]
+        if plan_step is None:  # the IDM ego ignores the action
+            u = np.zeros(2)
+            action = np.zeros(2, np.float32)
         else:
-            u = np.asarray(_executed(scene, dec.controls, config.control), np.float64)
-        fallbacks += int(bool(dec.is_fallback))
-        action = controls_to_action(u, config, speed=float(base.vehicle.speed))
+            scene = scene_from_env(env, states[-(h + 1):], controls[-h:], config)
+            dec = plan_step(scene, jax.random.fold_in(key, step))
+            if config.control.mode == "plan":
+                u = np.asarray(dec.controls, np.float64)[0]
+            else:
+                u = np.asarray(_executed(scene, dec.controls, config.control), np.float64)
+            fallbacks += int(bool(dec.is_fallback))
+            action = controls_to_action(u, config, speed=float(base.vehicle.speed))
         _, _, terminated, truncated, _ = env.step(action)
         steps += 1
         s = _ego_state(base.vehicle)
@@ -439,13 +478,16 @@ def run_episode(
         lanes.append(base.vehicle.lane_index)
         if terminated or truncated or crashed:
             break
+    warm = int(round(config.gap_warmup / config.dt))
+    settled = gaps[warm:]
     return {
         "collision": float(crashed),
         "steps": float(steps),
         "duration": steps * config.dt,
         "mean_speed": float(np.mean(speeds)),
         "progress": float(base.vehicle.position[0]) - x_start,
-        "min_time_gap": float(min(gaps)) if gaps else math.inf,
+        "min_time_gap": float(min(settled)) if settled else math.inf,
+        "min_time_gap_all": float(min(gaps)) if gaps else math.inf,
         "fallback_fraction": fallbacks / max(steps, 1),
         "lane_changes": float(count_lane_changes(
             [ln[2] for ln in lanes], max(1, int(round(config.lane_change_hold / config.dt))))),
@@ -474,21 +516,26 @@ def count_lane_changes(lane_ids: Sequence[int], hold: int) -> int:
 
 
 def evaluate(
-    plan_step: PlanStep,
+    plan_step: PlanStep | None,
     config: HighwayConfig,
     seeds: Sequence[int],
     *,
     key: jax.Array,
     max_steps: int | None = None,
+    idm_target_speed: float = IDM_TARGET_SPEED,
 ) -> dict[str, Any]:
-    """`run_episode` over fixed seeds; returns per-seed results and their aggregate
-    (collision rate, mean speed, mean progress, min and median of the min time gaps)."""
+    """`run_episode` over fixed seeds (`plan_step=None`: the IDM baseline); returns per-seed
+    results and their aggregate (collision rate, mean speed, mean progress, min and median
+    of the min time gaps)."""
     env = make_env(config)
     runs = [run_episode(plan_step, config, seed=s, key=jax.random.fold_in(key, s),
-                        max_steps=max_steps, env=env) for s in seeds]
+                        max_steps=max_steps, env=env, idm_target_speed=idm_target_speed)
+            for s in seeds]
     env.close()
     gaps = np.array([r["min_time_gap"] for r in runs])
     finite = gaps[np.isfinite(gaps)]
+    gaps_all = np.array([r["min_time_gap_all"] for r in runs])
+    finite_all = gaps_all[np.isfinite(gaps_all)]
     agg = {
         "episodes": len(runs),
         "collision_rate": float(np.mean([r["collision"] for r in runs])),
@@ -497,6 +544,7 @@ def evaluate(
         "duration_mean": float(np.mean([r["duration"] for r in runs])),
         "min_time_gap_min": float(finite.min()) if finite.size else math.inf,
         "min_time_gap_median": float(np.median(finite)) if finite.size else math.inf,
+        "min_time_gap_all_min": float(finite_all.min()) if finite_all.size else math.inf,
         "fallback_fraction_mean": float(np.mean([r["fallback_fraction"] for r in runs])),
         "lane_changes_mean": float(np.mean([r["lane_changes"] for r in runs])),
         "off_road_rate": float(np.mean([r["off_road"] for r in runs])),
