@@ -67,20 +67,38 @@ def _flow(variant: str, **kw: Any) -> FlowTrainConfig:
     return FlowTrainConfig(variant=variant, **kw)
 
 
+# The quick profile is what `python -m experiments.run` runs first (synthetic scenes, a few
+# minutes on 2 cores). It is sized so that its table means something: with the old setting
+# (256 scenes, VAE 4 epochs, flows 1 epoch at temperature 1) FlowPlan, sigma-VAE and IL were
+# the same untrained prior, and the keep-lane fallback beat every sample in 15 of 16 scenes.
+# Chosen on the synthetic VAL split (32 scenes, 2 seeds; outputs of a throwaway script, never
+# the test table), VAE and flow steps being milliseconds after compilation:
+# - VAE 4 -> 40 epochs on 512 training scenes: val 2 s position error 0.89 -> 0.16 m; the
+#   sigma-VAE picks a fallback (N = 32) in 12 % of the val scenes instead of ~90 %.
+# - FlowPlan: temperature 1 -> 0.2 (prior-IQR units), 10 epochs at lr 1e-3. Val plan cost at
+#   N = 1 (sigma-VAE -22.9): T = 1, 3 epochs (plateau) -23.4; T = 0.5 -24.3; T = 0.2 -25.5;
+#   T = 0.1 -25.5; at N = 32 T = 0.2 was as good as T = 0.5 (-27.0) and better than T = 0.1
+#   (-26.8), and picked a fallback in 3 % of val scenes (T = 0.5: 9 %, T = 1: 9 %).
+# - IL 4 epochs. NAF stays at 1 epoch: 10 epochs at T = 0.2 still gave costs in the
+#   thousands (the 40-dimensional control flow needs the paper's budget), so it keeps
+#   choosing the fallback; the report shows that as it is.
+# On the 6-file NGSIM slice of the tests the same settings give fallbacks in 0 of 16 scenes,
+# but FlowPlan stops on its val plateau after 4 epochs, only 0.2 below the prior at N = 1.
 QUICK = Profile(
     name="quick",
     max_files=6,
-    synthetic_sizes=(256, 32, 32),
-    vae=VAETrainConfig(epochs=4, batch_size=64, progress=False),
-    flowplan=_flow("flowplan", epochs=1, batch_size=16, num_samples=8, hidden=64,
-                   num_layers=2, eval_scenes=16, eval_samples=16, progress=False),
+    synthetic_sizes=(512, 32, 32),
+    vae=VAETrainConfig(epochs=40, batch_size=64, progress=False),
+    flowplan=_flow("flowplan", epochs=10, batch_size=16, num_samples=8, hidden=64,
+                   num_layers=2, temperature=0.2, learning_rate=1e-3, eval_scenes=16,
+                   eval_samples=16, progress=False),
     naf=_flow("naf", epochs=1, batch_size=16, num_samples=8, hidden=64, num_layers=2,
               eval_scenes=16, eval_samples=16, progress=False),
-    il=_flow("il", epochs=1, batch_size=16, hidden=64, num_layers=2, eval_scenes=16,
+    il=_flow("il", epochs=4, batch_size=16, hidden=64, num_layers=2, eval_scenes=16,
              eval_samples=16, progress=False),
     eval_scenes=16,
     table_samples=32,
-    best_of_ns=(1, 4, 16, 64),
+    best_of_ns=(1, 8, 64),  # 3 points: one grid compile fewer pays for the training
     cem_density_iterations=3,
     cem_samples=32,
     cem_elites=4,

@@ -167,12 +167,29 @@ def vae_figures(vae: Any, scenes: Any, folder: Path, seed: int = 0) -> dict[str,
             "vae_interpolation": "vae_interpolation.png"}
 
 
+def what_this_is(profile: dict[str, Any], data: dict[str, Any]) -> str:
+    """The report's first line: which profile on which data, and what its numbers mean."""
+    name, source = profile.get("name"), data.get("source")
+    on = ("synthetic scenes" if source in (None, "synthetic")
+          else f"{data.get('files')} files of `{source}`")
+    if name == "quick":
+        return (f"quick profile: {on}, tiny models, minutes of training: a smoke test of the "
+                "pipeline, not the paper's numbers; run `--profile paper` with `--data` for "
+                "those.")
+    if name == "paper":
+        tail = ("the paper's setup on NGSIM (not the paper's HES-4D data; its published "
+                "table is below for comparison)." if source not in (None, "synthetic")
+                else "the paper's setup, but not its data; add `--data` for NGSIM.")
+        return f"paper profile: {on}, {tail}"
+    return f"{name} profile: {on}."
+
+
 def markdown(results: dict[str, Any]) -> str:
     """report.md text from `results` (with `results["figures"]` naming the PNGs)."""
-    lines = ["# FlowPlan reproduction report", ""]
     data = results.get("data", {})
     cfg = results.get("config", {})
     profile = cfg.get("profile", {})
+    lines = ["# FlowPlan reproduction report", "", f"**{what_this_is(profile, data)}**", ""]
     lines += [
         f"- data: `{data.get('source')}` (hash `{data.get('hash')}`), {data.get('files')} files; "
         f"snippets train/val/test = {data.get('snippets')}; evaluated split: "

@@ -84,6 +84,33 @@ def test_report_files_exist_with_the_documented_layout(quick_run):
     assert "paper's published table" in report
 
 
+def test_the_quick_profile_means_something(quick_run):
+    # issue 15 item 6: the first run a newcomer sees must not show FlowPlan as the untrained
+    # prior. The quick profile trains the sigma-VAE and FlowPlan enough (and FlowPlan at
+    # temperature 0.2) that the flow is sharper than its prior and the samples beat the
+    # safety fallbacks in most scenes.
+    out, results = quick_run
+    table, bon = results["table"], results["best_of_n"]
+    fp, prior = table["FlowPlan"], table["sigma-VAE"]
+    # rows that differ beyond print precision (they were identical to the last digit)
+    assert abs(fp["cost"] - prior["cost"]) > 0.05
+    assert abs(fp["progress"] - prior["progress"]) > 0.05
+    # Not asserted here: FlowPlan below the prior at N = 1. On the synthetic scenes it is
+    # (test split -23.7 vs -22.5, val -25.5 vs -22.9), but on this 6-file NGSIM slice the
+    # flow stops on its validation plateau after 4 epochs and sits 0.2 below the prior with
+    # intervals ~8 wide: not a property that holds robustly. The curves exist and start at 1.
+    assert bon["flowplan"]["n"][0] == bon["vae"]["n"][0] == 1
+    # as deployed (fallbacks in the candidate set), the latent samplers' own samples win in
+    # most scenes
+    for row in ("FlowPlan", "sigma-VAE", "IL"):
+        assert results["table_with_fallbacks"][row]["fallback_rate"] < 0.5, row
+    # the report says at the top what it is
+    report = (out / "report.md").read_text().splitlines()
+    assert report[0] == "# FlowPlan reproduction report"
+    assert "quick profile" in report[2] and "smoke test" in report[2]
+    assert "files of" in report[2]  # the real-data slice, not "synthetic scenes"
+
+
 def test_rerun_skips_trained_stages(quick_run, data_dir):
     out, _ = quick_run
     stages = Stages(out / "models", None, None, resume=True)
