@@ -277,14 +277,24 @@ def markdown(results: dict[str, Any]) -> str:
     part = results.get("partition")
     if part:
         lines += ["", "## Partition function, reverse KL, effective sample size", "",
-                  "| sampler | log Z (IS) | reverse KL | ESS / n | n | temperature |",
-                  "|---|---|---|---|---|---|"]
+                  "| sampler | log Z (self-IS) | reverse KL (self) | ESS / n (self) | "
+                  "log Z (prior, reference) | reverse KL (reference) | mass Z_q / Z_ref | "
+                  "ESS / n (reference) | n | temperature |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for s, p in part.items():
+            temp = f"{p['temperature']} ({p.get('temperature_mode', 'fixed')})"
             lines.append(f"| {SAMPLER_LABELS.get(s, s)} | {_fmt(p['log_z'])} | "
-                         f"{_fmt(p['reverse_kl'])} | {_fmt(p['ess'], 3)} | {p['num_samples']} | "
-                         f"{p['temperature']} |")
+                         f"{_fmt(p['reverse_kl'])} | {_fmt(p['ess'], 3)} | "
+                         f"{_fmt(p.get('log_z_ref'))} | {_fmt(p.get('reverse_kl_ref'))} | "
+                         f"{_fmt(p.get('mass'), 3)} | {_fmt(p.get('ess_ref'), 3)} | "
+                         f"{p['num_samples']} | {temp} |")
         lines.append("")
-        lines.append("FlowPlan, sigma-VAE and IL share the sigma-VAE latent, so their log Z "
+        lines.append("The target is the one the flows are trained on (exp(-E), E the cost "
+                     "normalised per scene as in training, see `temperature`). The self "
+                     "columns use the sampler as its own proposal (they cannot see mass it "
+                     "misses); the reference columns take log Z from the N(0, I) prior of "
+                     "the sampler's variable, which does not depend on the sampler. "
+                     "FlowPlan, sigma-VAE and IL share the sigma-VAE latent, so their log Z "
                      "estimate one quantity; NAF's variable is the 40-d control space.")
     vae = results.get("vae")
     if vae:
