@@ -115,8 +115,11 @@ def test_headway_gradient_matches_finite_differences():
     fn = jax.jit(lambda tr: costs.cost_terms_raw(tr, scene, cfg)["headway"])
     grad = jax.grad(fn)(traj)
     assert np.all(np.isfinite(np.asarray(grad.y))) and np.all(np.isfinite(np.asarray(grad.heading)))
-    eps = 1e-2
-    for field in ("x", "speed"):
+    # The headway value here is ~1.7e4 (m^2), which float32 holds in steps of ~2e-3: a
+    # central difference needs a step large enough to see through that. y uses 0.1 m; in
+    # float64 the same check agrees to 1e-7 for steps from 1e-1 to 1e-3 (the term is smooth
+    # here), while in float32 a 1e-2 m step is off by 7 % from quantisation alone.
+    for field, eps in (("x", 1e-2), ("speed", 1e-2), ("y", 1e-1)):
         v = np.random.default_rng(1).normal(size=T + 1).astype(np.float32)
         g = float(np.sum(np.asarray(getattr(grad, field)) * v))
         up = traj.replace(**{field: getattr(traj, field) + eps * v})
