@@ -51,15 +51,15 @@ def compute_once(*arrays: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
 
 
 def wrap_angle(angle: jnp.ndarray) -> jnp.ndarray:
-    """Wrap angles (rad) to [-pi, pi).
+    """Wrap angles (rad) to [-pi, pi].
 
-    An angle already in range comes back unchanged, to the bit: `(a + pi) % 2 pi - pi` would
-    round a small angle to the float32 spacing of pi (2.4e-7 rad), which is enough to move
-    the Gauss-Newton solve of `dynamics.invert_bicycle` (its heading residuals are wrapped).
-    The derivative is 1 everywhere (the floor is piecewise constant).
+    `arctan2(sin a, cos a)`: a small angle keeps its relative precision (about one float32
+    ulp), where `(a + pi) % 2 pi - pi` would round it to the spacing of pi (2.4e-7 rad),
+    enough to move the Gauss-Newton solve of `dynamics.invert_bicycle` (its heading
+    residuals are wrapped). The derivative is 1 everywhere.
     """
     angle = jnp.asarray(angle)
-    return angle - 2.0 * jnp.pi * jnp.floor((angle + jnp.pi) / (2.0 * jnp.pi))
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
 
 
 def _cross(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
