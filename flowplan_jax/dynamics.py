@@ -176,7 +176,7 @@ def _rollout_states(
     states `(M, T, 4)`, curvatures `(M, T)`.
 
     The scan carries x, y, theta, v as separate `(M,)` rows (structure of arrays) and
-    takes the controls time-major: on XLA:CPU this is ~10x faster at M = 1024 than a
+    takes the controls time-major: on XLA:CPU this is 4-8x faster at M = 1024 than a
     vmapped scan over `(4,)` state vectors, whose per-step stack/slice defeats fusion.
     """
     kappas = jnp.tan(controls[..., 1]) / config.wheelbase  # (M, T)
