@@ -612,7 +612,11 @@ def partition_estimates(
     unsquashed control space (its log Z is not comparable with theirs).
     """
     from flowplan_jax.candidates import boundary_penalty, normalised_energy
-    from flowplan_jax.diagnostics import partition_diagnostics, reference_diagnostics
+    from flowplan_jax.diagnostics import (
+        log_partition,
+        partition_diagnostics,
+        reference_diagnostics,
+    )
     from flowplan_jax.models.flow import standard_normal_log_prob
 
     vae_params = learned.SamplerParams(vae=getattr(params, "vae", None))
@@ -647,7 +651,7 @@ def partition_estimates(
         e, log_q, e_ref, log_p_ref = (
             jnp.asarray(a) for a in map_chunks(jax.jit(jax.vmap(one)), scenes, key))
         diag = partition_diagnostics(e, log_q, 1.0)
-        log_z_ref = log_partition_of(e_ref, log_p_ref)
+        log_z_ref = log_partition(e_ref, log_p_ref, 1.0)
         ref = reference_diagnostics(e, log_q, log_z_ref, 1.0)
         out[sampler] = {
             "log_z": diag["mean_log_z"],
@@ -662,14 +666,6 @@ def partition_estimates(
             "temperature_mode": temperature_mode,
         }
     return out
-
-
-def log_partition_of(energy: jnp.ndarray, log_p: jnp.ndarray) -> jnp.ndarray:
-    """Per-scene log Z `(S,)` of exp(-energy) from proposal draws `(S, n)` with log-density
-    `log_p` (`diagnostics.log_partition` at temperature 1)."""
-    from flowplan_jax.diagnostics import log_partition
-
-    return log_partition(energy, log_p, 1.0)
 
 
 def select_scenes(

@@ -108,14 +108,21 @@ def _straight_history(ego, h: int) -> np.ndarray:
     return states
 
 
-def test_scene_from_env_is_valid(highway):
+def _scene_now(highway):
+    """The env's current scene from a straight history (validated): (cfg, env, base, ego,
+    states, scene)."""
     cfg, env = highway
     base = env.unwrapped
     ego = base.vehicle
-    h = cfg.history_steps
-    states = _straight_history(ego, h)
-    scene = HW.scene_from_env(env, states, np.zeros((h, 2)), cfg)
+    states = _straight_history(ego, cfg.history_steps)
+    scene = HW.scene_from_env(env, states, np.zeros((cfg.history_steps, 2)), cfg)
     scene.validate()
+    return cfg, env, base, ego, states, scene
+
+
+def test_scene_from_env_is_valid(highway):
+    cfg, env, base, ego, states, scene = _scene_now(highway)
+    h = cfg.history_steps
     assert scene.history.x[-1] == 0.0 and scene.history.x[0] < 0.0
     # Straight lanes along +x: the centerline is the lane centre, behind and ahead.
     lane = base.road.network.get_lane(ego.lane_index)
@@ -153,13 +160,7 @@ def test_short_episodes_run_on_highway_and_merge():
 
 
 def test_scene_carries_the_adjacent_lanes(highway):
-    cfg, env = highway
-    base = env.unwrapped
-    ego = base.vehicle
-    h = cfg.history_steps
-    states = _straight_history(ego, h)
-    scene = HW.scene_from_env(env, states, np.zeros((h, 2)), cfg)
-    scene.validate()
+    cfg, _, base, ego, _, scene = _scene_now(highway)
     network = base.road.network
     sides = HW.side_lane_indices(network, ego.lane_index)
     assert len(sides) == int(scene.side_lanes_mask.any(-1).sum()) >= 1
