@@ -7,7 +7,10 @@ A run folder (written by `python -m experiments.run`) holds one sub-folder per m
     RUN/naf/model/        NAF flow over the controls
     RUN/il/model/         imitation-learning flow
 
-(`RUN/NAME/` itself is the trainer's run folder: orbax checkpoints and metrics.jsonl.)
+(`RUN/NAME/` itself is the trainer's run folder: `checkpoints/<epoch>/` and metrics.jsonl.)
+Models and epoch checkpoints have one format (`models.arrays`): a pytree as an `.npz` keyed
+by tree path plus JSON, `model/*_arrays.npz` + `*_config.json` here and
+`checkpoints/<epoch>/state.npz` + `meta.json` for the trainers (`train.checkpointing`).
 
 `load_planner_params(RUN)` reads the models of the samplers it is asked for (default
 "flowplan": the sigma-VAE and the FlowPlan flow) into a `samplers.learned.SamplerParams`,
@@ -18,9 +21,9 @@ read; one that is missing is a `ModelFileError` naming the file.
 
 Writes are atomic: the trainers write each `model/` folder into a temporary sibling and
 rename it into place (`save_model_dir`), the arrays themselves go through a temporary file
-and `os.replace` (`models.arrays.save_tree`), and orbax writes every epoch checkpoint into a
-`<step>.orbax-checkpoint-tmp-*` folder that it renames when the step is complete (a folder
-left behind by an interruption is ignored on resume). A model folder that is missing,
+and `os.replace` (`models.arrays.save_tree`), and every epoch checkpoint is written into a
+hidden temporary sibling of its `<step>/` folder and renamed when complete (a folder left
+behind by an interruption is ignored on resume). A model folder that is missing,
 truncated or does not fit raises `ModelFileError` (a `ValueError`) naming the file and the
 command that retrains it.
 """

@@ -13,9 +13,9 @@ every helper below degrades to the single-process behaviour (`is_primary()` is T
 After it, `jax.devices()` lists every process's devices; `train.common.make_mesh` builds the
 "data" mesh over all of them and each process feeds its own rows of every global batch.
 On CPU the cross-process collectives are gloo over TCP (`jax_cpu_collectives_implementation`,
-jax's default since 0.5.1; set here when a jax leaves it unset). Files (checkpoints aside:
-orbax coordinates those itself, every process calls it) are written by process 0 only, see
-`is_primary`.
+jax's default since 0.5.1; set here when a jax leaves it unset). Files (models, epoch
+checkpoints, logs) are written by process 0 only, see `is_primary`; every process reads the
+checkpoint a run resumes from (`train.common.fit`, with `barrier`s around the writes).
 """
 
 from __future__ import annotations

@@ -157,11 +157,21 @@ def test_two_processes_match_one_process(tmp_path):
             np.testing.assert_allclose(p0["params"][k], ref["params"][k], rtol=2e-3,
                                        atol=1e-5, err_msg=k)
     np.testing.assert_allclose(p0["full"], ref["full"], rtol=2e-3)
-    # One writer: each epoch once in metrics.jsonl; orbax committed both epochs.
+    # One writer: each epoch once in metrics.jsonl and one checkpoint per epoch (process 0
+    # writes state.npz + meta.json; nothing else, no temporary folder, is left behind).
     lines = (tmp_path / "dist" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(ln)["epoch"] for ln in lines] == [1, 2]
+    ckpts = tmp_path / "dist" / "checkpoints"
+    assert sorted(p.name for p in ckpts.iterdir()) == ["1", "2"]
     for step in ("1", "2"):
-        assert (tmp_path / "dist" / "checkpoints" / step).is_dir()
+        assert sorted(p.name for p in (ckpts / step).iterdir()) == ["meta.json", "state.npz"]
+    # The two-process checkpoint holds the state the processes ended with.
+    with np.load(ckpts / "2" / "state.npz") as saved:
+        assert int(saved[".step"]) == 8
+        for k, v in p0["params"].items():
+            name = ".params" + k[len("['params']"):] if k.startswith("['params']") else (
+                ".model_state" + k[len("['state']"):])
+            np.testing.assert_array_equal(np.ravel(saved[name]), np.float32(v), err_msg=k)
 
 
 def test_initialize_is_a_noop_for_one_process(monkeypatch):

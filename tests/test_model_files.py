@@ -12,6 +12,7 @@ import pytest
 from flowplan_jax import checkpoints
 from flowplan_jax.models import vae as V
 from flowplan_jax.models.arrays import ModelFileError, load_tree, save_tree
+from flowplan_jax.train import checkpointing as ckpt
 from flowplan_jax.train import common
 
 
@@ -89,12 +90,118 @@ def test_truncated_vae_files_name_the_file(tmp_path):
         checkpoints.load_planner_params(run, None)
 
 
-def test_orbax_leaves_no_partial_checkpoint_visible(tmp_path):
-    # orbax writes each step to `<step>.orbax-checkpoint-tmp-*` and renames it when done; a
-    # folder left by an interruption is not a checkpoint to resume from.
-    (tmp_path / common.CHECKPOINT_DIR / "3.orbax-checkpoint-tmp-1234567").mkdir(parents=True)
-    mngr = common._manager(tmp_path, 2)
-    try:
-        assert mngr.latest_step() is None
-    finally:
-        mngr.close()
+# ------------------------------------------------------------------ epoch checkpoints
+# The trainers' checkpoints use the same format (train.checkpointing): RUN/checkpoints/
+# <step>/state.npz (the TrainState through save_tree) + meta.json.
+
+
+def _state(key):
+    opt = common.make_optimizer(common.OptimizerConfig(warmup_steps=2, total_steps=10))
+    rng = np.random.default_rng(3)
+    params = {"w": jax.numpy.asarray(rng.normal(size=(3, 2)).astype(np.float32)),
+              "b": jax.numpy.asarray(np.float32(np.pi))}
+    st = common.create_train_state(params, opt, key=key,
+                                   model_state={"n": jax.numpy.asarray([7, -3], np.int32)})
+    grads = jax.tree.map(lambda x: 0.1 * x + 1e-7, params)  # a non-trivial opt state
+    updates, opt_state = opt.update(grads, st.opt_state, params)
+    return st.replace(params=jax.tree.map(lambda p, u: p + u, params, updates),
+                      opt_state=opt_state, step=jax.numpy.asarray(123456789, np.int32),
+                      num_skipped=jax.numpy.asarray(2, np.int32),
+                      last_skipped=jax.numpy.asarray(-1, np.int32))
+
+
+def _leaves(tree):
+    return [np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(
+        x.dtype, jax.dtypes.prng_key) else x) for x in jax.tree.leaves(tree)]
+
+
+@pytest.mark.parametrize("typed_key", [False, True])
+def test_checkpoint_round_trips_bit_exact(tmp_path, typed_key):
+    key = jax.random.key(11) if typed_key else jax.random.PRNGKey(11)
+    state = _state(key)
+    folder = ckpt.save(tmp_path, 4, state, {"epoch": 4, "name": "t"}, keep=2)
+    assert sorted(p.name for p in folder.iterdir()) == ["meta.json", "state.npz"]
+    assert ckpt.read_meta(tmp_path, 4) == {"epoch": 4, "name": "t"}
+    template = _state(jax.random.key(0) if typed_key else jax.random.PRNGKey(0))
+    back = ckpt.load_state(tmp_path, 4, template)
+    assert jax.tree.structure(back) == jax.tree.structure(state)
+    if typed_key:
+        assert jax.dtypes.issubdtype(back.key.dtype, jax.dtypes.prng_key)
+        assert jax.random.key_impl(back.key) == jax.random.key_impl(key)
+    dtypes = set()
+    for a, b in zip(_leaves(back), _leaves(state), strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        assert a.tobytes() == b.tobytes()  # bit for bit, not just close
+        dtypes.add(a.dtype.kind)
+    assert dtypes == {"f", "i", "u"}  # params / mu / nu, counters, key data
+    assert int(back.step) == 123456789  # no float32 detour (that would give 123456792)
+    # The same draws after the round trip.
+    np.testing.assert_array_equal(
+        jax.random.normal(jax.random.fold_in(back.key, 5), (3,)),
+        jax.random.normal(jax.random.fold_in(state.key, 5), (3,)))
+
+
+def test_checkpoint_keeps_last_k_and_ignores_temporary_folders(tmp_path):
+    state = _state(jax.random.PRNGKey(0))
+    assert ckpt.steps(tmp_path / "none") == [] and ckpt.latest_step(tmp_path) is None
+    # Left-overs of interrupted saves: ours (atomic_replace_dir's hidden sibling) and the
+    # folder name of the orbax checkpoints of earlier versions; neither is a step.
+    (tmp_path / ".3.tmp-1234-abcdef").mkdir()
+    (tmp_path / ".3.tmp-1234-abcdef" / "state.npz").write_bytes(b"partial")
+    (tmp_path / "3.orbax-checkpoint-tmp-1234567").mkdir()
+    assert ckpt.latest_step(tmp_path) is None
+    for step in range(1, 6):
+        ckpt.save(tmp_path, step, state, {"epoch": step}, keep=2)
+    assert ckpt.steps(tmp_path) == [4, 5] and ckpt.latest_step(tmp_path) == 5
+    assert not (tmp_path / "1").exists() and not (tmp_path / "3").exists()
+    with pytest.raises(ValueError, match="keep"):
+        ckpt.save(tmp_path, 6, state, {"epoch": 6}, keep=0)
+
+
+def test_interrupted_checkpoint_save_leaves_the_previous_step(tmp_path, monkeypatch):
+    state = _state(jax.random.PRNGKey(0))
+    ckpt.save(tmp_path, 1, state, {"epoch": 1}, keep=3)
+
+    class Boom(Exception):
+        pass
+
+    def boom(*args, **kwargs):
+        raise Boom
+
+    monkeypatch.setattr(ckpt, "atomic_write_json", boom)  # dies after state.npz is written
+    with pytest.raises(Boom):
+        ckpt.save(tmp_path, 2, state, {"epoch": 2}, keep=3)
+    assert ckpt.latest_step(tmp_path) == 1 and not (tmp_path / "2").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["1"]
+
+
+@pytest.mark.parametrize("damage", ["truncated", "missing", "meta", "shape", "dtype", "orbax"])
+def test_bad_checkpoint_names_the_file(tmp_path, damage):
+    state = _state(jax.random.PRNGKey(0))
+    folder = ckpt.save(tmp_path, 2, state, {"epoch": 2}, keep=1)
+    template, bad = state, folder / "state.npz"
+    if damage == "truncated":
+        bad.write_bytes(bad.read_bytes()[:300])
+    elif damage == "missing":
+        bad.unlink()
+    elif damage == "meta":
+        bad = folder / "meta.json"
+        bad.write_text('{"epo')
+    elif damage == "shape":
+        template = state.replace(params={"w": np.zeros((4, 2), np.float32),
+                                         "b": state.params["b"]})
+    elif damage == "dtype":
+        template = state.replace(step=np.zeros((), np.float32))
+    else:  # an orbax step folder of an earlier version
+        for p in folder.iterdir():
+            p.unlink()
+        (folder / "state").mkdir()
+        bad = folder
+    with pytest.raises(ModelFileError) as err:
+        ckpt.read_meta(tmp_path, 2)
+        ckpt.load_state(tmp_path, 2, template)
+    text = str(err.value)
+    assert err.value.path == bad and str(bad) in text, text
+    assert "cannot resume from this checkpoint" in text and "--no-resume" in text, text
+    if damage == "shape":
+        assert "['w']" in text and "(4, 2)" in text, text

@@ -20,6 +20,8 @@ import numpy as np
 import optax
 import pytest
 
+from flowplan_jax.models.arrays import ModelFileError
+from flowplan_jax.train import checkpointing as ckpt
 from flowplan_jax.train import common as C
 
 N, F = 96, 3
@@ -185,6 +187,10 @@ def test_fit_resume_matches_uninterrupted(mesh, tmp_path):
     kept = sorted(p.name for p in (tmp_path / "part" / C.CHECKPOINT_DIR).iterdir()
                   if p.name.isdigit())
     assert kept == ["2", "3"]
+    for step in kept:  # the model-file format: the state as one npz, the meta as JSON
+        folder = tmp_path / "part" / C.CHECKPOINT_DIR / step
+        assert sorted(p.name for p in folder.iterdir()) == ["meta.json", "state.npz"]
+        assert json.loads((folder / "meta.json").read_text())["epoch"] == int(step)
     # Resuming a finished run does nothing and returns the same parameters.
     again, _, calls3 = _run(mesh, tmp_path / "part")
     assert calls3 == []
@@ -201,6 +207,42 @@ def test_fit_refuses_resume_with_other_data(mesh, tmp_path):
     loop = C.LoopConfig(epochs=3, batch_size=16, seed=6, progress=False)
     with pytest.raises(ValueError, match="data_seed"):
         C.fit(state, step, _data(), loop, tmp_path / "r", mesh=mesh)
+
+
+def test_fit_resume_restores_the_checkpoint_exactly(mesh, tmp_path):
+    # The state fit resumes from is the one it saved, bit for bit, integer leaves included
+    # (stop after 2 epochs: nothing trains after the restore).
+    part, _, _ = _run(mesh, tmp_path / "r", stop_after=2)
+    state, _ = _setup(mesh, total_steps=3 * (N // 16))
+    back = ckpt.load_state(tmp_path / "r" / C.CHECKPOINT_DIR, 2, state)
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(part), strict=True):
+        assert a.dtype == b.dtype and np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    assert back.step.dtype == np.int32 and int(back.step) == 2 * (N // 16)
+    # An interrupted save of epoch 3 (its temporary folder) is not resumed from.
+    (tmp_path / "r" / C.CHECKPOINT_DIR / ".3.tmp-99-0123456789ab").mkdir()
+    again, hist, calls = _run(mesh, tmp_path / "r", stop_after=2)
+    assert calls == [] and hist["epoch"] == [1, 2]
+    chex.assert_trees_all_equal(again, part)
+
+
+def test_fit_refuses_resume_into_another_model_size(mesh, tmp_path):
+    _run(mesh, tmp_path / "r", stop_after=1)
+    opt = C.make_optimizer(C.OptimizerConfig(warmup_steps=3, total_steps=30))
+    params = {"w": jnp.zeros(F + 1), "b": jnp.zeros(())}
+    state = C.create_train_state(params, opt, key=jax.random.PRNGKey(1),
+                                 model_state={"running": jnp.zeros(())})
+    step = C.make_train_step(_loss_fn, opt, mesh)
+    loop = C.LoopConfig(epochs=3, batch_size=16, seed=5, progress=False)
+    path = tmp_path / "r" / C.CHECKPOINT_DIR / "1" / "state.npz"
+    with pytest.raises(ValueError, match="cannot resume from") as err:
+        C.fit(state, step, _data(), loop, tmp_path / "r", mesh=mesh)
+    assert str(path) in str(err.value) and "(4,)" in str(err.value), str(err.value)
+    # A truncated state file: the same error type, naming the file.
+    path.write_bytes(path.read_bytes()[:500])
+    state, step = _setup(mesh)
+    with pytest.raises(ModelFileError, match="truncated") as err:
+        C.fit(state, step, _data(), loop, tmp_path / "r", mesh=mesh)
+    assert err.value.path == path
 
 
 def test_batched_apply_pads_and_trims(mesh):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -15,7 +16,7 @@ import pytest
 
 from flowplan_jax.data.dataset import DatasetConfig, load_dataset
 from flowplan_jax.dynamics import BicycleConfig, rollout_bicycle
-from flowplan_jax.models.vae import decode, encode, load_vae
+from flowplan_jax.models.vae import VAEConfig, decode, encode, load_vae
 from flowplan_jax.train import vae as TV
 from flowplan_jax.train.common import CHECKPOINT_DIR, make_mesh
 
@@ -60,7 +61,7 @@ def test_resume_after_interrupt_matches_uninterrupted(full_run, dataset, tmp_pat
     cfg, model, hist, _ = full_run
     _, h1 = TV.train_vae(dataset, cfg, tmp_path, stop_after_epoch=1)
     assert h1["epoch"] == [1]
-    assert (tmp_path / CHECKPOINT_DIR / "1").is_dir()
+    assert (tmp_path / CHECKPOINT_DIR / "1" / "state.npz").is_file()
     resumed, h2 = TV.train_vae(dataset, cfg, tmp_path, resume=True)
     chex.assert_trees_all_equal(jax.device_get(resumed.params), jax.device_get(model.params))
     chex.assert_trees_all_equal(jax.device_get(resumed.batch_stats),
@@ -96,6 +97,41 @@ def test_evaluate_matches_per_example_loop(full_run, dataset):
     assert res["pos_err_2s_median"] == pytest.approx(np.median(e2), rel=1e-4, abs=1e-5)
     assert res["pos_err_2s_p95"] == pytest.approx(np.percentile(e2, 95), rel=1e-4, abs=1e-5)
     assert res["kl"] == pytest.approx(np.mean(kl), rel=1e-4, abs=1e-5)
+
+
+def test_vae_config_takes_every_shared_field():
+    # vae_config passes the fields generically: each one this config shares with VAEConfig
+    # arrives, whatever its value; the bicycle sets the bounds.
+    shared = ({f.name for f in dataclasses.fields(VAEConfig)}
+              & {f.name for f in dataclasses.fields(TV.VAETrainConfig)})
+    assert {"latent_dim", "conv_channels", "decoder", "decoder_layers", "kl_weight",
+            "steer_target", "position_weight"} <= shared and len(shared) == 14
+    bic = BicycleConfig(max_steer=0.5, wheelbase=3.0)
+    cfg = TV.VAETrainConfig(latent_dim=7, conv_channels=[4, 6, 8], kernel_size=5, hidden=16,
+                            smoothing_steps=0.0, init_log_std=-1.0, steer_target="angle",
+                            min_steer_speed=0.5, per_channel_sigma=False, position_weight=0.2,
+                            steer_output="lateral_accel", kl_weight=2.0, decoder="split",
+                            decoder_layers=3, bicycle=bic)
+    v = cfg.vae_config()
+    for name in shared - {"conv_channels"}:
+        assert getattr(v, name) == getattr(cfg, name), name
+    assert v.conv_channels == (4, 6, 8) and (v.max_steer, v.wheelbase) == (0.5, 3.0)
+    assert v.horizon == VAEConfig().horizon  # not a train-config field: VAEConfig's default
+    # The CLI flags still reach the model.
+    seen = {}
+
+    def fake_train(dataset, config, out_dir, resume):
+        seen["cfg"] = config
+        raise SystemExit(0)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(TV, "train_vae", fake_train)
+        mp.setattr(TV, "load_cli_dataset", lambda *a: None)
+        with pytest.raises(SystemExit):
+            TV.main(["--out", "unused", "--decoder", "split", "--decoder-layers", "4",
+                     "--kl-weight", "3"])
+    v = seen["cfg"].vae_config()
+    assert (v.decoder, v.decoder_layers, v.kl_weight) == ("split", 4, 3.0)
 
 
 def test_bad_dataset_raises(dataset):

@@ -14,9 +14,9 @@
 - Several processes: every process holds the whole (host) training set and computes the
   same global data order; each places only the rows of the global batch that its own
   devices hold (`jax.make_array_from_callback`), so a K-process run sees the same global
-  batches as a single-process one. Every process calls orbax (it coordinates the
-  multi-process save / restore itself); only process 0 writes `metrics.jsonl`, shows the
-  bar and logs. `batched_apply` gathers its outputs to every process
+  batches as a single-process one. Only process 0 writes the checkpoints and
+  `metrics.jsonl`, shows the bar and logs; every process reads the checkpoint it resumes
+  from. `batched_apply` gathers its outputs to every process
   (`multihost_utils.process_allgather`). The run folder must be on a filesystem all
   processes share.
 - `make_train_step`: the jitted step with the non-finite guard: a step whose loss or
@@ -24,10 +24,12 @@
   counted (`num_skipped`, `last_skipped`); `check_nonfinite` raises a `RuntimeError` naming
   the step once more than `max_fraction` (1 %) of the steps were skipped.
 - `fit`: the epoch loop. Data order is a pure function of (seed, epoch)
-  (`epoch_permutation`), the per-step PRNG key is `fold_in(state.key, step)`, and an orbax
-  checkpoint (keep last k) is written after every epoch, so `resume=True` continues an
-  interrupted run and ends with the same parameters as an uninterrupted one. A tqdm bar,
-  one log line per epoch and a JSON-lines log `metrics.jsonl` in the run folder.
+  (`epoch_permutation`), the per-step PRNG key is `fold_in(state.key, step)`, and a
+  checkpoint (`train.checkpointing`: `checkpoints/<step>/state.npz` + `meta.json`, the
+  format of the exported models; keep last k) is written after every epoch, so
+  `resume=True` continues an interrupted run and ends with the same parameters as an
+  uninterrupted one. A tqdm bar, one log line per epoch and a JSON-lines log
+  `metrics.jsonl` in the run folder.
 - `batched_apply`: run a jitted function over a dataset in fixed-size sharded batches
   (validation).
 
@@ -54,13 +56,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm.auto import tqdm
 
 from flowplan_jax import distributed
+from flowplan_jax.train import checkpointing
 
 __all__ = [
     "LoopConfig",
@@ -330,7 +332,7 @@ class LoopConfig:
       batch_size: global batch (a multiple of the device count); the last partial batch of
         an epoch is dropped (fixed shapes).
       seed: data-order seed (`epoch_permutation`).
-      keep_checkpoints: orbax keeps the last k epoch checkpoints.
+      keep_checkpoints: keep the last k epoch checkpoints (>= 1).
       log_every: steps between host syncs (progress-bar postfix, non-finite check).
       max_nonfinite_fraction: see `check_nonfinite`.
       progress: show a tqdm bar.
@@ -349,6 +351,10 @@ class LoopConfig:
             raise ValueError(
                 f"LoopConfig: epochs and batch_size must be >= 1, got {self.epochs}, "
                 f"{self.batch_size}"
+            )
+        if self.keep_checkpoints < 1:
+            raise ValueError(
+                f"LoopConfig: keep_checkpoints must be >= 1, got {self.keep_checkpoints}"
             )
 
 
@@ -402,18 +408,6 @@ def _history(records: list[dict[str, Any]]) -> dict[str, list[Any]]:
     return {k: [r.get(k) for r in records] for k in keys}
 
 
-def _manager(out_dir: Path, keep: int) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(
-        max_to_keep=keep, create=True, enable_async_checkpointing=False
-    )
-    return ocp.CheckpointManager(out_dir / CHECKPOINT_DIR, options=options)
-
-
-def _abstract(tree: Any) -> Any:
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding),
-                        tree)
-
-
 def fit(
     state: TrainState,
     train_step: Callable[[TrainState, Any], tuple[TrainState, dict[str, Any]]],
@@ -440,7 +434,9 @@ def fit(
       eval_fn: `eval_fn(state, epoch) -> dict of floats` after every epoch (logged with a
         `val_` prefix).
       resume: continue from the latest checkpoint in `out_dir` if there is one; False
-        deletes the folder's checkpoints and metrics and starts over.
+        deletes the folder's checkpoints and metrics and starts over. A checkpoint of other
+        data (seed, batch size, example count) or whose arrays do not fit `state` (another
+        model size) is an error saying "cannot resume from" it.
       meta: JSON-able run description saved with each checkpoint.
       stop_after_epoch: return after this many epochs (1-based) have completed, as an
         interrupted run would (the schedule still spans `config.epochs`).
@@ -449,7 +445,7 @@ def fit(
       (final state, history): history maps each logged key (epoch, step, train_*, val_*,
       time_s, ...) to its per-epoch list, resumed epochs included.
     """
-    out_dir = Path(out_dir).resolve()  # orbax wants absolute paths
+    out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     n = _num_examples(train_data)
     n_dev = mesh.devices.size
@@ -471,30 +467,24 @@ def fit(
         shutil.rmtree(out_dir / CHECKPOINT_DIR, ignore_errors=True)
         (out_dir / METRICS_FILE).unlink(missing_ok=True)
     distributed.barrier("fit-start")
-    mngr = _manager(out_dir, config.keep_checkpoints)
-    state = replicate(state, mesh)
+    ckpt_dir = out_dir / CHECKPOINT_DIR
     start_epoch = 0
-    latest = mngr.latest_step()
+    latest = checkpointing.latest_step(ckpt_dir)
     if resume and latest is not None:
-        restored = mngr.restore(
-            latest,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(_abstract(state)), meta=ocp.args.JsonRestore()
-            ),
-        )
-        saved = restored["meta"]
+        saved = checkpointing.read_meta(ckpt_dir, latest)
         for k in ("data_seed", "batch_size", "num_examples"):
             if saved.get(k) != run_meta[k]:
                 raise ValueError(
-                    f"fit: cannot resume from {out_dir / CHECKPOINT_DIR}: checkpoint {k}="
+                    f"fit: cannot resume from {ckpt_dir}: checkpoint {k}="
                     f"{saved.get(k)} but this run has {run_meta[k]}"
                 )
-        state = restored["state"]
+        state = checkpointing.load_state(ckpt_dir, latest, state)
         start_epoch = int(saved["epoch"])
         kept = [r for r in read_metrics(out_dir) if r["epoch"] <= start_epoch]
         distributed.barrier("fit-resume")  # every process read it first
         if primary:
             (out_dir / METRICS_FILE).write_text("".join(json.dumps(r) + "\n" for r in kept))
+    state = replicate(state, mesh)
     last_epoch = config.epochs if stop_after_epoch is None else min(config.epochs,
                                                                     stop_after_epoch)
     for epoch in range(start_epoch, last_epoch):
@@ -527,19 +517,12 @@ def fit(
             record.update({f"val_{k}": _to_float(v) for k, v in eval_fn(state, epoch).items()})
         record["train_time_s"] = train_time
         record["time_s"] = time.perf_counter() - t0
-        mngr.save(
-            epoch + 1,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state),
-                meta=ocp.args.JsonSave({**run_meta, "epoch": epoch + 1}),
-            ),
-        )
-        mngr.wait_until_finished()
-        if primary:
+        if primary:  # every process holds the whole replicated state: one writer
+            checkpointing.save(ckpt_dir, epoch + 1, state, {**run_meta, "epoch": epoch + 1},
+                               keep=config.keep_checkpoints)
             with open(out_dir / METRICS_FILE, "a") as f:
                 f.write(json.dumps(record) + "\n")
             tqdm.write(_log_line(desc, record, config.epochs))
-    mngr.close()
     distributed.barrier("fit-end")  # metrics.jsonl complete for every reader
     return state, _history(read_metrics(out_dir))
 

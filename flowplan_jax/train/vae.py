@@ -68,11 +68,14 @@ class VAETrainConfig:
         warmup-cosine schedule over the whole run and global-norm clipping.
       seed: parameter init, reparameterisation noise and data order.
       latent_dim, conv_channels, kernel_size, hidden, smoothing_steps, init_log_std,
-        steer_target, min_steer_speed, per_channel_sigma, position_weight: the `VAEConfig`
-        steer_output, kl_weight (these choose the reconstruction loss and the decoder's
-        steering output, see `models.vae.VAEConfig`).
+        steer_target, min_steer_speed, per_channel_sigma, position_weight, steer_output,
+        kl_weight, decoder, decoder_layers: the model's `models.vae.VAEConfig` fields of
+        these names (`vae_config` passes every field the two share, so a field added here
+        reaches the model without more code); the loss fields default to the trained loss,
+        not to `VAEConfig()`'s original one.
       bicycle: dynamics (decoder bounds and validation rollouts).
-      eval_batch_size: validation batch; keep_checkpoints: orbax keeps the last k.
+      eval_batch_size: validation batch; keep_checkpoints: keep the last k epoch
+        checkpoints.
       progress: tqdm bar.
     """
 
@@ -108,23 +111,13 @@ class VAETrainConfig:
     progress: bool = True
 
     def vae_config(self) -> VAEConfig:
-        return VAEConfig.from_bicycle(
-            self.bicycle,
-            latent_dim=self.latent_dim,
-            conv_channels=tuple(self.conv_channels),
-            kernel_size=self.kernel_size,
-            hidden=self.hidden,
-            smoothing_steps=self.smoothing_steps,
-            init_log_std=self.init_log_std,
-            steer_target=self.steer_target,
-            min_steer_speed=self.min_steer_speed,
-            per_channel_sigma=self.per_channel_sigma,
-            position_weight=self.position_weight,
-            steer_output=self.steer_output,
-            kl_weight=self.kl_weight,
-            decoder=self.decoder,
-            decoder_layers=self.decoder_layers,
-        )
+        """The model config: every `VAEConfig` field this config has, the decoder bounds
+        and wheelbase of `bicycle`, `VAEConfig`'s defaults for the rest."""
+        mine = {f.name for f in dataclasses.fields(self)}
+        kwargs = {f.name: getattr(self, f.name) for f in dataclasses.fields(VAEConfig)
+                  if f.name in mine}
+        kwargs["conv_channels"] = tuple(kwargs["conv_channels"])
+        return VAEConfig.from_bicycle(self.bicycle, **kwargs)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
