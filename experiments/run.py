@@ -6,7 +6,7 @@
 
 Stages (each reused when OUT/models holds its model with a `provenance.json` recording the
 same config hash, upstream model hash and data hash, retrained otherwise with one log line
-saying why; resumed from its last orbax checkpoint when it was interrupted under the same
+saying why; resumed from its last epoch checkpoint when it was interrupted under the same
 hashes; results.json["provenance"] says per stage whether it was trained or reused):
 
 1. data      `data.dataset.load_dataset` (cached), split by file

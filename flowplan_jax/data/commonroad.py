@@ -1,8 +1,8 @@
 """CommonRoad 2020a XML reader: lanelets and recorded vehicle tracks as plain numpy arrays.
 
 Only the standard library's `xml.etree.ElementTree` is used (no `commonroad-io`, whose
-protobuf pin breaks orbax-checkpoint). Positions are in metres in the file's map frame,
-angles in radians, time as integer steps of `Recording.dt` seconds (0.1 s for NGSIM).
+protobuf pin conflicts with flax's orbax-checkpoint). Positions are in metres in the file's
+map frame, angles in radians, time as integer steps of `Recording.dt` seconds (0.1 s for NGSIM).
 
 A malformed file never yields silently wrong data: truncated XML, a missing required
 element, a non-numeric, non-finite or out-of-range value (see `LIMITS`), a duplicate

@@ -49,8 +49,8 @@ see `diagnostics`). Training stops at `epochs`, or earlier on a plateau
 (`plateau_patience` > 0, `plateau_reached` on val_objective for the reverse-KL variants,
 val_nll for "il"). A step with a NaN / inf loss or gradient
 is skipped and counted; more than 1 % of steps fails the run with the step index
-(`train.common`). Orbax checkpoints every epoch, `--no-resume` to start over; the
-final model is saved to `OUT/model` (`models.flow.save_flow_model`).
+(`train.common`). An npz checkpoint every epoch (`train.checkpointing`), `--no-resume` to
+start over; the final model is saved to `OUT/model` (`models.flow.save_flow_model`).
 """
 
 from __future__ import annotations
