@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -319,3 +320,23 @@ def test_naf_energy_is_normalised_by_the_vae_prior_costs_of_the_scene(synth):
     # Without a VAE the variant's own prior is the only one there is.
     own = TF._scene_energy(TF._energy_prior(ops, scene, cfg, None), scene, cost, key, cfg)
     assert not np.allclose(own, energy)
+
+
+def test_cli_passes_architecture_flags_to_the_config(monkeypatch, tmp_path):
+    """`--hidden / --num-layers / --num-components` reach FlowTrainConfig (and so the saved
+    model's FlowConfig), not only the defaults."""
+    seen = {}
+
+    def fake_train(dataset, cfg, out, vae=None, resume=True):
+        seen["cfg"] = cfg
+        Path(out).mkdir(parents=True)
+        return None, {"train_time_s": [0.0]}
+
+    monkeypatch.setattr(TF, "train_flow", fake_train)
+    rc = TF.main(["--synthetic", "8", "--variant", "naf", "--out", str(tmp_path / "run"),
+                  "--hidden", "24", "--num-layers", "3", "--num-components", "5",
+                  "--no-progress"])
+    assert rc == 0
+    cfg = seen["cfg"]
+    assert (cfg.hidden, cfg.num_layers, cfg.num_components) == (24, 3, 5)
+    assert cfg.flow_config(dim=4).num_components == 5

@@ -555,6 +555,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=FlowTrainConfig.learning_rate)
     p.add_argument("--hidden", type=int, default=FlowTrainConfig.hidden)
     p.add_argument("--num-layers", type=int, default=FlowTrainConfig.num_layers)
+    p.add_argument("--num-components", type=int, default=FlowTrainConfig.num_components,
+                   help="sigmoids K per deep sigmoidal flow layer")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-files", type=int, default=None)
     p.add_argument("--synthetic", type=int, default=0, help="N synthetic train scenes instead")
@@ -581,7 +583,8 @@ def main(argv: list[str] | None = None) -> int:
                           plateau_min_rel=args.plateau_min_rel,
                           eval_scenes=args.train_eval_scenes, learning_rate=args.lr,
                           hidden=args.hidden,
-                          num_layers=args.num_layers, seed=args.seed,
+                          num_layers=args.num_layers, num_components=args.num_components,
+                          seed=args.seed,
                           progress=not args.no_progress)
     t0 = time.perf_counter()
     _, history = train_flow(dataset, cfg, args.out, vae=vae, resume=not args.no_resume)
