@@ -136,13 +136,17 @@ PAPER = Profile(
 # validation split with `benchmarks.latency --curve` (quality against latency): the
 # sigma-VAE's "split" decoder (its convolutions run once per scene, not once per sample)
 # and 64-unit flow conditioners (the paper's are 256). Flows train until their validation
-# objective plateaus (at most 10 epochs) instead of a fixed 2. The latent sweep is the
-# paper profile's business; here it only re-reports D = 5.
+# objective plateaus (at most 10 epochs) instead of a fixed 2. FlowPlan's deep sigmoidal
+# layers have K = 4 sigmoids instead of 8: on 128 val scenes (no fallbacks) best-of-N cost
+# K = 8 / K = 4 was -5.02 / -4.93 at N = 16, -6.32 / -6.21 at N = 64, -7.42 / -7.37 at
+# N = 1024 (intervals ~11 wide), and plan() at N = 1024 took 0.79x the time (interleaved
+# in one run; the DSF layers are most of the sampling pass). The latent sweep is the paper
+# profile's business; here it only re-reports D = 5.
 FAST = dataclasses.replace(
     PAPER,
     name="fast",
     vae=VAETrainConfig(epochs=30, decoder="split"),
-    flowplan=_flow("flowplan", epochs=10, hidden=64),
+    flowplan=_flow("flowplan", epochs=10, hidden=64, num_components=4),
     naf=_flow("naf", epochs=10, hidden=64),
     il=_flow("il", epochs=4, hidden=64),
     latent_sweep=(5,),
