@@ -520,3 +520,152 @@ def test_split_decoder_round_trips_and_config_is_checked(split_model, data, tmp_
         V.VAEConfig(decoder="mlp")
     with pytest.raises(ValueError, match="decoder_layers"):
         V.VAEConfig(decoder="split", decoder_layers=0)
+
+
+# ----------------------------------------------------------------------------- latent gate
+
+
+def _gate_reference(model: V.VAEModel, c: np.ndarray) -> np.ndarray:
+    """float64 numpy gain `(D,)` of `latent_gate` for one context `(H, 3)`:
+    2 sigmoid(W_2 relu(W_1 flatten(c_n) + b_1) + b_2)."""
+    p = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), model.params["decoder"])
+    _, cs = V._prepare(None, jnp.asarray(c[None]), model.config)
+    c_n = (np.asarray(cs, np.float64)[0] - np.asarray(model.norm.c_mean)) / np.asarray(
+        model.norm.c_std)
+    h = np.maximum(c_n.reshape(-1) @ p["gate_hidden"]["kernel"] + p["gate_hidden"]["bias"], 0)
+    return 2.0 / (1.0 + np.exp(-(h @ p["gate_out"]["kernel"] + p["gate_out"]["bias"])))
+
+
+def _ungated(model: V.VAEModel) -> V.VAEModel:
+    """The same decoder without the gate's parameters (config latent_gate=False)."""
+    import dataclasses
+
+    dec = {k: v for k, v in model.params["decoder"].items() if not k.startswith("gate_")}
+    return V.VAEModel({**model.params, "decoder": dec}, model.batch_stats, model.norm,
+                      dataclasses.replace(model.config, latent_gate=False))
+
+
+@pytest.mark.parametrize("decoder", ["tiled", "split"])
+def test_latent_gate_scales_z_by_the_context_gain(decoder, norm, data):
+    _, c = data
+    cfg = V.VAEConfig(latent_dim=5, decoder=decoder, latent_gate=True, **SMALL)
+    gated = V.init_vae(cfg, norm, key=jax.random.PRNGKey(7))
+    z = jax.random.normal(jax.random.PRNGKey(8), (6, 5))
+    ctx = jnp.broadcast_to(c[3], (6, H, 3))
+    plain = _ungated(gated)
+    # At init the gain is exactly 1: the gated decoder is the ungated one.
+    np.testing.assert_allclose(_gate_reference(gated, c[3]), 1.0)
+    np.testing.assert_allclose(V.decode(gated, z, ctx), V.decode(plain, z, ctx), atol=1e-6)
+    # A context-dependent gain: decode(z) == ungated decode(z * g(c)), g from numpy.
+    rng = np.random.default_rng(1)
+    dec = dict(gated.params["decoder"])
+    dec["gate_out"] = {"kernel": jnp.asarray(rng.normal(size=(32, 5)) * 0.5, jnp.float32),
+                       "bias": jnp.asarray([-3.0, -1.0, 0.0, 1.0, 2.0], jnp.float32)}
+    gated = gated.replace(params={**gated.params, "decoder": dec})
+    plain = _ungated(gated)
+    g = _gate_reference(gated, c[3])
+    assert np.ptp(g) > 0.5 and np.all((g > 0) & (g < 2))
+    np.testing.assert_allclose(V.decode(gated, z, ctx),
+                               V.decode(plain, z * jnp.asarray(g, jnp.float32), ctx),
+                               rtol=1e-4, atol=1e-5)
+    # The one-context path agrees with the per-sample path.
+    np.testing.assert_allclose(V.decode_for_context(gated, z, c[3]), V.decode(gated, z, ctx),
+                               rtol=1e-5, atol=1e-6)
+    # Different contexts get different gains (it is a function of c, not a constant).
+    assert np.max(np.abs(_gate_reference(gated, c[4]) - g)) > 1e-3
+
+
+@pytest.mark.parametrize("decoder", ["tiled", "split"])
+def test_closed_latent_gate_makes_the_decoder_ignore_z(decoder, norm, data, tmp_path):
+    _, c = data
+    cfg = V.VAEConfig(latent_dim=5, decoder=decoder, latent_gate=True, **SMALL)
+    m = V.init_vae(cfg, norm, key=jax.random.PRNGKey(9))
+    dec = dict(m.params["decoder"])
+    dec["gate_out"] = {**dec["gate_out"], "bias": jnp.full((5,), -40.0, jnp.float32)}
+    m = m.replace(params={**m.params, "decoder": dec})
+    z = 3.0 * jax.random.normal(jax.random.PRNGKey(10), (4, 5))
+    out = np.asarray(V.decode_for_context(m, z, c[0]))
+    np.testing.assert_allclose(out, out[:1].repeat(4, 0), atol=1e-6)
+    np.testing.assert_allclose(out[0], np.asarray(V.decode_for_context(
+        m, jnp.zeros((1, 5)), c[0]))[0], atol=1e-6)
+    # gradients through the gate are finite; the model round-trips with its gate
+    V.save_vae(m, tmp_path / "g")
+    loaded = V.load_vae(tmp_path / "g")
+    assert loaded.config.latent_gate
+    np.testing.assert_array_equal(V.decode(loaded, z, c[:4]), V.decode(m, z, c[:4]))
+
+
+def test_latent_gate_default_off_and_old_configs_load(model, tmp_path):
+    assert V.VAEConfig().latent_gate is False
+    assert not any(k.startswith("gate_") for k in model.params["decoder"])
+    V.save_vae(model, tmp_path / "old")
+    import json
+
+    path = tmp_path / "old" / "vae_config.json"
+    d = json.loads(path.read_text())
+    d.pop("latent_gate")  # a model saved before the field existed
+    path.write_text(json.dumps(d))
+    assert V.load_vae(tmp_path / "old").config.latent_gate is False
+
+
+def test_latent_gate_loss_gradients_reach_the_gate(norm, data):
+    x, c = data
+    cfg = V.VAEConfig(latent_dim=5, decoder="split", latent_gate=True, **SMALL)
+    m = V.init_vae(cfg, norm, key=jax.random.PRNGKey(11))
+    g = jax.grad(lambda p: V.sigma_vae_loss(p, m.batch_stats, norm, jnp.asarray(x[:8]),
+                                            jnp.asarray(c[:8]), cfg,
+                                            key=jax.random.PRNGKey(0))[0])(m.params)
+    leaves = jax.tree.leaves(g["decoder"]["gate_out"])
+    assert all(np.all(np.isfinite(v)) for v in leaves)
+    assert np.any(np.abs(np.asarray(g["decoder"]["gate_out"]["kernel"])) > 0)
+
+
+# ----------------------------------------------------------------------------- prior match
+
+
+def _mmd_reference(z, e, v, h):
+    z, e, v = (np.asarray(a, np.float64) for a in (z, e, v))
+    c = 2.0 * z.shape[1]
+    total = 0.0
+    for i in range(len(z)):
+        for j in range(len(z)):
+            kv = math.exp(-0.5 * ((v[i] - v[j]) / h) ** 2)
+            k = lambda a, b: c / (c + float(np.sum((a - b) ** 2)))  # noqa: E731
+            total += kv * (k(z[i], z[j]) + k(e[i], e[j]) - 2 * k(z[i], e[j]))
+    return total / len(z) ** 2
+
+
+def test_conditional_mmd_matches_loop_reference_and_sees_per_speed_holes():
+    rng = np.random.default_rng(0)
+    z, e = rng.normal(size=(6, 3)), rng.normal(size=(6, 3))
+    v = np.array([2.0, 5.0, 20.0, 21.0, 9.0, 30.0])
+    got = float(V.conditional_mmd(jnp.asarray(z), jnp.asarray(e), jnp.asarray(v), 3.0))
+    assert got == pytest.approx(_mmd_reference(z, e, v, 3.0), rel=1e-5)
+    assert float(V.conditional_mmd(jnp.asarray(e), jnp.asarray(e), jnp.asarray(v), 3.0)) == \
+        pytest.approx(0.0, abs=1e-7)
+    # A marginally N(0, I) latent whose per-speed distributions are not (slow: z > 0, fast:
+    # z < 0): the unconditional MMD (huge bandwidth) barely sees it, the conditional does.
+    n = 400
+    v = np.r_[np.full(n // 2, 5.0), np.full(n // 2, 25.0)]
+    zz = np.abs(rng.normal(size=(n, 2))) * np.where(v < 10, 1.0, -1.0)[:, None]
+    ee = rng.normal(size=(n, 2))
+    cond = float(V.conditional_mmd(jnp.asarray(zz), jnp.asarray(ee), jnp.asarray(v), 3.0))
+    marg = float(V.conditional_mmd(jnp.asarray(zz), jnp.asarray(ee), jnp.asarray(v), 1e6))
+    assert cond > 3 * marg and cond > 0.02
+
+
+def test_prior_match_weight_adds_the_mmd_to_the_loss(norm, data):
+    x, c = data
+    base = V.VAEConfig(latent_dim=5, **SMALL)
+    m = V.init_vae(base, norm, key=jax.random.PRNGKey(12))
+    key = jax.random.PRNGKey(3)
+    args = (m.params, m.batch_stats, norm, jnp.asarray(x[:16]), jnp.asarray(c[:16]))
+    l0, (_, m0) = V.sigma_vae_loss(*args, base, key=key, train=False)
+    cfg = V.VAEConfig(latent_dim=5, prior_match_weight=50.0, **SMALL)
+    l1, (_, m1) = V.sigma_vae_loss(*args, cfg, key=key, train=False)
+    assert float(m0["prior_mmd"]) == 0.0 and float(m1["prior_mmd"]) > 0
+    assert float(l1) == pytest.approx(float(l0) + 50.0 * float(m1["prior_mmd"]), rel=1e-5)
+    g = jax.grad(lambda p: V.sigma_vae_loss(p, *args[1:], cfg, key=key)[0])(m.params)
+    assert all(np.all(np.isfinite(a)) for a in jax.tree.leaves(g))
+    with pytest.raises(ValueError, match="prior_match"):
+        V.VAEConfig(prior_match_bandwidth=0.0)

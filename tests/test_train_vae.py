@@ -105,13 +105,15 @@ def test_vae_config_takes_every_shared_field():
     shared = ({f.name for f in dataclasses.fields(VAEConfig)}
               & {f.name for f in dataclasses.fields(TV.VAETrainConfig)})
     assert {"latent_dim", "conv_channels", "decoder", "decoder_layers", "kl_weight",
-            "steer_target", "position_weight"} <= shared and len(shared) == 14
+            "steer_target", "position_weight", "latent_gate",
+            "prior_match_weight"} <= shared and len(shared) == 17
     bic = BicycleConfig(max_steer=0.5, wheelbase=3.0)
     cfg = TV.VAETrainConfig(latent_dim=7, conv_channels=[4, 6, 8], kernel_size=5, hidden=16,
                             smoothing_steps=0.0, init_log_std=-1.0, steer_target="angle",
                             min_steer_speed=0.5, per_channel_sigma=False, position_weight=0.2,
                             steer_output="lateral_accel", kl_weight=2.0, decoder="split",
-                            decoder_layers=3, bicycle=bic)
+                            decoder_layers=3, latent_gate=True, prior_match_weight=5.0,
+                            prior_match_bandwidth=2.0, bicycle=bic)
     v = cfg.vae_config()
     for name in shared - {"conv_channels"}:
         assert getattr(v, name) == getattr(cfg, name), name
@@ -129,9 +131,11 @@ def test_vae_config_takes_every_shared_field():
         mp.setattr(TV, "load_cli_dataset", lambda *a: None)
         with pytest.raises(SystemExit):
             TV.main(["--out", "unused", "--decoder", "split", "--decoder-layers", "4",
-                     "--kl-weight", "3"])
+                     "--kl-weight", "3", "--latent-gate", "1",
+                     "--prior-match-weight", "7"])
     v = seen["cfg"].vae_config()
-    assert (v.decoder, v.decoder_layers, v.kl_weight) == ("split", 4, 3.0)
+    assert (v.decoder, v.decoder_layers, v.kl_weight, v.latent_gate, v.prior_match_weight) == (
+        "split", 4, 3.0, True, 7.0)
 
 
 def test_bad_dataset_raises(dataset):

@@ -40,7 +40,9 @@ acceleration; the steering, or the lateral acceleration v^2 tan(delta) / L it ca
 masked below `min_steer_speed`; the x / y positions of the bicycle rollouts), each with
 its own optimal sigma when `per_channel_sigma`; `kl_weight` scales the KL; `steer_output`
 "lateral_accel" makes the decoder's steering output a lateral acceleration at the current
-speed. The decoder always returns controls `(T, 2)`.
+speed; `latent_gate` scales z per dimension by a learned gain of the context;
+`prior_match_weight` adds a speed-conditional MMD between the posterior samples and N(0, I).
+The decoder always returns controls `(T, 2)`.
 
 Pure functions `encode`, `decode`, `reconstruct` take a `VAEModel` (params, batch_stats,
 normalisation, static config) and run in eval mode (frozen batch statistics); they accept
@@ -71,6 +73,7 @@ __all__ = [
     "VAEConfig",
     "VAEModel",
     "compute_normalizer",
+    "conditional_mmd",
     "decode",
     "encode",
     "init_vae",
@@ -93,6 +96,7 @@ STEER_TARGETS = ("angle", "lateral_accel")
 
 
 DECODERS = ("tiled", "split")
+LATENT_GATE_HIDDEN = 32  # width of the hidden layer of `VAEConfig.latent_gate`'s gain
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,6 +154,23 @@ class VAEConfig:
         hidden x hidden layers and the `hidden x 2T` output: ~20x fewer FLOPs per sample
         with the defaults, see `decode_for_context`).
       decoder_layers: hidden Dense layers of the "split" decoder (>= 1).
+      prior_match_weight: weight of a speed-conditional MMD between the posterior samples
+        z_i and prior draws e_i ~ N(0, I) paired with the same contexts (`conditional_mmd`,
+        added to the loss once per batch); 0 disables. The KL pulls each posterior towards
+        N(0, I) but not the aggregate posterior of the snippets at one speed: with the
+        position loss that of the > 15 m/s snippets fills only 2-3 of the 5 directions
+        (covariance eigenvalues down to ~0.1), and prior samples in the others decode to
+        lateral offsets the experts do not drive.
+      prior_match_bandwidth: m/s, the speed kernel's width exp(-(v_i - v_j)^2 / (2 h^2)).
+      latent_gate: multiply z by a per-dimension gain of the context before the decoder
+        uses it (both decoders): g(c) = 2 sigmoid(W_2 relu(W_1 flatten(c_n) + b_1) + b_2)
+        `(D,)`, W_2 and b_2 zero at init (g = 1, the ungated decoder). Without it the
+        decoder's sensitivity to z can hardly depend on the context, so a dimension that
+        encodes urban turns moves high-speed samples sideways just as much; the encoder
+        must then keep high-speed posteriors tight (and near 0) in it, and prior samples
+        there land in the prior's holes (issue 12: with the position loss, the >15 m/s
+        aggregate posterior has variance ~0.1 in 3 of 5 dims and prior samples spread
+        2.4x the experts). The gate lets a context switch a dimension off or rescale it.
     """
 
     latent_dim: int = 5
@@ -174,6 +195,9 @@ class VAEConfig:
     kl_weight: float = 1.0
     decoder: str = "tiled"
     decoder_layers: int = 2
+    latent_gate: bool = False
+    prior_match_weight: float = 0.0
+    prior_match_bandwidth: float = 3.0
 
     def __post_init__(self) -> None:
         if self.latent_dim < 1:
@@ -205,6 +229,9 @@ class VAEConfig:
                              f"{self.decoder!r}")
         if self.decoder_layers < 1:
             raise ValueError(f"VAEConfig.decoder_layers must be >= 1, got {self.decoder_layers}")
+        if self.prior_match_weight < 0 or not self.prior_match_bandwidth > 0:
+            raise ValueError("VAEConfig: prior_match_weight must be >= 0 and "
+                             "prior_match_bandwidth > 0")
         if self.min_steer_speed < 0 or self.position_weight < 0 or not self.wheelbase > 0:
             raise ValueError("VAEConfig: min_steer_speed, position_weight must be >= 0 and "
                              "wheelbase > 0")
@@ -392,6 +419,12 @@ class _Decoder(nn.Module):
     def __call__(self, z: jnp.ndarray, c_n: jnp.ndarray, train: bool) -> jnp.ndarray:
         cfg = self.config
         conv = _ConvStack(cfg.conv_channels, cfg.kernel_size, cfg.bn_momentum)
+        if cfg.latent_gate:  # z * g(c), g (Bc, D) computed per context row
+            g = nn.relu(nn.Dense(LATENT_GATE_HIDDEN, name="gate_hidden")(
+                c_n.reshape(c_n.shape[0], -1)))
+            g = nn.Dense(cfg.latent_dim, kernel_init=nn.initializers.zeros,
+                         name="gate_out")(g)
+            z = z * (2.0 * nn.sigmoid(g))
         if cfg.decoder == "split":
             # relu(W_c conv(c) + W_z z + b): the context half is computed per context row.
             hc = nn.Dense(cfg.hidden, name="context_proj")(conv(c_n, train))  # (Bc, hidden)
@@ -634,6 +667,22 @@ def _channel_nll(
     return nll, jnp.stack(log_sigmas)
 
 
+def conditional_mmd(z: jnp.ndarray, e: jnp.ndarray, speed: jnp.ndarray,
+                    bandwidth: float) -> jnp.ndarray:
+    """Squared MMD between the joint samples (v_i, z_i) and (v_i, e_i), `z`, `e` `(B, D)`,
+    `speed` `(B,)`: mean_{i,j} K_v(i, j) [k(z_i, z_j) + k(e_i, e_j) - 2 k(z_i, e_j)] with
+    K_v = exp(-(v_i - v_j)^2 / (2 bandwidth^2)) and the inverse multiquadratic k(a, b) =
+    C / (C + |a - b|^2), C = 2 D (Tolstikhin et al., WAE). Zero in expectation when the z
+    of every speed are N(0, I) like the e, so it penalises per-speed prior holes."""
+    c = 2.0 * z.shape[-1]
+
+    def k(a, b):
+        return c / (c + jnp.sum((a[:, None] - b[None]) ** 2, axis=-1))
+
+    kv = jnp.exp(-0.5 * ((speed[:, None] - speed[None]) / bandwidth) ** 2)
+    return jnp.mean(kv * (k(z, z) + k(e, e) - k(z, e) - k(e, z)))
+
+
 def sigma_vae_loss(
     params: Any,
     batch_stats: Any,
@@ -672,13 +721,14 @@ def sigma_vae_loss(
         mean, log_std = mdl.encode(x_n, c_n, train)
         eps = jax.random.normal(key, mean.shape, mean.dtype)
         z = mean + jnp.exp(log_std) * eps
-        return mdl.decode(z, c_n, train), mean, log_std
+        return mdl.decode(z, c_n, train), mean, log_std, z
 
     if train:
-        (u, mean, log_std), updates = nn.apply(run, module, mutable=["batch_stats"])(variables)
+        (u, mean, log_std, z), updates = nn.apply(run, module, mutable=["batch_stats"])(
+            variables)
         new_stats = updates["batch_stats"]
     else:
-        u, mean, log_std = nn.apply(run, module)(variables)
+        u, mean, log_std, z = nn.apply(run, module)(variables)
         new_stats = batch_stats
     x_hat = squash(u, norm, config, c[:, -1, 2])
     x_hat_n = _normalize_x(x_hat, norm)
@@ -689,6 +739,11 @@ def sigma_vae_loss(
     kl_dims = 0.5 * (mean**2 + jnp.exp(2.0 * log_std) - 1.0 - 2.0 * log_std)
     kl = jnp.sum(kl_dims, axis=-1)
     loss = jnp.mean(nll + config.kl_weight * kl)
+    mmd = jnp.zeros((), loss.dtype)
+    if config.prior_match_weight > 0:
+        prior = jax.random.normal(jax.random.fold_in(key, 1), z.shape, z.dtype)
+        mmd = conditional_mmd(z, prior, c[:, -1, 2], config.prior_match_bandwidth)
+        loss = loss + config.prior_match_weight * mmd
     metrics = {
         "loss": loss,
         "nll": jnp.mean(nll),
@@ -698,6 +753,7 @@ def sigma_vae_loss(
         "sigma": jnp.exp(log_sigmas[0]),
         "sigma_channels": jnp.exp(log_sigmas),
         "kl_per_dim": jnp.mean(kl_dims, axis=0),
+        "prior_mmd": mmd,
     }
     return loss, (new_stats, metrics)
 

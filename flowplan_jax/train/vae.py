@@ -69,7 +69,8 @@ class VAETrainConfig:
       seed: parameter init, reparameterisation noise and data order.
       latent_dim, conv_channels, kernel_size, hidden, smoothing_steps, init_log_std,
         steer_target, min_steer_speed, per_channel_sigma, position_weight, steer_output,
-        kl_weight, decoder, decoder_layers: the model's `models.vae.VAEConfig` fields of
+        kl_weight, decoder, decoder_layers, latent_gate, prior_match_weight,
+        prior_match_bandwidth: the model's `models.vae.VAEConfig` fields of
         these names (`vae_config` passes every field the two share, so a field added here
         reaches the model without more code); the loss fields default to the trained loss,
         not to `VAEConfig()`'s original one.
@@ -105,6 +106,9 @@ class VAETrainConfig:
     kl_weight: float = VAEConfig().kl_weight
     decoder: str = VAEConfig().decoder
     decoder_layers: int = VAEConfig().decoder_layers
+    latent_gate: bool = VAEConfig().latent_gate
+    prior_match_weight: float = VAEConfig().prior_match_weight
+    prior_match_bandwidth: float = VAEConfig().prior_match_bandwidth
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
     keep_checkpoints: int = 3
@@ -339,6 +343,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--decoder", default=VAETrainConfig.decoder, choices=("tiled", "split"),
                    help="models.vae.VAEConfig.decoder")
     p.add_argument("--decoder-layers", type=int, default=VAETrainConfig.decoder_layers)
+    p.add_argument("--latent-gate", type=int, default=int(VAETrainConfig.latent_gate),
+                   help="1: scale z per dimension by a learned gain of the context "
+                        "(models.vae.VAEConfig.latent_gate)")
+    p.add_argument("--prior-match-weight", type=float,
+                   default=VAETrainConfig.prior_match_weight,
+                   help="weight of the speed-conditional MMD of the posterior samples to "
+                        "N(0, I) (models.vae.VAEConfig.prior_match_weight)")
+    p.add_argument("--prior-match-bandwidth", type=float,
+                   default=VAETrainConfig.prior_match_bandwidth, help="m/s")
     p.add_argument("--max-files", type=int, default=None, help="use only the first N files")
     p.add_argument("--synthetic", action="store_true", help="built-in synthetic scenes")
     p.add_argument("--no-resume", action="store_true", help="start over in --out")
@@ -359,6 +372,9 @@ def main(argv: list[str] | None = None) -> int:
                              position_weight=args.position_weight,
                              steer_output=args.steer_output, kl_weight=args.kl_weight,
                              decoder=args.decoder, decoder_layers=args.decoder_layers,
+                             latent_gate=bool(args.latent_gate),
+                             prior_match_weight=args.prior_match_weight,
+                             prior_match_bandwidth=args.prior_match_bandwidth,
                              progress=not args.no_progress)
         run_dir = out if args.sweep is None else out / f"D{d}"
         t0 = time.perf_counter()
