@@ -6,7 +6,9 @@ A trained model folder `STAGE/model/` holds `provenance.json`:
      "data_hash": "..." | null, "model_hash": "..."}
 
 - `config_hash`: sha256 of the training config (`config_hash`), settings that do not change
-  the model (progress bars) left out;
+  the model (progress bars) left out, and so are options added after models were trained
+  while they hold the value that reproduces the earlier model (`ADDED_OPTIONS`): adding an
+  option to a config does not invalidate every trained model;
 - `upstream_hash`: the `model_hash` of the model this one was trained on (the sigma-VAE of a
   flow), null for a VAE;
 - `data_hash`: the dataset's hash (null when unknown);
@@ -29,6 +31,7 @@ from typing import Any, NamedTuple
 from flowplan_jax.paths import atomic_write_json
 
 __all__ = [
+    "ADDED_OPTIONS",
     "FILE",
     "PENDING_FILE",
     "Decision",
@@ -42,11 +45,25 @@ __all__ = [
 FILE = "provenance.json"
 PENDING_FILE = "provenance_pending.json"  # in the stage folder while a stage trains
 _COSMETIC = ("progress",)
+# Options added to a training config after models were trained with it, each with the value
+# that trains the earlier model; at that value the option is left out of the hash. Append
+# only (a name's value here must never change).
+ADDED_OPTIONS: dict[str, Any] = {
+    # models.vae.VAEConfig / train.vae.VAETrainConfig (issue 12)
+    "latent_gate": False,
+    "prior_match_weight": 0.0,
+    "prior_match_bandwidth": 3.0,
+}
+
+
+def _is_added_default(name: str, value: Any) -> bool:
+    return name in ADDED_OPTIONS and value == ADDED_OPTIONS[name]
 
 
 def _jsonable(x: Any) -> Any:
     if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        return {f.name: _jsonable(getattr(x, f.name)) for f in dataclasses.fields(x)}
+        return {f.name: _jsonable(getattr(x, f.name)) for f in dataclasses.fields(x)
+                if not _is_added_default(f.name, getattr(x, f.name))}
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in sorted(x.items())}
     if isinstance(x, list | tuple):
@@ -58,10 +75,11 @@ def _jsonable(x: Any) -> Any:
 
 def config_hash(config: Any) -> str:
     """sha256 (16 hex digits) of a training config (dataclass or dict), cosmetic fields
-    (`progress`) left out."""
+    (`progress`) and options at their `ADDED_OPTIONS` value (at any depth: a flow config's
+    nested cost config too) left out."""
     d = _jsonable(config)
     if isinstance(d, dict):
-        d = {k: v for k, v in d.items() if k not in _COSMETIC}
+        d = {k: v for k, v in d.items() if k not in _COSMETIC and not _is_added_default(k, v)}
     text = json.dumps(d, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

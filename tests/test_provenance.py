@@ -36,6 +36,21 @@ def test_config_hash_ignores_progress_and_sees_everything_else():
     assert a != prov.config_hash(dataclasses.replace(TINY_VAE, conv_channels=(8, 8, 16)))
 
 
+def test_options_added_later_keep_old_hashes_at_their_old_value():
+    # The fast profile's sigma-VAE config hashed to this before VAEConfig gained latent_gate /
+    # prior_match_* (outputs/fast_run's provenance.json records it): at their ADDED_OPTIONS
+    # value the new options leave the hash, and so the trained models, as they were.
+    from experiments.profiles import FAST
+
+    assert prov.config_hash(FAST.vae) == "c7fdc8083031275e"
+    for name, value in prov.ADDED_OPTIONS.items():
+        assert getattr(FAST.vae, name) == value
+    # any other value is a different config
+    assert prov.config_hash(dataclasses.replace(FAST.vae, latent_gate=True)) != "c7fdc8083031275e"
+    assert prov.config_hash(
+        dataclasses.replace(FAST.vae, prior_match_weight=100.0)) != "c7fdc8083031275e"
+
+
 def test_model_hash_and_decision(tmp_path):
     folder = tmp_path / "model"
     folder.mkdir()
