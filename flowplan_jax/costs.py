@@ -15,7 +15,7 @@ view of a scene: it never reads the expert's or the actors' logged future):
   the step from the current (measured) acceleration to the first control;
 - twist          `C_t = sum_{t=0..T-1} ((kappa_{t+1} - kappa_t) / dt)^2` ((1/(m s))^2);
 
-and three driving options (issue 13; gain 0, hence absent, in the paper's `CostConfig()`):
+and four driving options (issue 13; gain 0, hence absent, in the paper's `CostConfig()`):
 
 - speed    `C_s = sum_{t=1..T} w_over relu(v_t - v_des)^2 + w_under relu(v_des - v_t)^2`,
   `v_des = min(speed limit of the map, or default_speed_limit where it gives none,
@@ -24,10 +24,14 @@ and three driving options (issue 13; gain 0, hence absent, in the paper's `CostC
   (m^2), the time-headway violation behind predicted leaders in the candidate's lane
   (see `CostConfig`);
 - bounds   `C_b = sum_{t=1..T}` squared RELATIVE violations of the acceleration bounds,
-  the curvature bound and the lateral-acceleration limit (dimensionless).
+  the curvature bound and the lateral-acceleration limit (dimensionless);
+- road     `C_r = sum_{t=1..T} relu(min_l d_{l,t} - h)^2 + relu(min_l (-d_{l,t}) - h)^2`
+  (m^2), d signed (+ left) over the same lane options as `C_c`, `h = road_half_width`: the
+  distance beyond h outside the outermost lane option (left of the leftmost, right of the
+  rightmost), 0 anywhere between two options, so a lane change never pays it.
 
 `Final cost = w_progress C_d + w_centerline C_c + w_obstacle C_o + w_jerk C_j + w_twist C_t
-+ C_s + w_headway C_h + w_bounds C_b`.
++ C_s + w_headway C_h + w_bounds C_b + w_road C_r`.
 
 **Lane options (issue 11).** The observation carries up to three reference lines: the
 current lane (the route) and the adjacent same-direction lanes (left, right; masked when
@@ -50,7 +54,7 @@ path for N candidates of one scene (one projection call for all N (T+1) points a
 options, one fused pass over all ego-circle / actor-circle pairs) and equals
 `jax.vmap(planner_cost)` to float tolerance. `best_of` picks the cheapest candidate and
 vmaps over scenes. `PAPER_COST = CostConfig()` (the paper's terms) and `DRIVING_COST` (the
-closed-loop preset with speed, headway and bounds) are exported presets.
+closed-loop preset with speed, headway, bounds and road) are exported presets.
 """
 
 from __future__ import annotations
@@ -66,15 +70,17 @@ from flowplan_jax.geometry import box_circles, compute_once, project_to_lanes
 from flowplan_jax.types import DT, Observation, Trajectory
 
 # The weighted breakdown (keys of `planner_cost`'s dict) and the raw (unweighted) terms.
-TERMS = ("progress", "centerline", "obstacle", "jerk", "twist", "speed", "headway", "bounds")
+TERMS = (
+    "progress", "centerline", "obstacle", "jerk", "twist", "speed", "headway", "bounds", "road",
+)
 RAW_TERMS = (
     "progress", "centerline", "obstacle", "jerk", "twist", "speed_over", "speed_under",
-    "headway", "bounds",
+    "headway", "bounds", "road",
 )
 _BIKE = BicycleConfig()
 _GAINS = (
     "w_progress", "w_centerline", "w_obstacle", "w_jerk", "w_twist", "w_speed_over",
-    "w_speed_under", "w_headway", "w_bounds",
+    "w_speed_under", "w_headway", "w_bounds", "w_road",
 )
 
 
@@ -146,6 +152,22 @@ class CostConfig:
       so bicycle rollouts never pay them; candidates that were not rolled out (Frenet
       polynomials) do.
 
+    - road: `relu(d_out - road_half_width)^2` per step (m^2), `d_out` the signed offset
+      beyond the outermost lane option (module docstring): a drivable-area bound, where
+      `C_c` alone is a soft lane-keeping cost that the under-speed and headway terms
+      outbid in slow traffic. Issue 13 (NGSIM val split, reactive replay, 88 episodes):
+      without it FlowPlan left the route in 16/88 episodes (sigma-VAE 7/88), each time
+      by sidestepping a slow leader onto the laneless side of the outermost lane
+      (`C_c` ~ 40-80 for the plan against ~150 of under-speed and 100-1000 of headway for
+      braking behind it) or drifting a second lane over. `road_half_width = 1` m: the
+      logged ego's largest offset beyond its outermost option is <= 1.04 m in every val
+      episode and <= 1.19 m in 95 % of 395 train episodes (the rest: Lankershim drivers
+      entering turn pockets that are not lane options, off route by the metric too).
+      `w_road = 10` per m^2 and step (1.3 m beyond h, the metric's 2.3 m off-route line,
+      costs 17 per step, 340 over the horizon): on val FlowPlan off-route 0.182 -> 0.011
+      / 0.000 / 0.000 for w_road 2 / 10 / 50 (sigma-VAE 0.080 -> 0.000 / 0.000), the
+      middle of the plateau; mean speed 12.0 -> 11.4 m/s (logged ego 10.9).
+
     `DRIVING_COST` closed-loop options (chosen in highway-env on seeds 100-104, never the
     reported seeds; `experiments.closed_loop`): `headway_closing_decel = 6` m/s^2,
     `headway_adjacent_weight = 0.02`, `w_speed_under = 0.02`. With the constant time
@@ -186,7 +208,8 @@ class CostConfig:
 
     Attributes:
       w_progress, w_centerline, w_obstacle, w_jerk, w_twist: the paper's gains (>= 0).
-      w_speed_over, w_speed_under, w_headway, w_bounds: driving gains (>= 0; 0 = off).
+      w_speed_over, w_speed_under, w_headway, w_bounds, w_road: driving gains (>= 0;
+        0 = off).
       obstacle_radius: r (m), the distance below which an actor is penalised.
       num_circles: covering circles per box (ego and actors) for the distance.
       desired_speed, default_speed_limit: m/s (see speed above).
@@ -194,6 +217,7 @@ class CostConfig:
         headway_closing_decel (m/s^2, 0 = off), headway_adjacent_weight (0 = off),
         headway_adjacent_reach (m): headway.
       min_accel, max_accel (m/s^2), max_curvature (1/m), max_lateral_accel (m/s^2): bounds.
+      road_half_width: h (m), the offset beyond the outermost lane option that is free.
       dt: the step (s) of the trajectories.
     """
 
@@ -206,6 +230,7 @@ class CostConfig:
     w_speed_under: float = 0.0
     w_headway: float = 0.0
     w_bounds: float = 0.0
+    w_road: float = 0.0
     obstacle_radius: float = 3.0
     num_circles: int = 3
     desired_speed: float = 30.0
@@ -221,6 +246,7 @@ class CostConfig:
     max_accel: float = _BIKE.max_accel
     max_curvature: float = math.tan(_BIKE.max_steer) / _BIKE.wheelbase
     max_lateral_accel: float = 4.0
+    road_half_width: float = 1.0
     dt: float = DT
 
     def __post_init__(self) -> None:
@@ -230,6 +256,7 @@ class CostConfig:
         positive = (
             "obstacle_radius", "dt", "desired_speed", "default_speed_limit", "headway_half_lane",
             "headway_softness", "max_accel", "max_curvature", "max_lateral_accel",
+            "road_half_width",
         )
         for name in positive:
             if not getattr(self, name) > 0.0:
@@ -251,7 +278,7 @@ class CostConfig:
 PAPER_COST = CostConfig()
 DEFAULT_COST_CONFIG = PAPER_COST
 
-# The closed-loop preset (issue 13): the paper's terms plus speed, headway and bounds.
+# The closed-loop preset (issue 13): the paper's terms plus speed, headway, bounds and road.
 # Gains chosen and calibrated on NGSIM train/val snippets as described in `CostConfig`.
 DRIVING_COST = CostConfig(
     w_speed_over=0.5,
@@ -263,6 +290,8 @@ DRIVING_COST = CostConfig(
     headway_closing_decel=6.0,
     headway_adjacent_weight=0.02,
     max_lateral_accel=4.0,
+    w_road=10.0,
+    road_half_width=1.0,
 )
 
 
@@ -358,22 +387,34 @@ def _smoothness_terms(traj: Trajectory, dt: float) -> tuple[jnp.ndarray, jnp.nda
     return jnp.sum(jerk * jerk, axis=-1), jnp.sum(twist * twist, axis=-1)
 
 
-def _lane_terms(xy: jnp.ndarray, scene: Observation) -> tuple[jnp.ndarray, jnp.ndarray]:
+def _lane_terms(
+    xy: jnp.ndarray, scene: Observation, road_half_width: float | None = None
+) -> tuple[jnp.ndarray, ...]:
     """Arc length on the current lane and squared offset to the nearest lane option.
 
     Args:
       xy: `(..., 2)` points (m).
+      road_half_width: when given, also the road term's squared excess (below).
 
     Returns:
       s `(...)` (m) on `centerline` (ends extended) and `min_l d_l^2` `(...)` (m^2) over
-      the current lane and the valid side lanes onto whose valid extent the point projects.
+      the current lane and the valid side lanes onto whose valid extent the point projects;
+      with `road_half_width` h a third value `(...)` (m^2), `relu(min_l d_l - h)^2 +
+      relu(min_l (-d_l) - h)^2` over the same options (d signed, + left): the squared
+      distance beyond h outside the outermost lane option (0 between two options).
     """
     s, d, length, valid = project_to_lanes(xy, scene.lanes, scene.lanes_mask)  # (L, ...)
     shape = (s.shape[0],) + (1,) * (s.ndim - 1)
     length, valid = length.reshape(shape), valid.reshape(shape)
     current = (jnp.arange(s.shape[0]) == 0).reshape(shape)
     option = current | (valid & (s >= 0.0) & (s <= length))
-    return s[0], jnp.min(jnp.where(option, d * d, jnp.inf), axis=0)
+    d2 = jnp.min(jnp.where(option, d * d, jnp.inf), axis=0)
+    if road_half_width is None:
+        return s[0], d2
+    # The current lane is always an option, so both minima are finite.
+    left = jnp.min(jnp.where(option, d, jnp.inf), axis=0) - road_half_width
+    right = jnp.min(jnp.where(option, -d, jnp.inf), axis=0) - road_half_width
+    return s[0], d2, jax.nn.relu(left) ** 2 + jax.nn.relu(right) ** 2
 
 
 def desired_speed(scene: Observation, config: CostConfig) -> jnp.ndarray:
@@ -456,12 +497,18 @@ def _driving_terms(
     return {"speed_over": over, "speed_under": under, "bounds": _bounds_term(traj, config)}
 
 
+def _road_half(config: CostConfig) -> float | None:
+    """`road_half_width` where the road term is on (`w_road > 0`), else None (not computed)."""
+    return config.road_half_width if config.w_road > 0.0 else None
+
+
 def _weighted(raw: dict[str, jnp.ndarray], config: CostConfig):
     g = config.gains()
     terms = {k: g[k] * raw[k] for k in ("progress", "centerline", "obstacle", "jerk", "twist")}
     terms["speed"] = g["speed_over"] * raw["speed_over"] + g["speed_under"] * raw["speed_under"]
     terms["headway"] = g["headway"] * raw["headway"]
     terms["bounds"] = g["bounds"] * raw["bounds"]
+    terms["road"] = g["road"] * raw["road"]
     total = terms["progress"]
     for k in TERMS[1:]:
         total = total + terms[k]
@@ -482,11 +529,13 @@ def cost_terms_raw(
     Returns:
       dict of scalars, keys `RAW_TERMS`: "progress" = C_d = -(s_T - s_0) (m),
       "centerline" = C_c (m^2), "obstacle" = C_o (m^2), "jerk" = C_j, "twist" = C_t,
-      "speed_over", "speed_under" ((m/s)^2), "headway" (m^2), "bounds" (unitless).
+      "speed_over", "speed_under" ((m/s)^2), "headway" (m^2), "bounds" (unitless),
+      "road" = C_r (m^2; only computed when `w_road > 0`, 0 otherwise).
     """
     _check(traj, scene, batched=False)
-    s, d2 = _lane_terms(traj.xy, scene)  # (T+1,)
+    s, d2, *road = _lane_terms(traj.xy, scene, _road_half(config))  # (T+1,)
     centerline = jnp.sum(d2[1:])
+    road = jnp.sum(road[0][1:]) if road else jnp.zeros((), jnp.float32)
 
     pred = scene.predictions  # (A, K, T, 3)
     dist = footprint_distance(
@@ -528,6 +577,7 @@ def cost_terms_raw(
         "jerk": jerk,
         "twist": twist,
         "headway": headway,
+        "road": road,
         **_driving_terms(traj, scene, config),
     }
 
@@ -542,8 +592,8 @@ def planner_cost(
 
     Returns:
       total (scalar) and dict of weighted scalars keyed `TERMS` ("progress",
-      "centerline", "obstacle", "jerk", "twist", "speed", "headway", "bounds") that sum
-      to the total (a driving term is 0 where its gain is 0).
+      "centerline", "obstacle", "jerk", "twist", "speed", "headway", "bounds", "road") that
+      sum to the total (a driving term is 0 where its gain is 0).
     """
     return _weighted(cost_terms_raw(traj, scene, config), config)
 
@@ -618,8 +668,9 @@ def batched_cost_terms_raw(
     the C x C pairs; the probability-weighted sum is a mat-vec.
     """
     _check(trajs, scene, batched=True)
-    s, d2 = _lane_terms(trajs.xy, scene)  # (N, T+1)
+    s, d2, *road = _lane_terms(trajs.xy, scene, _road_half(config))  # (N, T+1)
     centerline = jnp.sum(d2[:, 1:], axis=-1)
+    road = jnp.sum(road[0][:, 1:], axis=-1) if road else jnp.zeros(s.shape[:1], jnp.float32)
 
     c = config.num_circles
     pred = scene.predictions  # (A, K, T, 3)
@@ -688,6 +739,7 @@ def batched_cost_terms_raw(
         "jerk": jerk,
         "twist": twist,
         "headway": headway,
+        "road": road,
         **_driving_terms(trajs, scene, config),
     }
 

@@ -365,3 +365,133 @@ def test_driving_gradients_finite_and_match_finite_differences():
     batch = jax.tree_util.tree_map(lambda a: jnp.stack([a, a + 0.05]), traj)
     _directional_check(lambda t: jnp.sum(costs.batched_planner_cost(t, scene, cfg)[0]), batch,
                        seed=3, eps=1e-2)
+
+
+# ---------------------------------------------------------------------- road term
+
+ROAD = costs.CostConfig(w_road=1.0, road_half_width=1.0)
+
+
+def test_road_term_hand_case_outside_the_outermost_lane_only():
+    # Left lane at y = +3.6 (no right lane). Driving at y = -2 (right of the current lane,
+    # nothing there): 1 m beyond h = 1 m each step. At y = +5 (left of the left lane):
+    # 0.4 m beyond. At y = +1.8 (between the two options) and y = +4.6: free.
+    scene = _with_lanes(make_scene(0)).observation
+    for y, excess in ((-2.0, 1.0), (5.0, 0.4), (1.8, 0.0), (4.6, 0.0), (0.0, 0.0)):
+        raw = raw_one(_traj(x=10.0 * TIME, y=y, speed=10.0), scene, ROAD)
+        np.testing.assert_allclose(raw["road"], T * excess**2, rtol=1e-4, atol=1e-6,
+                                   err_msg=f"y={y}")
+    # Without side lanes the current lane bounds both sides.
+    raw = raw_one(_traj(x=10.0 * TIME, y=2.5, speed=10.0), make_scene(0).observation, ROAD)
+    np.testing.assert_allclose(raw["road"], T * 1.5**2, rtol=1e-4)
+    # Gain 0 (the paper's cost): not computed, 0; the weighted term is w_road * raw.
+    off = _traj(x=10.0 * TIME, y=2.5, speed=10.0)
+    assert float(raw_one(off, make_scene(0).observation, PAPER)["road"]) == 0.0
+    _, terms = costs.planner_cost(off, make_scene(0).observation,
+                                  dataclasses.replace(ROAD, w_road=3.0))
+    np.testing.assert_allclose(terms["road"], 3.0 * T * 1.5**2, rtol=1e-4)
+    assert "road" in costs.TERMS and DRIVE.w_road > 0.0
+
+
+def test_road_term_beyond_the_end_of_a_side_lane():
+    # A left lane that ends at x = 20: driving along it at y = 3.6, the steps past its
+    # end are 2.6 m beyond the current lane's h = 1 m.
+    scene = _with_lanes(make_scene(0), left_x=(-10.0, 20.0)).observation
+    traj = _traj(x=10.0 + 15.0 * TIME, y=LANE, speed=15.0)
+    _, _, road = costs._lane_terms(traj.xy, scene, 1.0)
+    x = np.asarray(traj.x)
+    np.testing.assert_allclose(np.asarray(road)[x <= 19.9], 0.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(road)[x >= 20.1], (LANE - 1.0) ** 2, rtol=1e-4)
+
+
+def test_road_term_keeps_the_planner_off_the_shoulder_past_a_slow_leader():
+    # A slow leader 12 m ahead in the only lane (nothing left of it). Under the driving
+    # cost without the road term, sidestepping it 3.5 m onto the laneless shoulder at
+    # 10 m/s beats braking behind it (the issue-13 failure); with the road term braking wins.
+    scene = _leader_scene(x0=12.0, v=2.0)
+    u = np.clip(TIME / 1.2, 0.0, 1.0)
+    y = 3.5 * u * u * (3 - 2 * u)
+    swerve = _traj(x=10.0 * TIME, y=y, heading=np.arctan2(np.gradient(y), 1.0), speed=10.0)
+    brake = np.stack([np.full(T, -6.0), np.zeros(T)], -1).astype(np.float32)
+    stop = rollout_bicycle(jnp.array([0.0, 0.0, 0.0, 10.0, 0.0, 0.0]), jnp.asarray(brake))
+    without = dataclasses.replace(DRIVE, w_road=0.0)
+    cost = lambda t, c: float(costs.planner_cost(t, scene, c)[0])  # noqa: E731
+    assert cost(swerve, without) < cost(stop, without)
+    assert cost(stop, DRIVE) < cost(swerve, DRIVE)
+    np.testing.assert_allclose(cost(stop, DRIVE), cost(stop, without), rtol=1e-6)
+
+
+def _numpy_road(xy, lanes, masks, h):
+    """float64 loop: signed offset to every segment's closest point (end segments of the
+    lines extended), side lanes counted where 0 <= s <= length; the squared excess beyond
+    h left of the leftmost / right of the rightmost option."""
+    xy = np.asarray(xy, np.float64)
+    out = np.zeros(xy.shape[:-1])
+    for idx in np.ndindex(xy.shape[:-1]):
+        p = xy[idx]
+        ds = []
+        for lane in range(lanes.shape[0]):
+            pts = np.asarray(lanes[lane], np.float64)[np.asarray(masks[lane])]
+            if len(pts) < 2:
+                continue
+            seg = np.diff(pts, axis=0)
+            cum = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
+            q_best, s_best, d_best = np.inf, 0.0, 0.0
+            for j in range(len(seg)):
+                w = p - pts[j]
+                t = w @ seg[j] / (seg[j] @ seg[j])
+                t = min(max(t, -np.inf if j == 0 else 0.0), np.inf if j == len(seg) - 1 else 1.0)
+                r = w - t * seg[j]
+                if r @ r < q_best:
+                    e = seg[j] / np.hypot(*seg[j])
+                    q_best, s_best = r @ r, cum[j] + t * np.hypot(*seg[j])
+                    d_best = e[0] * w[1] - e[1] * w[0]
+            if lane == 0 or 0.0 <= s_best <= cum[-1]:
+                ds.append(d_best)
+        ds = np.array(ds)
+        out[idx] = max(ds.min() - h, 0.0) ** 2 + max((-ds).min() - h, 0.0) ** 2
+    return out
+
+
+def test_road_term_batched_equals_reference_and_float64_loop():
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        scene = _random_lane_scene(rng)
+        obs = jax.tree_util.tree_map(jnp.asarray, scene.observation)
+        trajs = _random_trajs(rng, 24, scene)
+        batched = raw_many(trajs, obs, ROAD)
+        ref = vmap_raw(trajs, obs, ROAD)
+        np.testing.assert_allclose(batched["road"], ref["road"], rtol=1e-5, atol=1e-4)
+        want = _numpy_road(np.asarray(trajs.xy), np.asarray(obs.lanes),
+                           np.asarray(obs.lanes_mask), 1.0)[:, 1:].sum(-1)
+        assert np.max(want) > 1.0 and np.min(want) == 0.0  # both regimes exercised
+        np.testing.assert_allclose(batched["road"], want, rtol=2e-4, atol=2e-3)
+
+
+def test_road_gradient_matches_finite_differences():
+    # Drifting out past the right edge of the only lane (y from -0.5 to -3.5).
+    scene = make_scene(0).observation
+    traj = _traj(x=10.0 * TIME, y=-0.5 - 1.5 * TIME, heading=-0.15, speed=10.0,
+                 acceleration=0.3 * np.sin(5 * TIME), curvature=0.005 * np.cos(3 * TIME))
+    assert float(raw_one(traj, scene, ROAD)["road"]) > 1.0
+    # The road term alone (other gains 0): a full driving cost of several hundred would
+    # drown a 1e-2 central difference in float32 rounding.
+    cfg = costs.CostConfig(w_progress=0.0, w_centerline=0.0, w_obstacle=0.0, w_jerk=0.0,
+                           w_twist=0.0, w_road=10.0)
+    fn = jax.jit(lambda t: costs.planner_cost(t, scene, cfg)[0])
+    grad = jax.jit(jax.grad(jax.jit(lambda t: costs.planner_cost(t, scene, DRIVE)[0])))(traj)
+    road = jax.jit(lambda t: costs.cost_terms_raw(t, scene, ROAD)["road"])
+    g_road = jax.jit(jax.grad(road))(traj)
+    eps = 1e-2
+    v = np.random.default_rng(4).normal(size=T + 1).astype(np.float32)
+    num = (float(road(traj.replace(y=traj.y + eps * v)))
+           - float(road(traj.replace(y=traj.y - eps * v)))) / (2 * eps)
+    np.testing.assert_allclose(float(jnp.sum(g_road.y * v)), num, rtol=1e-2)
+    g = np.asarray(g_road.y)  # descent (-g) pushes back towards the lane (+y)
+    assert np.all(g <= 0.0) and np.all(g[-10:] < 0.0)
+    for f in ("x", "y", "heading", "speed", "acceleration", "curvature"):
+        assert np.all(np.isfinite(np.asarray(getattr(grad, f)))), f  # the driving cost's
+    _directional_check(fn, traj, seed=5, eps=1e-2)
+    batch = jax.tree_util.tree_map(lambda a: jnp.stack([a, a - 0.2]), traj)
+    _directional_check(lambda t: jnp.sum(costs.batched_planner_cost(t, scene, cfg)[0]), batch,
+                       seed=6, eps=1e-2)
