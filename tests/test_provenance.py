@@ -43,8 +43,14 @@ def test_options_added_later_keep_old_hashes_at_their_old_value():
     from experiments.profiles import FAST
 
     assert prov.config_hash(FAST.vae) == "c7fdc8083031275e"
-    for name, value in prov.ADDED_OPTIONS.items():
-        assert getattr(FAST.vae, name) == value
+    for name in ("latent_gate", "prior_match_weight", "prior_match_bandwidth"):
+        assert getattr(FAST.vae, name) == prov.ADDED_OPTIONS[name]
+    # nested: the flows' cost config gained the road term (w_road = 0 in the paper's cost)
+    assert prov.config_hash(FAST.naf) == "6dc25c9c5107ab90"
+    assert FAST.naf.cost.w_road == prov.ADDED_OPTIONS["w_road"]
+    assert prov.config_hash(
+        dataclasses.replace(FAST.naf, cost=dataclasses.replace(FAST.naf.cost, w_road=1.0))
+    ) != "6dc25c9c5107ab90"
     # any other value is a different config
     assert prov.config_hash(dataclasses.replace(FAST.vae, latent_gate=True)) != "c7fdc8083031275e"
     assert prov.config_hash(
