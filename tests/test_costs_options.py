@@ -133,23 +133,26 @@ def _random_trajs(rng, n, scene):
                       curvature=f(z))
 
 
-def _numpy_lane_terms(xy, lanes, masks):
+def _numpy_lane_terms(xy, lanes, masks, h=None):
     """float64 loop: closest point over every segment (end segments of the current lane
     and of every lane extended, as `project_to_centerline`); side lanes count where
-    0 <= s <= length. Returns s on lane 0 and min d^2."""
+    0 <= s <= length. Returns s on lane 0 and min d^2; with `h` also the road term: the
+    squared excess beyond h of the signed offset left of the leftmost / right of the
+    rightmost option."""
     xy = np.asarray(xy, np.float64)
     out_s = np.zeros(xy.shape[:-1])
     out_d2 = np.zeros(xy.shape[:-1])
+    out_road = np.zeros(xy.shape[:-1])
     for idx in np.ndindex(xy.shape[:-1]):
         p = xy[idx]
-        best = np.inf
+        best, ds = np.inf, []
         for lane in range(lanes.shape[0]):
             pts = np.asarray(lanes[lane], np.float64)[np.asarray(masks[lane])]
             if len(pts) < 2:
                 continue
             seg = np.diff(pts, axis=0)
             cum = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
-            q_best, s_best = np.inf, 0.0
+            q_best, s_best, d_best = np.inf, 0.0, 0.0
             for j in range(len(seg)):
                 w = p - pts[j]
                 t = w @ seg[j] / (seg[j] @ seg[j])
@@ -159,13 +162,19 @@ def _numpy_lane_terms(xy, lanes, masks):
                 r = w - t * seg[j]
                 q = r @ r
                 if q < q_best:
+                    e = seg[j] / np.hypot(*seg[j])
                     q_best, s_best = q, cum[j] + t * np.hypot(*seg[j])
+                    d_best = e[0] * w[1] - e[1] * w[0]
             if lane == 0:
                 out_s[idx] = s_best
             if lane == 0 or 0.0 <= s_best <= cum[-1]:
                 best = min(best, q_best)
+                ds.append(d_best)
         out_d2[idx] = best
-    return out_s, out_d2
+        if h is not None:
+            ds = np.array(ds)
+            out_road[idx] = max(ds.min() - h, 0.0) ** 2 + max((-ds).min() - h, 0.0) ** 2
+    return (out_s, out_d2) if h is None else (out_s, out_d2, out_road)
 
 
 def test_lane_terms_batched_equal_reference_and_numpy_loop():
@@ -421,38 +430,6 @@ def test_road_term_keeps_the_planner_off_the_shoulder_past_a_slow_leader():
     np.testing.assert_allclose(cost(stop, DRIVE), cost(stop, without), rtol=1e-6)
 
 
-def _numpy_road(xy, lanes, masks, h):
-    """float64 loop: signed offset to every segment's closest point (end segments of the
-    lines extended), side lanes counted where 0 <= s <= length; the squared excess beyond
-    h left of the leftmost / right of the rightmost option."""
-    xy = np.asarray(xy, np.float64)
-    out = np.zeros(xy.shape[:-1])
-    for idx in np.ndindex(xy.shape[:-1]):
-        p = xy[idx]
-        ds = []
-        for lane in range(lanes.shape[0]):
-            pts = np.asarray(lanes[lane], np.float64)[np.asarray(masks[lane])]
-            if len(pts) < 2:
-                continue
-            seg = np.diff(pts, axis=0)
-            cum = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
-            q_best, s_best, d_best = np.inf, 0.0, 0.0
-            for j in range(len(seg)):
-                w = p - pts[j]
-                t = w @ seg[j] / (seg[j] @ seg[j])
-                t = min(max(t, -np.inf if j == 0 else 0.0), np.inf if j == len(seg) - 1 else 1.0)
-                r = w - t * seg[j]
-                if r @ r < q_best:
-                    e = seg[j] / np.hypot(*seg[j])
-                    q_best, s_best = r @ r, cum[j] + t * np.hypot(*seg[j])
-                    d_best = e[0] * w[1] - e[1] * w[0]
-            if lane == 0 or 0.0 <= s_best <= cum[-1]:
-                ds.append(d_best)
-        ds = np.array(ds)
-        out[idx] = max(ds.min() - h, 0.0) ** 2 + max((-ds).min() - h, 0.0) ** 2
-    return out
-
-
 def test_road_term_batched_equals_reference_and_float64_loop():
     rng = np.random.default_rng(11)
     for _ in range(3):
@@ -462,8 +439,8 @@ def test_road_term_batched_equals_reference_and_float64_loop():
         batched = raw_many(trajs, obs, ROAD)
         ref = vmap_raw(trajs, obs, ROAD)
         np.testing.assert_allclose(batched["road"], ref["road"], rtol=1e-5, atol=1e-4)
-        want = _numpy_road(np.asarray(trajs.xy), np.asarray(obs.lanes),
-                           np.asarray(obs.lanes_mask), 1.0)[:, 1:].sum(-1)
+        want = _numpy_lane_terms(np.asarray(trajs.xy), np.asarray(obs.lanes),
+                                 np.asarray(obs.lanes_mask), 1.0)[2][:, 1:].sum(-1)
         assert np.max(want) > 1.0 and np.min(want) == 0.0  # both regimes exercised
         np.testing.assert_allclose(batched["road"], want, rtol=2e-4, atol=2e-3)
 
