@@ -103,7 +103,7 @@ QUICK = Profile(
     cem_samples=32,
     cem_elites=4,
     cem_cost_iterations=(1, 2),
-    latent_sweep=(5,),  # one point (the trained models): a second VAE + flow cost ~40 s
+    latent_sweep=(5,),  # one point (the trained models): D = 3 as well cost 48 s of 5.5 min
     sweep_vae_epochs=2,
     sweep_flow_epochs=1,
     diag_samples=64,
