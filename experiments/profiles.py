@@ -137,11 +137,12 @@ PAPER = Profile(
 # sigma-VAE's "split" decoder (its convolutions run once per scene, not once per sample)
 # and 64-unit flow conditioners (the paper's are 256). Flows train until their validation
 # objective plateaus (at most 10 epochs) instead of a fixed 2. FlowPlan's deep sigmoidal
-# layers have K = 4 sigmoids instead of 8: on 128 val scenes (no fallbacks) best-of-N cost
-# K = 8 / K = 4 was -5.02 / -4.93 at N = 16, -6.32 / -6.21 at N = 64, -7.42 / -7.37 at
-# N = 1024 (intervals ~11 wide), and plan() at N = 1024 took 0.79x the time (interleaved
-# in one run; the DSF layers are most of the sampling pass). The latent sweep is the paper
-# profile's business; here it only re-reports D = 5.
+# layers have K = 4 sigmoids instead of 8: in one `benchmarks.latency --curve
+# k8=RUN_K8,k4=RUN_K4 --curve-ns 16,64,1024 --curve-scenes 128` run on val (no fallbacks)
+# best-of-N cost K = 8 / K = 4 was -5.02 / -4.93 at N = 16, -6.32 / -6.21 at N = 64,
+# -7.42 / -7.37 at N = 1024 (intervals ~11 wide), and plan() at N = 1024 took 19.5 / 11.5
+# ms (machine under load; the DSF layers are most of the sampling pass). The latent sweep
+# is the paper profile's business; here it only re-reports D = 5.
 FAST = dataclasses.replace(
     PAPER,
     name="fast",
