@@ -340,3 +340,33 @@ def test_cli_passes_architecture_flags_to_the_config(monkeypatch, tmp_path):
     cfg = seen["cfg"]
     assert (cfg.hidden, cfg.num_layers, cfg.num_components) == (24, 3, 5)
     assert cfg.flow_config(dim=4).num_components == 5
+
+
+@pytest.mark.parametrize("flag, want", [(None, "paper"), ("paper", "paper"),
+                                        ("driving", "driving")])
+def test_cli_cost_flag_reaches_the_config(monkeypatch, tmp_path, flag, want):
+    """`--cost {paper,driving}` selects the planner cost the flow is trained for
+    (default the paper's, so the default config and its hash are unchanged)."""
+    from flowplan_jax import costs
+    from flowplan_jax import provenance as prov
+
+    seen = {}
+
+    def fake_train(dataset, cfg, out, vae=None, resume=True):
+        seen["cfg"] = cfg
+        Path(out, "model").mkdir(parents=True)
+        Path(out, "model", "flow_config.json").write_text("{}")
+        return None, {"train_time_s": [0.0]}
+
+    monkeypatch.setattr(TF, "train_flow", fake_train)
+    argv = ["--synthetic", "8", "--out", str(tmp_path / "run"), "--no-progress"]
+    rc = TF.main(argv + ([] if flag is None else ["--cost", flag]))
+    assert rc == 0
+    cfg = seen["cfg"]
+    assert cfg.cost == {"paper": costs.PAPER_COST, "driving": costs.DRIVING_COST}[want]
+    default = TF.FlowTrainConfig(variant="flowplan", progress=False)
+    same_hash = prov.config_hash(cfg) == prov.config_hash(default)
+    assert same_hash == (want == "paper")
+    # The CLI records the config it trained with (no VAE given: no upstream hash).
+    rec = prov.read(tmp_path / "run" / "model")
+    assert rec["config_hash"] == prov.config_hash(cfg) and rec["upstream_hash"] is None

@@ -67,6 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flowplan_jax import provenance as prov
 from flowplan_jax.candidates import (
     TEMPERATURE_MODES,
     VARIANTS,
@@ -76,7 +77,7 @@ from flowplan_jax.candidates import (
     scene_costs,
 )
 from flowplan_jax.checkpoints import load_flow_checkpoint, load_vae_checkpoint
-from flowplan_jax.costs import CostConfig, batched_planner_cost
+from flowplan_jax.costs import DRIVING_COST, PAPER_COST, CostConfig, batched_planner_cost
 from flowplan_jax.data.dataset import load_cli_dataset
 from flowplan_jax.diagnostics import (
     effective_sample_size,
@@ -132,6 +133,8 @@ __all__ = [
 
 TRAINABLE = FLOW_VARIANTS
 BEST_OF_NS = (1, 4, 16, 64, 256)
+# `--cost NAME`: the planner cost the reverse-KL variants are trained for (default the paper's).
+COSTS = {"paper": PAPER_COST, "driving": DRIVING_COST}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -557,6 +560,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-layers", type=int, default=FlowTrainConfig.num_layers)
     p.add_argument("--num-components", type=int, default=FlowTrainConfig.num_components,
                    help="sigmoids K per deep sigmoidal flow layer")
+    p.add_argument("--cost", default="paper", choices=tuple(COSTS),
+                   help="planner cost the flow is trained for: the paper's (costs.PAPER_COST) "
+                        "or the closed-loop driving cost (costs.DRIVING_COST); use the one the "
+                        "planner that samples from the flow will plan with")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-files", type=int, default=None)
     p.add_argument("--synthetic", type=int, default=0, help="N synthetic train scenes instead")
@@ -584,11 +591,17 @@ def main(argv: list[str] | None = None) -> int:
                           eval_scenes=args.train_eval_scenes, learning_rate=args.lr,
                           hidden=args.hidden,
                           num_layers=args.num_layers, num_components=args.num_components,
-                          seed=args.seed,
+                          seed=args.seed, cost=COSTS[args.cost],
                           progress=not args.no_progress)
     t0 = time.perf_counter()
     _, history = train_flow(dataset, cfg, args.out, vae=vae, resume=not args.no_resume)
     wall = time.perf_counter() - t0
+    # The same record `experiments.run` writes: config hash, the VAE's model hash upstream.
+    vae_model = None if args.vae_checkpoint is None else _vae_model_dir(args.vae_checkpoint)
+    if Path(args.out, "model").is_dir():
+        prov.write(Path(args.out, "model"), args.variant, prov.config_hash(cfg),
+                   None if vae_model is None else prov.model_hash(vae_model),
+                   getattr(dataset, "data_hash", None))
     summary = {"variant": args.variant, "wall_time_s": round(wall, 1),
                "train_time_s_total": float(np.sum(history.get("train_time_s", [0.0]))),
                "num_train": int(np.shape(_scenes_of(dataset.train, "train").actor_mask)[0]),
@@ -596,6 +609,12 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out, "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary))
     return 0
+
+
+def _vae_model_dir(path: str | Path) -> Path:
+    """The model folder of a VAE run or model folder (as `load_vae_checkpoint` reads it)."""
+    path = Path(path)
+    return path / "model" if (path / "model" / "vae_config.json").is_file() else path
 
 
 def _main_eval(args: argparse.Namespace, dataset: Any, vae: Any) -> int:
