@@ -31,6 +31,12 @@ driving cost's desired speed; `sim.highway_env`): `highway_env.json` and a secon
 `report.md`. `--planners` also picks the highway rows (`IDM` names the baseline).
 `--no-replay` skips the NGSIM part.
 
+`--flowplan-checkpoint DIR` (a flow training run folder `DIR/model` or a model folder, e.g.
+one trained with `python -m flowplan_jax.train.flow --cost driving`) replaces the FlowPlan
+flow of `--checkpoint` (whose sigma-VAE is kept): the flow must have been trained on that
+VAE, so a provenance record (`provenance.json`) naming another upstream VAE is refused; a
+flow without a record is used with a warning (`load_params`).
+
 A scene file that cannot be read is skipped with one warning line and listed under
 "skipped" in `closed_loop.json`; `--strict` refuses instead. User errors print one
 `error:` line and exit 2 (`--debug` shows the traceback).
@@ -188,6 +194,43 @@ def cost_config(name: str) -> costs.CostConfig:
     return driving
 
 
+def load_params(checkpoint: Path | None, example, flowplan_checkpoint: Path | None = None):
+    """The planner weights of `checkpoint` (`checkpoints.load_planner_params`, every model
+    present), the FlowPlan flow replaced by the one in `flowplan_checkpoint` when given.
+
+    The replacement flow decodes through `checkpoint`'s sigma-VAE, so its provenance record
+    must name that VAE's model hash upstream (ValueError otherwise); a flow folder without
+    a record (or a VAE without one to compare) loads with a warning on stderr."""
+    from flowplan_jax import checkpoints
+    from flowplan_jax import provenance as prov
+
+    if checkpoint is None:
+        if flowplan_checkpoint is not None:
+            raise ValueError("--flowplan-checkpoint needs --checkpoint (the run whose sigma-VAE "
+                             "the flow decodes through)")
+        return None
+    params = checkpoints.load_planner_params(checkpoint, example)
+    if flowplan_checkpoint is None:
+        return params
+    if params.vae is None:
+        raise ValueError(f"--flowplan-checkpoint: {checkpoint} holds no sigma-VAE "
+                         f"({checkpoints.model_dir(checkpoint, 'vae')})")
+    folder = Path(flowplan_checkpoint)
+    folder = folder / "model" if (folder / "model").is_dir() else folder
+    record = prov.read(folder)
+    vae_hash = prov.model_hash(checkpoints.model_dir(checkpoint, "vae"))
+    upstream = None if record is None else record.get("upstream_hash")
+    if upstream is None:
+        print(f"warning: --flowplan-checkpoint {folder} records no upstream VAE; assuming it "
+              f"was trained on {checkpoints.model_dir(checkpoint, 'vae')} (model hash "
+              f"{vae_hash})", file=sys.stderr)
+    elif upstream != vae_hash:
+        raise ValueError(f"--flowplan-checkpoint: {folder} was trained on the VAE with model "
+                         f"hash {upstream}, but {checkpoint}'s VAE has {vae_hash}")
+    flow = checkpoints.load_flow_checkpoint(folder, example)
+    return dataclasses.replace(params, flowplan=flow)
+
+
 def _planners(args: argparse.Namespace, episodes: replay.Episode, config: replay.SimConfig,
               candidates: bool = False):
     """(name, plan_fn, planner config description) for every available planner (with the
@@ -197,13 +240,11 @@ def _planners(args: argparse.Namespace, episodes: replay.Episode, config: replay
     out = []
     params = None
     if args.checkpoint:
-        from flowplan_jax import checkpoints
-
         ep0 = jax.tree_util.tree_map(lambda a: a[0], episodes)
         scene0 = jax.tree_util.tree_map(
             np.asarray, replay.scene_at(ep0, *replay.initial_buffers(ep0, config), 0, config)
         )
-        params = checkpoints.load_planner_params(args.checkpoint, scene0)
+        params = load_params(args.checkpoint, scene0, getattr(args, "flowplan_checkpoint", None))
         for name, sampler in (("FlowPlan", "flowplan"), ("sigma-VAE", "vae")):
             needed = ("flowplan", "vae") if sampler == "flowplan" else ("vae",)
             if all(getattr(params, f) is not None for f in needed):
@@ -293,6 +334,8 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
     first = getattr(args, "highway_first_seed", 0)
     seeds = list(range(first, first + args.highway_seeds))
     out: dict = {"seeds": seeds, "steps": args.highway_steps, "cost": args.cost,
+                 "checkpoint": str(getattr(args, "checkpoint", None)),
+                 "flowplan_checkpoint": str(getattr(args, "flowplan_checkpoint", None)),
                  "control": args.control, "idm_target_speed": idm_speed, "results": {}}
     steps = {name: hw.jitted_plan_step(p, pcfg) if pcfg is not None else None
              for name, p, pcfg in planners}  # one compile per planner
@@ -324,6 +367,9 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", type=Path, default=None, help="trained run folder")
+    ap.add_argument("--flowplan-checkpoint", type=Path, default=None,
+                    help="flow run or model folder replacing --checkpoint's FlowPlan flow "
+                         "(trained on --checkpoint's sigma-VAE)")
     ap.add_argument("--data", type=Path, default=None, help="folder of CommonRoad XML files")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--split", default="test", choices=SPLITS)
@@ -362,6 +408,12 @@ def main(argv: list[str] | None = None) -> int:
         raise ValueError(f"--data: no folder {data_dir}")
     if args.checkpoint is not None and not args.checkpoint.is_dir():
         raise ValueError(f"--checkpoint: no folder {args.checkpoint}")
+    if args.flowplan_checkpoint is not None:
+        if args.checkpoint is None:
+            raise ValueError("--flowplan-checkpoint needs --checkpoint (the run whose "
+                             "sigma-VAE the flow decodes through)")
+        if not args.flowplan_checkpoint.is_dir():
+            raise ValueError(f"--flowplan-checkpoint: no folder {args.flowplan_checkpoint}")
     config = replay.SimConfig(max_steps=args.max_steps,
                               control=ControlConfig(mode=args.control))
     args.out.mkdir(parents=True, exist_ok=True)
@@ -371,12 +423,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_replay:
         params = _replay(args, data_dir, config, lines)
     elif args.checkpoint:
-        from flowplan_jax import checkpoints
         from flowplan_jax.data.synthetic import synthetic_scenes
 
         batch = synthetic_scenes(1, seed=0).scenes
         example = jax.tree_util.tree_map(lambda a: np.asarray(a)[0], batch)
-        params = checkpoints.load_planner_params(args.checkpoint, example)
+        params = load_params(args.checkpoint, example, args.flowplan_checkpoint)
     if args.highway_seeds:
         hw_out = run_highway(args, params, args.num_samples)
         (args.out / "highway_env.json").write_text(json.dumps(hw_out, indent=1))
