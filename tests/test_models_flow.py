@@ -275,6 +275,36 @@ def test_batch_equals_per_element_loop(params, contexts, fwd):
         np.testing.assert_allclose(ldb[i], ld, atol=1e-6)
 
 
+@pytest.mark.parametrize("delta", [CFG.delta, 0.0])
+def test_batched_forward_equals_vmapped_per_example(params, contexts, delta):
+    # The sampler's feature-major path (conditioner_batched, dsf_transform on (D, K, N),
+    # unrolled layers) against the per-example map under vmap: values and parameter
+    # gradients, for an odd layer count (the final reversal) and the log-space DSF.
+    cfg = F.FlowConfig(**{**CFG.__dict__, "delta": delta})
+    z = jax.random.normal(jax.random.key(16), (37, CFG.dim)) * 1.5
+    c = contexts[1]
+    ref = jax.vmap(lambda v, p: F.forward_and_log_det(p, v, c, cfg), in_axes=(0, None))
+    new = lambda v, p: F.forward_and_log_det_batched(p, v, c, cfg)  # noqa: E731
+    y0, ld0 = jax.jit(ref)(z, params)
+    y1, ld1 = jax.jit(new)(z, params)
+    np.testing.assert_allclose(y1, y0, atol=2e-5, rtol=1e-5)
+    np.testing.assert_allclose(ld1, ld0, atol=2e-5, rtol=1e-5)
+    loss = lambda f: lambda p: jnp.sum(jnp.sin(f(z, p)[0])) + jnp.sum(f(z, p)[1])  # noqa: E731
+    g0 = jax.jit(jax.grad(loss(ref)))(params)
+    g1 = jax.jit(jax.grad(loss(new)))(params)
+    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1), strict=True):
+        np.testing.assert_allclose(b, a, atol=2e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match=r"z0 must have shape \(N, 4\)"):
+        F.forward_and_log_det_batched(params, z[0], c, cfg)
+
+
+def test_elu_matches_jax_nn_elu():
+    h = jnp.linspace(-30.0, 5.0, 4001)
+    np.testing.assert_allclose(F._elu(h), jax.nn.elu(h), atol=1e-7)
+    g = jax.vmap(jax.grad(F._elu))(h)
+    np.testing.assert_allclose(g, jax.vmap(jax.grad(jax.nn.elu))(h), atol=1e-6)
+
+
 def test_jit_does_not_retrace(params, contexts):
     @jax.jit
     @chex.assert_max_traces(n=1)

@@ -211,6 +211,12 @@ def _init_flow_params(config: FlowConfig, key: jax.Array) -> Params:
     return {"layers": jax.vmap(lambda k: init_layer_params(config, k))(keys)}
 
 
+def _elu(h: jax.Array) -> jax.Array:
+    """ELU written as `exp(min(h, 0)) - 1` below 0: the same function (within 1e-7) and
+    gradient as `jax.nn.elu`, 15 % cheaper on XLA:CPU than its `expm1`."""
+    return jnp.where(h > 0.0, h, jnp.exp(jnp.minimum(h, 0.0)) - 1.0)
+
+
 def conditioner(layer_params: Params, x: jax.Array, context: jax.Array, config: FlowConfig):
     """MADE conditioner of one layer for one example.
 
@@ -225,10 +231,31 @@ def conditioner(layer_params: Params, x: jax.Array, context: jax.Array, config: 
     # it is computed once per scene rather than once per sample.
     h = x @ w0[: config.dim] + context @ w0[config.dim :] + layer_params["b0"]
     for i in range(1, n + 1):
-        h = jax.nn.elu(h)
+        h = _elu(h)
         h = h @ (layer_params[f"w{i}"] * masks[i]) + layer_params[f"b{i}"]
     k = config.num_components
     out = h.reshape(config.dim, 3 * k)
+    return out[:, :k], out[:, k : 2 * k], out[:, 2 * k :]
+
+
+def conditioner_batched(
+    layer_params: Params, xt: jax.Array, context: jax.Array, config: FlowConfig
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """`conditioner` for N examples of one context, feature-major (samples minor).
+
+    Args: `xt` `(D, N)`, `context` `(C,)`. Returns `(raw_a, b, w_logits)`, each
+    `(D, K, N)`: column n equals `conditioner(layer_params, xt[:, n], context)` transposed.
+    The context's share of the first layer is computed once.
+    """
+    masks = _layer_masks(config)
+    n = config.num_hidden_layers
+    w0 = layer_params["w0"] * masks[0]
+    h = w0[: config.dim].T @ xt + (context @ w0[config.dim :] + layer_params["b0"])[:, None]
+    for i in range(1, n + 1):
+        h = _elu(h)
+        h = (layer_params[f"w{i}"] * masks[i]).T @ h + layer_params[f"b{i}"][:, None]
+    k = config.num_components
+    out = h.reshape(config.dim, 3 * k, xt.shape[-1])
     return out[:, :k], out[:, k : 2 * k], out[:, 2 * k :]
 
 
@@ -242,9 +269,19 @@ def _log_sigmoid(u: jax.Array) -> jax.Array:
 
 
 def dsf_transform(
-    x: jax.Array, raw_a: jax.Array, b: jax.Array, w_logits: jax.Array, delta: float
+    x: jax.Array,
+    raw_a: jax.Array,
+    b: jax.Array,
+    w_logits: jax.Array,
+    delta: float,
+    component_axis: int = -1,
 ) -> tuple[jax.Array, jax.Array]:
     """Deep sigmoidal flow, elementwise: `x` `(...,)`, parameters `(..., K)`.
+
+    `component_axis` is where the K components sit in the parameters (`x` has no such
+    axis): -1 by default; the batched sampler passes `(D, K, N)` parameters with -2, so
+    that the samples lie on the minor axis (3x faster on a CPU than `(N, D, K)`, where
+    every reduction runs over 4-8 contiguous floats).
 
     Returns `(y, log_dy_dx)`, both shaped like `x`; formulas in the module docstring.
     Finite for every finite input. With `delta > 0` (the default) the mixture is evaluated
@@ -261,28 +298,32 @@ def dsf_transform(
     because there an underflowing s would give an infinite y); on a CPU the sampler's DSF
     layers were the bottleneck of planning with 1024 samples.
     """
+    ax = component_axis
     a = jax.nn.softplus(raw_a) + A_MIN
-    u = a * x[..., None] + b
+    u = a * jnp.expand_dims(x, ax) + b
     if delta <= 0:
-        log_w = jax.nn.log_softmax(w_logits, axis=-1)
+        log_w = jax.nn.log_softmax(w_logits, axis=ax)
         ls_pos = _log_sigmoid(u)
         ls_neg = ls_pos - u  # log sigmoid(-u) = log sigmoid(u) - u
-        log_p = jax.nn.logsumexp(log_w + ls_pos, axis=-1)  # log s
-        log_1mp = jax.nn.logsumexp(log_w + ls_neg, axis=-1)  # log (1 - s)
-        log_ds = jax.nn.logsumexp(log_w + jnp.log(a) + ls_pos + ls_neg, axis=-1)
+        log_p = jax.nn.logsumexp(log_w + ls_pos, axis=ax)  # log s
+        log_1mp = jax.nn.logsumexp(log_w + ls_neg, axis=ax)  # log (1 - s)
+        log_ds = jax.nn.logsumexp(log_w + jnp.log(a) + ls_pos + ls_neg, axis=ax)
         return log_p - log_1mp, log_ds - log_p - log_1mp
-    w = jax.nn.softmax(w_logits, axis=-1)
+    w = jax.nn.softmax(w_logits, axis=ax)
     abs_u = jnp.abs(u)
-    m = jnp.min(abs_u, axis=-1)  # (...,)
-    big_e = jnp.exp(-m)[..., None]
-    e = jnp.exp(m[..., None] - abs_u)  # (..., K), in (0, 1]
+    # The result does not depend on the shift m (it cancels), so stopping its gradient is
+    # exact; it also avoids the min's tie-count gradient, which is 0 / 0 where XLA fuses
+    # and recomputes |u| with another rounding than the reduction saw.
+    m = jax.lax.stop_gradient(jnp.min(abs_u, axis=ax))  # (...,)
+    big_e = jnp.expand_dims(jnp.exp(-m), ax)
+    e = jnp.exp(jnp.expand_dims(m, ax) - abs_u)  # (..., K), in (0, 1]
     ee = big_e * e  # exp(-|u|)
     r = 1.0 / (1.0 + ee)
     sig_far = ee * r  # sigmoid(-|u|)
     pos = u >= 0.0
-    s = jnp.sum(w * jnp.where(pos, r, sig_far), axis=-1)
-    one_minus_s = jnp.sum(w * jnp.where(pos, sig_far, r), axis=-1)
-    ds_scaled = jnp.sum(w * a * e * r * r, axis=-1)  # ds/dx / E
+    s = jnp.sum(w * jnp.where(pos, r, sig_far), axis=ax)
+    one_minus_s = jnp.sum(w * jnp.where(pos, sig_far, r), axis=ax)
+    ds_scaled = jnp.sum(w * a * e * r * r, axis=ax)  # ds/dx / E
     scale = 1.0 - delta
     log_p = jnp.log(scale * s + 0.5 * delta)
     log_1mp = jnp.log(scale * one_minus_s + 0.5 * delta)
@@ -372,6 +413,40 @@ def forward_and_log_det(
     return zn, log_det
 
 
+UNROLL_MIN_SAMPLES = 256  # `forward_and_log_det_batched` unrolls its layers from here on
+
+
+def forward_and_log_det_batched(
+    params: Params, z0: jax.Array, context: jax.Array, config: FlowConfig
+) -> tuple[jax.Array, jax.Array]:
+    """`forward_and_log_det` of N examples with one context: z0 `(N, D)` -> (zN `(N, D)`,
+    log|det| `(N,)`), equal to the vmapped per-example map to float tolerance.
+
+    The layers run feature-major, `(D, N)` activations and `(D, K, N)` DSF parameters
+    (`conditioner_batched`, `dsf_transform(component_axis=-2)`), so every elementwise
+    op and every reduction over the K components streams contiguous rows of N samples.
+    """
+    z0 = jnp.asarray(z0)
+    if z0.ndim != 2 or z0.shape[-1] != config.dim:
+        raise ValueError(f"flow: z0 must have shape (N, {config.dim}), got {z0.shape}")
+    _check_inputs(z0[0], context, config, "z0")
+
+    def body(carry, lp):
+        x, total = carry  # (D, N), (N,)
+        raw_a, b, w_logits = conditioner_batched(lp, x, context, config)
+        y, ld = dsf_transform(x, raw_a, b, w_logits, config.delta, component_axis=-2)
+        return (y[::-1], total + jnp.sum(ld, axis=0)), None
+
+    # From a few hundred samples on, the unrolled layers are ~10 % faster on a CPU (XLA
+    # fuses across layer boundaries); below that the loop is (fewer kernels to launch).
+    unroll = config.num_layers if z0.shape[0] >= UNROLL_MIN_SAMPLES else 1
+    init = (z0.T, jnp.zeros(z0.shape[:1], z0.dtype))
+    (zt, log_det), _ = jax.lax.scan(body, init, params["layers"], unroll=unroll)
+    if config.num_layers % 2 == 1:  # total permutation = identity
+        zt = zt[::-1]
+    return zt.T, log_det
+
+
 def inverse_and_log_det(
     params: Params, zn: jax.Array, context: jax.Array, config: FlowConfig
 ) -> tuple[jax.Array, jax.Array]:
@@ -403,11 +478,11 @@ def sample_and_log_prob(
 ) -> tuple[jax.Array, jax.Array]:
     """Draw `n` samples for one context `(C,)`: returns (zN `(n, D)`, log q(zN) `(n,)`).
 
-    One parallel forward pass (vmapped over the samples): z0 ~ N(0, I),
-    log q(zN) = log N(z0) - log|det dzN/dz0|.
+    One parallel forward pass over the samples (`forward_and_log_det_batched`):
+    z0 ~ N(0, I), log q(zN) = log N(z0) - log|det dzN/dz0|.
     """
     z0 = jax.random.normal(key, (n, config.dim), jnp.float32)
-    zn, log_det = jax.vmap(lambda z: forward_and_log_det(params, z, context, config))(z0)
+    zn, log_det = forward_and_log_det_batched(params, z0, context, config)
     return zn, standard_normal_log_prob(z0) - log_det
 
 
