@@ -9,7 +9,8 @@ dense workload could reach here). XLA's cost analysis counts the body of a loop 
 once per trip, so for the scanned parts (the flow's layers, the bicycle rollout, the
 fallbacks) `gflop_per_call` is a lower bound and `achieved_gflops` with it. Random weights
 cost the same FLOPs as trained ones, so no checkpoint is needed; `--checkpoint` uses
-trained weights and the first test scene of the data instead of a synthetic scene.
+trained weights and the first test scene of the data instead of a synthetic scene. Scenes
+and weights are device arrays before timing (host-to-device copies are not planning).
 
 Quality against latency (`--curve NAME=RUN_MODELS,... --data DIR`): for each trained model
 folder, the median ms of one FlowPlan `plan()` call (batch 1) and the mean best-of-N plan
@@ -54,12 +55,14 @@ def bench_one(params: Any, scenes: Any, sampler: str, n: int, batch: int, repeat
     """One row: median ms per call and FLOPs per call for (sampler, n, batch)."""
     config = PlannerConfig(sampler=sampler, num_samples=n)
     key = jax.random.key(0)
+    # The scene is put on the device once, as a caller's JAX arrays would be: copying a
+    # NumPy scene in on every call measured ~0.1 ms at N = 16 that is not planning.
     if batch == 1:
-        scene = jax.tree_util.tree_map(lambda x: x[0], scenes)
+        scene = jax.device_put(jax.tree_util.tree_map(lambda x: x[0], scenes))
         fn = jax.jit(lambda p, s, k: plan(p, s, k, config).cost)
         args = (params, scene, key)
     else:
-        batch_scenes = jax.tree_util.tree_map(lambda x: x[:batch], scenes)
+        batch_scenes = jax.device_put(jax.tree_util.tree_map(lambda x: x[:batch], scenes))
         fn = jax.jit(lambda p, s, k: plan_batch(p, s, k, config).cost)
         args = (params, batch_scenes, key)
     compiled = fn.lower(*args).compile()
