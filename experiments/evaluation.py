@@ -455,6 +455,73 @@ def _differences(per: dict[str, Any], resamples: int, seed: int) -> dict[str, An
     return out
 
 
+# the sample-efficiency references (issue 12): FlowPlan's best-of-n against these best-of-n_ref
+SAMPLE_EFFICIENCY_REFERENCES = (("frenet_random", 1024), ("vae", 64))
+
+
+def smallest_from(ns: list[int], holds: list[bool]) -> int | None:
+    """The smallest n (of ascending `ns`) such that `holds` is True there AND at every larger
+    n; None when it does not hold at the largest n (an isolated True does not count)."""
+    out = None
+    for n, h in sorted(zip(ns, holds, strict=True), reverse=True):
+        if not h:
+            break
+        out = n
+    return out
+
+
+def _sample_efficiency(per_bon: dict[str, Any], curves: dict[str, Any], resamples: int,
+                       seed: int, references=SAMPLE_EFFICIENCY_REFERENCES) -> dict[str, Any]:
+    """FlowPlan's best-of-n at every n against each reference sampler's best-of-n_ref.
+
+    Two criteria per n: "interval_below" (FlowPlan@n's 95 % interval lies wholly below the
+    reference's: upper < lower, the two unpaired intervals of "best_of_n") and
+    "paired_below" (the paired-bootstrap interval of FlowPlan@n minus reference@n_ref per
+    scene, same scene resamples, has upper < 0). "smallest_n_*" = the smallest n from which
+    the criterion holds at every larger n too (None if it fails at the largest n). When n_ref
+    is not among the reference's requested n, its largest requested n is used
+    ("reference.n" is the one used, "reference.n_target" the one asked for).
+    """
+    out: dict[str, Any] = {}
+    if "flowplan" not in per_bon:
+        return out
+    fp = per_bon["flowplan"]
+    fp_ns = list(fp["requested_n"])
+    fp_c = np.moveaxis(np.asarray(fp["cost"], np.float64), -1, 1).mean(0)  # (K, N)
+    fp_ci = np.asarray(curves["flowplan"]["ci95"], np.float64)
+    for sampler, n_ref in references:
+        if sampler not in per_bon:
+            continue
+        entry = per_bon[sampler]
+        req = list(entry["requested_n"])
+        n_used = n_ref if n_ref in req else max(req)
+        j = req.index(n_used)
+        ref_c = np.moveaxis(np.asarray(entry["cost"], np.float64), -1, 1).mean(0)[j]  # (N,)
+        if ref_c.shape[-1] != fp_c.shape[-1]:
+            continue  # not the same scenes: no paired comparison
+        ref_ci = [float(x) for x in curves[sampler]["ci95"][j]]
+        b = np.broadcast_to(ref_c, fp_c.shape)
+        diff_ci = np.asarray(stats.paired_difference_ci(fp_c, b, resamples, seed)).reshape(-1, 2)
+        # NaN (a non-finite interval) compares False: no claim without an interval
+        interval_below = [bool(fp_ci[k, 1] < ref_ci[0]) for k in range(len(fp_ns))]
+        paired_below = [bool(diff_ci[k, 1] < 0.0) for k in range(len(fp_ns))]
+        out[f"{sampler}@{n_ref}"] = {
+            "reference": {"sampler": sampler, "n": n_used, "n_target": n_ref,
+                          "samples": list(entry["n"])[j], "fallback": n_used != n_ref,
+                          "cost": float(ref_c.mean()), "ci95": ref_ci},
+            "flowplan_n": fp_ns,
+            "flowplan_cost": fp_c.mean(-1).tolist(),
+            "flowplan_ci95": fp_ci.tolist(),
+            "interval_below": interval_below,
+            "paired_diff": (fp_c - ref_c).mean(-1).tolist(),
+            "paired_ci95": diff_ci.tolist(),
+            "paired_below": paired_below,
+            "smallest_n_interval_below": smallest_from(fp_ns, interval_below),
+            "smallest_n_paired_below": smallest_from(fp_ns, paired_below),
+        }
+    return out
+
+
 def _groups(meta: list[dict] | None, n: int) -> dict[str, dict[str, np.ndarray]]:
     if not meta:
         return {}
@@ -477,7 +544,9 @@ def summarise_protocol(
 
     Returns "table", "table_with_fallbacks" (rows: means, "ci95" per metric), "best_of_n"
     ({sampler: {"n", "requested_n", "cost", "ci95"}}), "paired_differences" (FlowPlan
-    minus each other sampler) and, with `meta` (the LABELS of the evaluated scenes, in
+    minus each other sampler), "sample_efficiency" (with FlowPlan in best_of_n: its best-of-n
+    against random Frenet's best-of-1024 and sigma-VAE's best-of-64, `_sample_efficiency`)
+    and, with `meta` (the LABELS of the evaluated scenes, in
     order: used for reporting only), "by_location" and "by_lane_change": {group:
     {"num_scenes", "table", "best_of_n"}} over that group's scenes.
     """
@@ -488,6 +557,9 @@ def summarise_protocol(
     if "best_of_n" in per:
         out["best_of_n"] = _curves(per["best_of_n"], None, num_resamples, seed)
     out["paired_differences"] = _differences(per, num_resamples, seed)
+    if "flowplan" in out.get("best_of_n", {}):
+        out["sample_efficiency"] = _sample_efficiency(per["best_of_n"], out["best_of_n"],
+                                                      num_resamples, seed)
     first = next(iter(per.get("table", {}).values()), None)
     n = len(first["values"]["cost"][0]) if first else 0
     for name, groups in _groups(meta, n).items():

@@ -230,6 +230,8 @@ def markdown(results: dict[str, Any]) -> str:
         lines += ["", "Grid: the grid sized to each N (its actual size is given where it is "
                   "smaller than N)." if "frenet_grid" in bon else ""]
         lines += [""] + [f"- {t}" for t in comparison_sentences(bon)]
+        lines += [f"- {t}" for t in sample_efficiency_sentences(
+            results.get("sample_efficiency", {}))]
     for group_key, title in (("by_location", "location"),
                              ("by_lane_change", "whether the expert changed lanes (a label)")):
         groups = results.get(group_key)
@@ -408,6 +410,40 @@ def comparison_sentences(bon: dict[str, Any]) -> list[str]:
             parts.append(f"FlowPlan vs {label}: not separated at N = {tied}")
         if parts:
             out.append("; ".join(parts) + ".")
+    return out
+
+
+def _criterion_phrase(ns: list[int], holds: list[bool], smallest: int | None,
+                      yes: str, no: str) -> str:
+    """`yes` "from N = n" only where it holds at n and at every larger N."""
+    if smallest is not None:
+        return f"{yes} from N = {smallest}"
+    top = max(ns) if ns else None
+    where = [n for n, h in zip(ns, holds, strict=True) if h]
+    if where:
+        return f"{yes} at N = {where} only, not at every larger N up to {top}"
+    return f"{no} at any N up to {top}"
+
+
+def sample_efficiency_sentences(se: dict[str, Any]) -> list[str]:
+    """One sentence per reference of `results["sample_efficiency"]`: the smallest N from
+    which FlowPlan's 95 % interval lies below the reference's (unpaired intervals), and the
+    same for the paired difference's interval (below 0). Only what the booleans say."""
+    out = []
+    for entry in se.values():
+        ref = entry["reference"]
+        label = SAMPLER_LABELS.get(ref["sampler"], ref["sampler"])
+        ref_n = f"best-of-{ref['n']}"
+        if ref.get("fallback"):
+            ref_n += f" (its largest N; {ref['n_target']} was not evaluated)"
+        ns = entry["flowplan_n"]
+        a = _criterion_phrase(ns, entry["interval_below"], entry["smallest_n_interval_below"],
+                              "FlowPlan's interval lies below it",
+                              "FlowPlan's interval is not below it")
+        b = _criterion_phrase(ns, entry["paired_below"], entry["smallest_n_paired_below"],
+                              "paired difference below 0", "paired difference not below 0")
+        out.append(f"Sample efficiency vs {label} {ref_n} (cost {_fmt(ref['cost'])}"
+                   f"{_ci(ref.get('ci95'))}): {a} ({b}).")
     return out
 
 
