@@ -44,6 +44,7 @@ __all__ = [
     "initial_state_from",
     "invert_bicycle",
     "rollout_bicycle",
+    "step_bicycle",
 ]
 
 
@@ -248,6 +249,25 @@ def rollout_bicycle(
         acceleration=cat(s0[..., 4], clipped[..., 0]),
         curvature=cat(s0[..., 5], kappas),
     )
+
+
+def step_bicycle(
+    state: jnp.ndarray, control: jnp.ndarray, config: BicycleConfig = BicycleConfig()
+) -> jnp.ndarray:
+    """One step of `rollout_bicycle` without the scan: `state` `(..., 6)` (TRAJECTORY_FIELDS
+    order), `control` `(..., 2)` (m/s^2, rad; clipped like `clip_controls`) -> the next
+    state `(..., 6)`, equal to `initial_state_from(rollout_bicycle(state, control[..., None,
+    :]), -1)`. For closed-loop controllers that roll one step per iteration of their own
+    `lax.scan` (a nested length-1 scan per step costs kernel launches on a CPU)."""
+    state = jnp.asarray(state, jnp.float32)
+    control = jnp.asarray(control, jnp.float32)
+    accel = jnp.clip(control[..., 0], config.min_accel, config.max_accel)
+    steer = jnp.clip(control[..., 1], -config.max_steer, config.max_steer)
+    kappa = jnp.tan(steer) / config.wheelbase
+    x, y, theta, v = _step(
+        state[..., 0], state[..., 1], state[..., 2], state[..., 3], accel, kappa, config.dt
+    )
+    return jnp.stack([x, y, theta, v, accel, kappa], axis=-1)
 
 
 def _initial_guess(

@@ -37,7 +37,12 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bicycle
+from flowplan_jax.dynamics import (
+    BicycleConfig,
+    initial_state_from,
+    rollout_bicycle,
+    step_bicycle,
+)
 from flowplan_jax.geometry import frenet_to_cartesian, project_to_centerline, wrap_angle
 from flowplan_jax.types import HORIZON_STEPS, Observation, Scene, Trajectory, observation_of
 
@@ -99,8 +104,7 @@ def _track_lane(
         steer = jnp.arctan(bicycle.wheelbase * kappa)
         steer = jnp.clip(steer, -bicycle.max_steer, bicycle.max_steer)
         control = jnp.stack([accel, steer])
-        nxt = rollout_bicycle(carry, control[None], bicycle)
-        return initial_state_from(nxt, -1), control
+        return step_bicycle(carry, control, bicycle), control
 
     _, controls = jax.lax.scan(body, state, accels)
     return controls

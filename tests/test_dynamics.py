@@ -15,6 +15,7 @@ from flowplan_jax.dynamics import (
     initial_state_from,
     invert_bicycle,
     rollout_bicycle,
+    step_bicycle,
 )
 from flowplan_jax.types import Trajectory
 
@@ -156,6 +157,19 @@ def test_batched_equals_loop():
         for j in range(b2):
             ref = closed_form_np(s0[i, j], u[i, j], CFG)
             np.testing.assert_allclose(as_array4(traj[i, j]), ref, rtol=1e-5, atol=1e-4)
+
+
+def test_step_bicycle_equals_one_step_rollout():
+    # The scan-free step against a one-step rollout (itself checked against hand-derived
+    # motion and fine integration above), out-of-bound controls and a stop included.
+    key_s, key_u = jax.random.split(jax.random.key(3))
+    state = jax.random.normal(key_s, (64, 6)) * jnp.array([5.0, 5.0, 2.0, 6.0, 1.0, 0.05])
+    state = state.at[:, 3].set(jnp.abs(state[:, 3]))
+    control = jax.random.normal(key_u, (64, 2)) * jnp.array([8.0, 0.8])
+    control = control.at[0].set(jnp.array([-8.0, 0.0])).at[1].set(jnp.array([9.0, 1.5]))
+    state = state.at[0, 3].set(0.3)  # stops within the step
+    ref = initial_state_from(rollout_bicycle(state, control[:, None, :]), -1)
+    np.testing.assert_allclose(step_bicycle(state, control), ref, rtol=1e-6, atol=1e-6)
 
 
 def test_gradients_match_finite_differences():
