@@ -370,3 +370,20 @@ def test_cli_cost_flag_reaches_the_config(monkeypatch, tmp_path, flag, want):
     # The CLI records the config it trained with (no VAE given: no upstream hash).
     rec = prov.read(tmp_path / "run" / "model")
     assert rec["config_hash"] == prov.config_hash(cfg) and rec["upstream_hash"] is None
+
+
+def test_cli_eval_costs_the_table_with_the_cost_flag(monkeypatch, capsys):
+    """`--eval --cost driving` ranks the samplers by the driving cost (default: paper)."""
+    from flowplan_jax import costs
+
+    seen = []
+
+    def fake_eval(samplers, scenes, key, temperature=1.0, cost=costs.PAPER_COST, **kw):
+        seen.append(cost)
+        return {"frenet": [0.0] * len(TF.BEST_OF_NS)}, {}
+
+    monkeypatch.setattr(TF, "evaluate_best_of_n", fake_eval)
+    for flag in ([], ["--cost", "driving"]):
+        assert TF.main(["--synthetic", "8", "--eval", "--eval-scenes", "2", *flag]) == 0
+    assert seen == [costs.PAPER_COST, costs.DRIVING_COST]
+    assert '"cost": "driving"' in capsys.readouterr().out

@@ -561,8 +561,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-components", type=int, default=FlowTrainConfig.num_components,
                    help="sigmoids K per deep sigmoidal flow layer")
     p.add_argument("--cost", default="paper", choices=tuple(COSTS),
-                   help="planner cost the flow is trained for: the paper's (costs.PAPER_COST) "
-                        "or the closed-loop driving cost (costs.DRIVING_COST); use the one the "
+                   help="planner cost the flow is trained for (and, with --eval, the cost "
+                        "of the best-of-N table): the paper's (costs.PAPER_COST) or the "
+                        "closed-loop driving cost (costs.DRIVING_COST); use the one the "
                         "planner that samples from the flow will plan with")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-files", type=int, default=None)
@@ -638,13 +639,14 @@ def _main_eval(args: argparse.Namespace, dataset: Any, vae: Any) -> int:
         samplers["frenet"] = None
     t0 = time.perf_counter()
     table, diag = evaluate_best_of_n(samplers, val, key=jax.random.PRNGKey(args.seed + 7),
-                                     temperature=args.temperature)
-    print(f"mean best-of-N planner cost on {val.actor_mask.shape[0]} val scenes "
+                                     temperature=args.temperature, cost=COSTS[args.cost])
+    print(f"mean best-of-N planner cost ({args.cost}) on {val.actor_mask.shape[0]} val scenes "
           f"({time.perf_counter() - t0:.0f} s)")
     print(format_table(table))
     print(f"partition-function diagnostics (temperature {args.temperature}, n = "
           f"{max(BEST_OF_NS)}): " + json.dumps(diag))
-    print(json.dumps({"ns": list(BEST_OF_NS), "num_scenes": int(val.actor_mask.shape[0]),
+    print(json.dumps({"cost": args.cost, "ns": list(BEST_OF_NS),
+                      "num_scenes": int(val.actor_mask.shape[0]),
                       "table": table, "diagnostics": diag}))
     return 0
 
