@@ -43,7 +43,7 @@ from flowplan_jax.dynamics import (
     rollout_bicycle,
     step_bicycle,
 )
-from flowplan_jax.geometry import frenet_to_cartesian, project_to_centerline, wrap_angle
+from flowplan_jax.geometry import CenterlineLookup, wrap_angle
 from flowplan_jax.types import HORIZON_STEPS, Observation, Scene, Trajectory, observation_of
 
 FALLBACK_NAMES = ("max_brake", "keep_lane")
@@ -89,11 +89,12 @@ def _track_lane(
     config: FallbackConfig,
 ) -> jnp.ndarray:
     """Controls `(T, 2)` that follow the current lane with the given accelerations `(T,)`."""
-    cl, cmask = obs.centerline, obs.centerline_mask
+    # Built once: inside the scan the lane's tables are loop constants, not rebuilt per step.
+    lane = CenterlineLookup(obs.centerline, obs.centerline_mask)
 
     def body(carry: jnp.ndarray, accel: jnp.ndarray):
-        s, d = project_to_centerline(carry[:2], cl, cmask)
-        _, heading_ref, kappa_ref = frenet_to_cartesian(s, jnp.zeros_like(s), cl, cmask)
+        s, d = lane.project(carry[:2])
+        _, heading_ref, kappa_ref = lane.to_cartesian(s, jnp.zeros_like(s))
         v = jnp.maximum(carry[3], config.min_speed)
         lat = -jnp.clip(d / config.lateral_time, -config.max_lateral_speed,
                         config.max_lateral_speed)

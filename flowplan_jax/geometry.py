@@ -220,6 +220,32 @@ class _Segments:
         )
 
 
+class CenterlineLookup:
+    """`project_to_centerline` and `frenet_to_cartesian` on one masked centerline, with its
+    segment table and heading knots built once: for controllers that query the same line
+    at every step of a `lax.scan` (built outside the scan, the tables are loop constants
+    instead of being rebuilt, argsort and cumsums included, on every step).
+
+    `CenterlineLookup(c, m).project(p)` equals `project_to_centerline(p, c, m)` and
+    `.to_cartesian(s, d)` equals `frenet_to_cartesian(s, d, c, m)` (they are the same code).
+    """
+
+    def __init__(self, centerline: jnp.ndarray, mask: jnp.ndarray):
+        self.segments = _Segments(centerline, mask)
+        self.mid, self.theta = _heading_knots(self.segments)
+
+    def project(self, points: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """Frenet `(s, d)` `(...)` of points `(..., 2)` (m); see `project_to_centerline`."""
+        return _project(self.segments, points)
+
+    def to_cartesian(
+        self, s: jnp.ndarray, d: jnp.ndarray
+    ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+        """xy `(..., 2)`, heading and curvature `(...)` at `(s, d)`; see
+        `frenet_to_cartesian`."""
+        return _to_cartesian(self.segments, self.mid, self.theta, s, d)
+
+
 def project_to_centerline(
     points: jnp.ndarray, centerline: jnp.ndarray, mask: jnp.ndarray
 ) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -247,10 +273,14 @@ def project_to_centerline(
       s: `(...)` arc length (m) of the closest point; d: `(...)` signed lateral offset (m),
       positive to the left of the driving direction.
     """
+    return CenterlineLookup(centerline, mask).project(points)
+
+
+def _project(seg: _Segments, points: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """`project_to_centerline` on a prebuilt segment table."""
     points = jnp.asarray(points, jnp.float32)
     if points.shape[-1] != 2:
         raise ValueError(f"points: expected shape (..., 2), got {points.shape}")
-    seg = _Segments(centerline, mask)
     batch = points.shape[:-1]
     p = points.reshape(-1, 2)
 
@@ -338,19 +368,15 @@ def frenet_to_cartesian(
       xy `(..., 2)` (m), heading `(...)` (rad, unwrapped, continuous in s) and
       curvature `(...)` (1/m) of the centerline at `s`.
     """
-    seg = _Segments(centerline, mask)
-    s = jnp.asarray(s, jnp.float32)
-    d = jnp.broadcast_to(jnp.asarray(d, jnp.float32), s.shape)
+    return CenterlineLookup(centerline, mask).to_cartesian(s, d)
+
+
+def _heading_knots(seg: _Segments) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """`frenet_to_cartesian`'s heading interpolation knots: segment midpoint arc lengths
+    `(S,)` (m, non-decreasing) and unwrapped segment headings `(S,)` (rad)."""
     num_seg = seg.a.shape[0]
     idx = jnp.arange(num_seg)
-
-    cum_start = seg.cum[:-1]  # (S,)
-    j = jnp.clip(jnp.searchsorted(cum_start, s, side="right") - 1, 0, seg.last)
-    t_len = s - cum_start[j]
-    pos = seg.a[j] + t_len[..., None] * seg.e_hat[j]
-    normal = jnp.stack([-seg.e_hat[j][..., 1], seg.e_hat[j][..., 0]], axis=-1)
-    xy = pos + d[..., None] * normal
-
+    cum_start = seg.cum[:-1]
     # Segment headings, degenerate/padded segments copy the last good one.
     good = (seg.length > 1e-6) & (idx <= seg.last)
     src = jax.lax.cummax(jnp.where(good, idx, 0), axis=0)
@@ -365,6 +391,22 @@ def frenet_to_cartesian(
     mid = jnp.where(idx <= seg.last, mid, mid_last + (idx - seg.last).astype(jnp.float32))
     theta = jnp.where(idx <= seg.last, theta, theta[seg.last])
     mid = jax.lax.cummax(mid, axis=0)  # non-decreasing (jnp.interp guards equal knots)
+    return mid, theta
+
+
+def _to_cartesian(
+    seg: _Segments, mid: jnp.ndarray, theta: jnp.ndarray, s: jnp.ndarray, d: jnp.ndarray
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """`frenet_to_cartesian` on a prebuilt segment table and heading knots."""
+    s = jnp.asarray(s, jnp.float32)
+    d = jnp.broadcast_to(jnp.asarray(d, jnp.float32), s.shape)
+    num_seg = seg.a.shape[0]
+    cum_start = seg.cum[:-1]  # (S,)
+    j = jnp.clip(jnp.searchsorted(cum_start, s, side="right") - 1, 0, seg.last)
+    t_len = s - cum_start[j]
+    pos = seg.a[j] + t_len[..., None] * seg.e_hat[j]
+    normal = jnp.stack([-seg.e_hat[j][..., 1], seg.e_hat[j][..., 0]], axis=-1)
+    xy = pos + d[..., None] * normal
     heading = jnp.interp(s, mid, theta)
     k = jnp.searchsorted(mid, s, side="right") - 1
     k_ok = (k >= 0) & (k < seg.last)

@@ -256,6 +256,30 @@ def test_frenet_to_cartesian_straight_line_padded():
     np.testing.assert_allclose(c, 0.0, atol=1e-6)
 
 
+def test_centerline_lookup_in_a_scan_on_a_circle():
+    # A lookup built once and queried inside a lax.scan (as the fallbacks' lane tracker
+    # does) against the circle's hand geometry: radius 20 m, points 1 m outside it
+    # project to s = 20 * angle, d = -1 (outside of a left turn), and (s, 0) maps back to
+    # the arc with heading = angle and curvature 1/20.
+    ang = np.linspace(0.0, 1.2, 121)
+    poly = np.stack([20 * np.sin(ang), 20 * (1 - np.cos(ang))], -1).astype(np.float32)
+    lookup = g.CenterlineLookup(poly, np.ones(len(poly), bool))
+    q = np.array([0.3, 0.55, 0.8], np.float32)
+
+    def body(_, a):
+        p = jnp.stack([21 * jnp.sin(a), 20 - 21 * jnp.cos(a)])
+        s, d = lookup.project(p)
+        xy, heading, kappa = lookup.to_cartesian(s, jnp.zeros_like(s))
+        return None, (s, d, xy, heading, kappa)
+
+    _, (s, d, xy, heading, kappa) = jax.jit(lambda qq: jax.lax.scan(body, None, qq))(q)
+    np.testing.assert_allclose(s, 20 * q, rtol=2e-3)
+    np.testing.assert_allclose(d, -1.0, atol=2e-3)
+    np.testing.assert_allclose(xy, np.stack([20 * np.sin(q), 20 * (1 - np.cos(q))], -1), atol=3e-3)
+    np.testing.assert_allclose(heading, q, atol=2e-3)
+    np.testing.assert_allclose(kappa, 1 / 20, rtol=2e-2)
+
+
 # ---------------------------------------------------------------------------- boxes
 
 
