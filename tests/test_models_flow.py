@@ -236,10 +236,11 @@ def test_inverse_clips_outside_the_bounds(params, contexts, inv_batch):
     assert bool(F.in_range(jnp.zeros((CFG.dim,)), CFG))
 
 
-def test_sample_log_prob_consistent_with_inverse_log_prob(params, contexts):
-    zn, lq = jax.jit(lambda p, c: F.sample_and_log_prob(p, c, CFG, key=jax.random.key(10), n=32))(
+@pytest.mark.parametrize("n", [32, F.BATCHED_MIN_SAMPLES])  # per-example / feature-major
+def test_sample_log_prob_consistent_with_inverse_log_prob(params, contexts, n):
+    zn, lq = jax.jit(lambda p, c: F.sample_and_log_prob(p, c, CFG, key=jax.random.key(10), n=n))(
         params, contexts[0])
-    assert zn.shape == (32, CFG.dim) and lq.shape == (32,)
+    assert zn.shape == (n, CFG.dim) and lq.shape == (n,)
     lp = jax.jit(lambda p, z, c: F.log_prob(p, z, c, CFG))(params, zn, contexts[0])
     np.testing.assert_allclose(lp, lq, atol=2e-4)
 

@@ -414,6 +414,7 @@ def forward_and_log_det(
 
 
 UNROLL_MIN_SAMPLES = 256  # `forward_and_log_det_batched` unrolls its layers from here on
+BATCHED_MIN_SAMPLES = 64  # `sample_and_log_prob` runs feature-major from here on
 
 
 def forward_and_log_det_batched(
@@ -478,11 +479,17 @@ def sample_and_log_prob(
 ) -> tuple[jax.Array, jax.Array]:
     """Draw `n` samples for one context `(C,)`: returns (zN `(n, D)`, log q(zN) `(n,)`).
 
-    One parallel forward pass over the samples (`forward_and_log_det_batched`):
-    z0 ~ N(0, I), log q(zN) = log N(z0) - log|det dzN/dz0|.
+    One parallel forward pass over the samples: z0 ~ N(0, I),
+    log q(zN) = log N(z0) - log|det dzN/dz0|. From `BATCHED_MIN_SAMPLES` samples on it runs
+    feature-major (`forward_and_log_det_batched`, 1.3x faster plans at n = 1024); below,
+    the per-example map under vmap, which is as fast at n = 16 and 4-11 % faster for
+    training (vmapped over a batch of scenes with 16 samples each).
     """
     z0 = jax.random.normal(key, (n, config.dim), jnp.float32)
-    zn, log_det = forward_and_log_det_batched(params, z0, context, config)
+    if n >= BATCHED_MIN_SAMPLES:
+        zn, log_det = forward_and_log_det_batched(params, z0, context, config)
+    else:
+        zn, log_det = jax.vmap(lambda z: forward_and_log_det(params, z, context, config))(z0)
     return zn, standard_normal_log_prob(z0) - log_det
 
 
