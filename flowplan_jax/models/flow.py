@@ -439,7 +439,8 @@ def forward_and_log_det_batched(
         return (y[::-1], total + jnp.sum(ld, axis=0)), None
 
     # From a few hundred samples on, the unrolled layers are ~10 % faster on a CPU (XLA
-    # fuses across layer boundaries); below that the loop is (fewer kernels to launch).
+    # fuses across layer boundaries); below that the loop is as fast or faster (fewer
+    # kernels to launch).
     unroll = config.num_layers if z0.shape[0] >= UNROLL_MIN_SAMPLES else 1
     init = (z0.T, jnp.zeros(z0.shape[:1], z0.dtype))
     (zt, log_det), _ = jax.lax.scan(body, init, params["layers"], unroll=unroll)
