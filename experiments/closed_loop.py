@@ -215,8 +215,7 @@ def load_params(checkpoint: Path | None, example, flowplan_checkpoint: Path | No
     if params.vae is None:
         raise ValueError(f"--flowplan-checkpoint: {checkpoint} holds no sigma-VAE "
                          f"({checkpoints.model_dir(checkpoint, 'vae')})")
-    folder = Path(flowplan_checkpoint)
-    folder = folder / "model" if (folder / "model").is_dir() else folder
+    folder = checkpoints.flow_model_folder(flowplan_checkpoint)
     record = prov.read(folder)
     vae_hash = prov.model_hash(checkpoints.model_dir(checkpoint, "vae"))
     upstream = None if record is None else record.get("upstream_hash")

@@ -50,6 +50,7 @@ __all__ = [
     "MODEL_DIRS",
     "SAMPLER_MODELS",
     "ModelFileError",
+    "flow_model_folder",
     "init_planner_params",
     "load_flow_checkpoint",
     "load_model",
@@ -58,6 +59,7 @@ __all__ = [
     "model_dir",
     "save_model_dir",
     "saved_models",
+    "vae_model_folder",
 ]
 
 MODEL_DIRS = {"vae": "vae", "flowplan": "flowplan", "naf": "naf", "il": "il"}
@@ -146,12 +148,23 @@ def save_model_dir(save: Callable[[Path], Any], directory: str | Path) -> Path:
     return atomic_replace_dir(save, directory)
 
 
+def vae_model_folder(path: str | Path) -> Path:
+    """The model folder of a sigma-VAE training run folder (`RUN/model`) or of a model
+    folder itself."""
+    path = Path(path)
+    return path / "model" if (path / "model" / "vae_config.json").is_file() else path
+
+
+def flow_model_folder(path: str | Path) -> Path:
+    """The model folder of a flow training run folder (`RUN/model`) or of a model folder
+    itself."""
+    path = Path(path)
+    return path / "model" if (path / "model").is_dir() else path
+
+
 def load_vae_checkpoint(path: str | Path) -> vae_lib.VAEModel:
     """A sigma-VAE from a VAE training run folder (`RUN/model`) or a model folder itself."""
-    path = Path(path)
-    if (path / "model" / "vae_config.json").is_file():
-        path = path / "model"
-    return vae_lib.load_vae(path)
+    return vae_lib.load_vae(vae_model_folder(path))
 
 
 def load_flow_checkpoint(
@@ -159,9 +172,7 @@ def load_flow_checkpoint(
 ) -> flow_lib.ConditionalFlowModel:
     """A flow model from a flow training run folder (`RUN/model`) or a model folder itself
     (`example_scene` only for folders without stored input sizes)."""
-    path = Path(path)
-    return flow_lib.load_flow_model(path / "model" if (path / "model").is_dir() else path,
-                                    example_scene)
+    return flow_lib.load_flow_model(flow_model_folder(path), example_scene)
 
 
 def load_model(directory: str | Path, example_scene: Scene | Observation | None = None) -> Any:

@@ -76,7 +76,11 @@ from flowplan_jax.candidates import (
     sample_candidates,
     scene_costs,
 )
-from flowplan_jax.checkpoints import load_flow_checkpoint, load_vae_checkpoint
+from flowplan_jax.checkpoints import (
+    load_flow_checkpoint,
+    load_vae_checkpoint,
+    vae_model_folder,
+)
 from flowplan_jax.costs import DRIVING_COST, PAPER_COST, CostConfig, batched_planner_cost
 from flowplan_jax.data.dataset import load_cli_dataset
 from flowplan_jax.diagnostics import (
@@ -598,7 +602,7 @@ def main(argv: list[str] | None = None) -> int:
     _, history = train_flow(dataset, cfg, args.out, vae=vae, resume=not args.no_resume)
     wall = time.perf_counter() - t0
     # The same record `experiments.run` writes: config hash, the VAE's model hash upstream.
-    vae_model = None if args.vae_checkpoint is None else _vae_model_dir(args.vae_checkpoint)
+    vae_model = None if args.vae_checkpoint is None else vae_model_folder(args.vae_checkpoint)
     if Path(args.out, "model").is_dir():
         prov.write(Path(args.out, "model"), args.variant, prov.config_hash(cfg),
                    None if vae_model is None else prov.model_hash(vae_model),
@@ -610,12 +614,6 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out, "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary))
     return 0
-
-
-def _vae_model_dir(path: str | Path) -> Path:
-    """The model folder of a VAE run or model folder (as `load_vae_checkpoint` reads it)."""
-    path = Path(path)
-    return path / "model" if (path / "model" / "vae_config.json").is_file() else path
 
 
 def _main_eval(args: argparse.Namespace, dataset: Any, vae: Any) -> int:
