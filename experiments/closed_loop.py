@@ -65,6 +65,7 @@ from flowplan_jax.planner import PlannerConfig
 from flowplan_jax.sim import metrics as sim_metrics
 from flowplan_jax.sim import replay
 from flowplan_jax.sim.control import CONTROL_MODES, ControlConfig
+from flowplan_jax.tail import TailConfig
 
 MODES = ("non-reactive", "reactive")
 IDM_ROW = "IDM"  # highway-env's IDMVehicle drives the ego (highway table only)
@@ -194,6 +195,13 @@ def cost_config(name: str) -> costs.CostConfig:
     return driving
 
 
+def planner_config(args: argparse.Namespace, **kw) -> PlannerConfig:
+    """A closed-loop planner row's config: `--cost`, the closed-loop fallbacks and the
+    `--tail-steps` tail (`flowplan_jax.tail`) on top of `kw`."""
+    tail = TailConfig(steps=getattr(args, "tail_steps", 0))
+    return PlannerConfig(cost=cost_config(args.cost), fallback=FALLBACK, tail=tail, **kw)
+
+
 def load_params(checkpoint: Path | None, example, flowplan_checkpoint: Path | None = None):
     """The planner weights of `checkpoint` (`checkpoints.load_planner_params`, every model
     present), the FlowPlan flow replaced by the one in `flowplan_checkpoint` when given.
@@ -235,7 +243,6 @@ def _planners(args: argparse.Namespace, episodes: replay.Episode, config: replay
     """(name, plan_fn, planner config description) for every available planner (with the
     candidates in the Decision and without the logged-ego row when `candidates`)."""
     n = args.num_samples
-    cost = cost_config(args.cost)
     out = []
     params = None
     if args.checkpoint:
@@ -247,15 +254,14 @@ def _planners(args: argparse.Namespace, episodes: replay.Episode, config: replay
         for name, sampler in (("FlowPlan", "flowplan"), ("sigma-VAE", "vae")):
             needed = ("flowplan", "vae") if sampler == "flowplan" else ("vae",)
             if all(getattr(params, f) is not None for f in needed):
-                cfg = PlannerConfig(sampler=sampler, num_samples=n, cost=cost,
-                                    return_candidates=candidates, fallback=FALLBACK)
+                cfg = planner_config(args, sampler=sampler, num_samples=n,
+                                     return_candidates=candidates)
                 out.append((name, replay.planner_fn(params, cfg), f"{sampler}, N={n}"))
-    cfg = PlannerConfig(sampler="frenet_grid", cost=cost, return_candidates=candidates,
-                        fallback=FALLBACK)
+    cfg = planner_config(args, sampler="frenet_grid", return_candidates=candidates)
     out.append(("Frenet (grid)", replay.planner_fn(None, cfg),
                 f"frenet_grid, N={cfg.frenet.grid_size}"))
-    cfg = PlannerConfig(sampler="fallback", num_samples=1, cost=cost,
-                        return_candidates=candidates, fallback=FALLBACK)
+    cfg = planner_config(args, sampler="fallback", num_samples=1,
+                         return_candidates=candidates)
     out.append(("fallback only", replay.planner_fn(None, cfg), "fallback"))
     if not candidates:
         out.append(("logged ego", replay.replay_fn, "log replay, the noise floor"))
@@ -311,19 +317,16 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
     """highway-env evaluation of Frenet (and FlowPlan / sigma-VAE with params)."""
     from flowplan_jax.sim import highway_env as hw
 
-    cost = cost_config(args.cost)
     planners = [
-        ("Frenet (grid)", None, PlannerConfig(sampler="frenet_grid", cost=cost,
-                                              fallback=FALLBACK)),
-        ("fallback only", None, PlannerConfig(sampler="fallback", num_samples=1, cost=cost,
-                                              fallback=FALLBACK)),
+        ("Frenet (grid)", None, planner_config(args, sampler="frenet_grid")),
+        ("fallback only", None, planner_config(args, sampler="fallback", num_samples=1)),
     ]
     if params is not None:
         for name, sampler in (("FlowPlan", "flowplan"), ("sigma-VAE", "vae")):
             needed = ("flowplan", "vae") if sampler == "flowplan" else ("vae",)
             if all(getattr(params, f) is not None for f in needed):
-                planners.insert(0, (name, params, PlannerConfig(
-                    sampler=sampler, num_samples=n, cost=cost, fallback=FALLBACK)))
+                planners.insert(0, (name, params, planner_config(
+                    args, sampler=sampler, num_samples=n)))
     # The baseline: highway-env's own IDMVehicle (IDM + MOBIL) drives the ego, target speed
     # the driving cost's desired speed on these roads (no map limit: default_speed_limit).
     idm_speed = min(costs.DRIVING_COST.default_speed_limit, costs.DRIVING_COST.desired_speed)
@@ -335,7 +338,8 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
     out: dict = {"seeds": seeds, "steps": args.highway_steps, "cost": args.cost,
                  "checkpoint": str(getattr(args, "checkpoint", None)),
                  "flowplan_checkpoint": str(getattr(args, "flowplan_checkpoint", None)),
-                 "control": args.control, "idm_target_speed": idm_speed, "results": {}}
+                 "control": args.control, "tail_steps": args.tail_steps,
+                 "idm_target_speed": idm_speed, "results": {}}
     steps = {name: hw.jitted_plan_step(p, pcfg) if pcfg is not None else None
              for name, p, pcfg in planners}  # one compile per planner
     env_ids = [e.strip() for e in getattr(args, "highway_envs", ",".join(hw.ENV_IDS)).split(",")
@@ -388,6 +392,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="refuse a data folder with an unreadable file (default: skip it)")
     ap.add_argument("--cost", default="driving", choices=("driving", "paper"),
                     help="planner cost: costs.DRIVING_COST or the paper's CostConfig()")
+    ap.add_argument("--tail-steps", type=int, default=0,
+                    help="rank candidates with a lane-following IDM tail of this many 0.1 s "
+                         "steps after the plan (flowplan_jax.tail; 0: off)")
     ap.add_argument("--control", default="track", choices=CONTROL_MODES,
                     help="plan -> executed control (sim.control)")
     ap.add_argument("--modes", default="non-reactive,reactive",

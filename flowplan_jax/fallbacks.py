@@ -81,6 +81,27 @@ class FallbackConfig:
                                  f"got {getattr(self, name)}")
 
 
+def lane_tracking_steer(
+    state: jnp.ndarray,
+    d: jnp.ndarray,
+    heading_ref: jnp.ndarray,
+    kappa_ref: jnp.ndarray,
+    bicycle: BicycleConfig = BicycleConfig(),
+    config: FallbackConfig = FallbackConfig(),
+) -> jnp.ndarray:
+    """The lane-tracking law of the module docstring: steering (rad) `(...)` for states
+    `(..., 6)` at lateral offset `d` (m, + left) from a lane whose heading and curvature at
+    the state's foot point are `heading_ref` (rad) and `kappa_ref` (1/m), all `(...)`."""
+    v = jnp.maximum(state[..., 3], config.min_speed)
+    lat = -jnp.clip(d / config.lateral_time, -config.max_lateral_speed, config.max_lateral_speed)
+    heading_cmd = heading_ref + jnp.arcsin(jnp.clip(lat / v, -0.5, 0.5))
+    corr = wrap_angle(heading_cmd - state[..., 2]) / (v * config.heading_time)
+    limit = config.max_lateral_accel / (v * v)
+    kappa = kappa_ref + jnp.clip(corr, -limit, limit)
+    steer = jnp.arctan(bicycle.wheelbase * kappa)
+    return jnp.clip(steer, -bicycle.max_steer, bicycle.max_steer)
+
+
 def _track_lane(
     state: jnp.ndarray,
     accels: jnp.ndarray,
@@ -95,15 +116,7 @@ def _track_lane(
     def body(carry: jnp.ndarray, accel: jnp.ndarray):
         s, d = lane.project(carry[:2])
         _, heading_ref, kappa_ref = lane.to_cartesian(s, jnp.zeros_like(s))
-        v = jnp.maximum(carry[3], config.min_speed)
-        lat = -jnp.clip(d / config.lateral_time, -config.max_lateral_speed,
-                        config.max_lateral_speed)
-        heading_cmd = heading_ref + jnp.arcsin(jnp.clip(lat / v, -0.5, 0.5))
-        corr = wrap_angle(heading_cmd - carry[2]) / (v * config.heading_time)
-        limit = config.max_lateral_accel / (v * v)
-        kappa = kappa_ref + jnp.clip(corr, -limit, limit)
-        steer = jnp.arctan(bicycle.wheelbase * kappa)
-        steer = jnp.clip(steer, -bicycle.max_steer, bicycle.max_steer)
+        steer = lane_tracking_steer(carry, d, heading_ref, kappa_ref, bicycle, config)
         control = jnp.stack([accel, steer])
         return step_bicycle(carry, control, bicycle), control
 

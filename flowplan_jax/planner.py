@@ -38,6 +38,7 @@ from flowplan_jax.dynamics import BicycleConfig, initial_state_from, rollout_bic
 from flowplan_jax.refine import RefineConfig, refine_controls
 from flowplan_jax.samplers import learned
 from flowplan_jax.samplers.frenet import FrenetConfig, frenet_candidates
+from flowplan_jax.tail import TailConfig, tail_cost
 from flowplan_jax.types import HORIZON_STEPS, Observation, Scene, Trajectory, observation_of
 
 LATENT_SAMPLERS = learned.LATENT_SAMPLERS  # ("flowplan", "vae", "naf", "il")
@@ -71,6 +72,9 @@ class PlannerConfig:
       include_fallbacks: add the safety fallbacks to the candidate set (default True;
         False is the paper's protocol, every sampler on its own).
       return_candidates: also return every candidate trajectory and cost.
+      tail: a lane-following IDM continuation of every candidate, costed and added to its
+        cost for the ranking (`flowplan_jax.tail`; `tail.steps = 0`, the default, is off).
+        For closed loop: the executed controls stay the candidate's own.
       cost, bicycle, frenet, fallback: configs of the parts.
     """
 
@@ -86,6 +90,7 @@ class PlannerConfig:
     bicycle: BicycleConfig = BicycleConfig()
     frenet: FrenetConfig = FrenetConfig()
     fallback: fb.FallbackConfig = fb.FallbackConfig()
+    tail: TailConfig = TailConfig()
 
     def __post_init__(self) -> None:
         if self.sampler not in SAMPLERS:
@@ -109,6 +114,11 @@ class PlannerConfig:
         if self.cem.iterations and self.sampler not in LATENT_SAMPLERS:
             raise ValueError(
                 f"PlannerConfig.cem: CEM runs in a latent space; sampler {self.sampler!r} has none"
+            )
+        if self.tail.steps and self.refine.steps:
+            raise ValueError(
+                "PlannerConfig: tail and refine cannot be combined (refinement descends the "
+                "plan's cost without the tail)"
             )
         if self.sampler == "fallback" and not self.include_fallbacks:
             raise ValueError("PlannerConfig: sampler 'fallback' needs include_fallbacks=True")
@@ -231,6 +241,9 @@ def plan(
         parts.append(_Candidates(f_trajs, f_controls, jnp.zeros((f_controls.shape[0],))))
     cands = _concat(parts)
     costs, terms = batched_planner_cost(cands.trajectories, obs, config.cost)
+    if config.tail.steps:
+        costs = costs + tail_cost(cands.trajectories, obs, config.cost, config.tail,
+                                  config.bicycle)
     costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
     best = jnp.argmin(costs).astype(jnp.int32)
     best_traj = cands.trajectories[best]

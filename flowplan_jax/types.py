@@ -348,7 +348,8 @@ class Plan:
 
     - `trajectory`: Trajectory, T+1 steps, the chosen plan.
     - `controls`: `(T, 2)` acceleration (m/s^2), steering (rad).
-    - `cost`: scalar total planner cost; `cost_terms`: dict of scalar per-term costs.
+    - `cost`: scalar total planner cost (plus the tail's cost when `PlannerConfig.tail` is
+      on); `cost_terms`: dict of scalar per-term costs of the plan itself (no tail).
     - `log_prob`: scalar sampler log-density of the chosen sample (nan-free; 0 where the
       sampler has no density, e.g. Frenet or a fallback).
     - `index`: int32 index of the chosen candidate; `is_fallback`: bool.
