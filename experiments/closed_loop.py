@@ -73,6 +73,11 @@ IDM_ROW = "IDM"  # highway-env's IDMVehicle drives the ego (highway table only)
 # +1.5 m/s^2 (a planner whose samples lose to the fallbacks can still slow down gently and
 # speed up again; chosen on highway-env seeds 100-104, never on the reported ones).
 FALLBACK = FallbackConfig(lane_accels=(-3.0, -1.0, 1.5))
+# Every closed-loop planner row ranks its candidates with a 2 s IDM tail (flowplan_jax.tail;
+# chosen with DRIVING_COST's cut-in weight on highway-env val seeds 100-109, see
+# costs.CostConfig: mean speed 23.51 -> 23.73 m/s and min settled time gap 1.15 -> 1.28 s on
+# highway-v0, merge-v0 min gap 0.51 -> 0.73 s).
+TAIL_STEPS = 20
 MODE_COLUMNS = (
     ("collision_rate", "collision", "{:.3f}"),
     ("off_route_rate", "off-route", "{:.3f}"),
@@ -198,7 +203,7 @@ def cost_config(name: str) -> costs.CostConfig:
 def planner_config(args: argparse.Namespace, **kw) -> PlannerConfig:
     """A closed-loop planner row's config: `--cost`, the closed-loop fallbacks and the
     `--tail-steps` tail (`flowplan_jax.tail`) on top of `kw`."""
-    tail = TailConfig(steps=getattr(args, "tail_steps", 0))
+    tail = TailConfig(steps=getattr(args, "tail_steps", TAIL_STEPS))
     return PlannerConfig(cost=cost_config(args.cost), fallback=FALLBACK, tail=tail, **kw)
 
 
@@ -338,7 +343,7 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
     out: dict = {"seeds": seeds, "steps": args.highway_steps, "cost": args.cost,
                  "checkpoint": str(getattr(args, "checkpoint", None)),
                  "flowplan_checkpoint": str(getattr(args, "flowplan_checkpoint", None)),
-                 "control": args.control, "tail_steps": args.tail_steps,
+                 "control": args.control, "tail_steps": getattr(args, "tail_steps", TAIL_STEPS),
                  "idm_target_speed": idm_speed, "results": {}}
     steps = {name: hw.jitted_plan_step(p, pcfg) if pcfg is not None else None
              for name, p, pcfg in planners}  # one compile per planner
@@ -392,9 +397,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="refuse a data folder with an unreadable file (default: skip it)")
     ap.add_argument("--cost", default="driving", choices=("driving", "paper"),
                     help="planner cost: costs.DRIVING_COST or the paper's CostConfig()")
-    ap.add_argument("--tail-steps", type=int, default=0,
+    ap.add_argument("--tail-steps", type=int, default=TAIL_STEPS,
                     help="rank candidates with a lane-following IDM tail of this many 0.1 s "
-                         "steps after the plan (flowplan_jax.tail; 0: off)")
+                         f"steps after the plan (flowplan_jax.tail; default {TAIL_STEPS}, "
+                         "0: off)")
     ap.add_argument("--control", default="track", choices=CONTROL_MODES,
                     help="plan -> executed control (sim.control)")
     ap.add_argument("--modes", default="non-reactive,reactive",

@@ -170,24 +170,33 @@ class CostConfig:
 
     `DRIVING_COST` closed-loop options (chosen in highway-env on seeds 100-104, never the
     reported seeds; `experiments.closed_loop`): `headway_closing_decel = 6` m/s^2,
-    `headway_adjacent_weight = 0.02`, `w_speed_under = 0.02`. With the constant time
-    headway alone FlowPlan drove at 28-29 m/s past 15-20 m/s traffic, and a car cutting in
-    10 m ahead (closing at 10 m/s) could not be avoided even by braking at -8 m/s^2; the
-    closing term makes a slow leader within braking range pay before it is close, the
-    cut-in hypothesis removes the merge-v0 crash of seed 100 (without it 1/5 crash), and
+    `headway_adjacent_weight = 0.02` (now 0.005, below), `w_speed_under = 0.02`. With the
+    constant time headway alone FlowPlan drove at 28-29 m/s past 15-20 m/s traffic, and a
+    car cutting in 10 m ahead (closing at 10 m/s) could not be avoided even by braking at -8
+    m/s^2; the closing term makes a slow leader within braking range pay before it is close,
+    the cut-in hypothesis removes the merge-v0 crash of seed 100 (without it 1/5 crash), and
     the under-speed gain (0.02: 20 m/s under v_des costs 8 per step) makes staying behind
-    slow traffic cost enough for a lane change into a faster lane to win within 2 s
-    (mean speed on seeds 100-104 of highway-v0 21.9 -> 22.9 m/s, IDM 22.8; min settled
-    time gap >= 1.1 s). Tried on the same seeds: closing 4 (21.1 m/s), adjacent weight
-    0.05 (20.2 m/s), 0 (merge crash). Before these options, `w_speed_under` was 0 because
-    an under-speed gain rewarded accelerating into slow traffic; the closing term now
-    charges that. On NGSIM with the protocol below (600 train / 300 val snippets,
-    2020a files as built now), the expert costs less than (before -> with these options,
-    train; val): brake 64 -> 70 %; 56 -> 74 %, swerve 84 -> 79 %; 79 -> 78 %, +2.5
-    87 -> 91 %; 85 -> 88 %, +1.5 80 -> 86 %; 80 -> 80 %, jitter 98 -> 97 %; 94 -> 93 %
-    (`w_speed_under = 0` alone: brake 51 %; 39 %). The gains before:
-    `w_speed_over = 0.5` (a constant-speed optimum 0.1 m/s above
-    `v_des`),
+    slow traffic cost enough for a lane change into a faster lane to win within 2 s (mean
+    speed on seeds 100-104 of highway-v0 21.9 -> 22.9 m/s, IDM 22.8; min settled time gap >=
+    1.1 s). Tried on the same seeds: closing 4 (21.1 m/s), adjacent weight 0.05 (20.2 m/s),
+    0 (merge crash). **Re-chosen with the closed-loop tail** (issue 13, `flowplan_jax.tail`,
+    `experiments.closed_loop --tail-steps 20`) on highway-env val seeds 100-109 (30 s;
+    highway-v0 and merge-v0; FlowPlan of the fast profile, N = 128; IDM baseline 22.66 m/s):
+    `headway_adjacent_weight` 0.02 held FlowPlan at 21.4 m/s (21.5 without the tail): on the
+    seeds it lost most it drove beside or just behind cars in the next lane at their pace
+    for whole episodes, paying 20-25 of cut-in headway per plan, where highway-env's
+    IDM/MOBIL ego passes them. Highway-v0 speed / min settled time gap, merge-v0 min gap, 0
+    collisions in every row: 0.01 22.76 / 1.40, 0.98; **0.005 23.73 / 1.28, 0.73** (without
+    the tail 23.51 / 1.15, 0.51); 0 24.40 / 1.15, 0.40. 0.005 is kept: it keeps a hedge
+    against cut-ins (the merge-v0 gaps shrink fastest below it). The NGSIM calibration
+    percentages below were measured with 0.02 (the weight only charges actors in the next
+    lane). Before these options, `w_speed_under` was 0 because an under-speed gain rewarded
+    accelerating into slow traffic; the closing term now charges that. On NGSIM with the
+    protocol below (600 train / 300 val snippets, 2020a files as built now), the expert
+    costs less than (before -> with these options, train; val): brake 64 -> 70 %; 56 -> 74
+    %, swerve 84 -> 79 %; 79 -> 78 %, +2.5 87 -> 91 %; 85 -> 88 %, +1.5 80 -> 86 %; 80 -> 80
+    %, jitter 98 -> 97 %; 94 -> 93 % (`w_speed_under = 0` alone: brake 51 %; 39 %). The
+    gains before: `w_speed_over = 0.5` (a constant-speed optimum 0.1 m/s above `v_des`),
     `w_headway = 0.1` with `time_headway = 1.0` s and `min_gap = 2` m (a 5 m violation held
     for 2 s costs 50 m of progress, more than braking), `w_bounds = 100` (a 10 % violation
     at one step costs 1) with `max_lateral_accel = 4` m/s^2. Chosen by the reasoning above
@@ -201,10 +210,10 @@ class CostConfig:
     some of the expert's lead over hard braking (NGSIM drivers follow at ~1 s) for a large
     gain against accelerating, which is what closed loop needs. Tried and not chosen:
     `w_headway` 0.05 / 0.02 (brake 70 / 72 %, +2.5 77 / 72 %), 0.2 (63 %, 84 %);
-    `time_headway` 0.7 s (71 %, 75 %); `max_lateral_accel = 6` (bounds charged on 7 % instead
-    of 18 % of experts, but +2.5 64 %). The expert pays headway in 71 % of train snippets and
-    bounds in 18 % (lateral acceleration of the noisy recovered curvature: max v^2 |kappa|
-    median 1.2, p90 5.0, p99 8.6 m/s^2).
+    `time_headway` 0.7 s (71 %, 75 %); `max_lateral_accel = 6` (bounds charged on 7 %
+    instead of 18 % of experts, but +2.5 64 %). The expert pays headway in 71 % of train
+    snippets and bounds in 18 % (lateral acceleration of the noisy recovered curvature: max
+    v^2 |kappa| median 1.2, p90 5.0, p99 8.6 m/s^2).
 
     Attributes:
       w_progress, w_centerline, w_obstacle, w_jerk, w_twist: the paper's gains (>= 0).
@@ -288,7 +297,7 @@ DRIVING_COST = CostConfig(
     time_headway=1.0,
     min_gap=2.0,
     headway_closing_decel=6.0,
-    headway_adjacent_weight=0.02,
+    headway_adjacent_weight=0.005,
     max_lateral_accel=4.0,
     w_road=10.0,
     road_half_width=1.0,

@@ -66,6 +66,7 @@ def test_closed_loop_rows_use_the_driving_cost_and_the_extra_fallbacks(monkeypat
         @staticmethod
         def jitted_plan_step(params, pcfg):
             assert pcfg.fallback == cl.FALLBACK and pcfg.cost is costs.DRIVING_COST
+            assert pcfg.tail.steps == cl.TAIL_STEPS > 0  # closed loop ranks with the tail
             return pcfg
 
         @staticmethod
