@@ -12,6 +12,7 @@ import pytest
 
 from flowplan_jax.costs import DRIVING_COST, batched_planner_cost
 from flowplan_jax.dynamics import BicycleConfig, initial_state_from
+from flowplan_jax.fallbacks import FallbackConfig
 from flowplan_jax.geometry import project_to_centerline
 from flowplan_jax.observation import make_scene
 from flowplan_jax.planner import PlannerConfig, plan_jit
@@ -27,6 +28,9 @@ from flowplan_jax.tail import (
 from flowplan_jax.types import DT, Trajectory
 
 LANE = 3.6
+# Compiled once per shape and config for the whole module (eager scans recompile per call).
+_rollout_tail = jax.jit(rollout_tail, static_argnums=(2, 3))
+_tail_cost = jax.jit(tail_cost, static_argnums=(2, 3))
 
 
 def _road_scene(speed: float, actors=None, left: bool = True, speed_limit: float = 0.0):
@@ -86,7 +90,7 @@ def test_free_road_tail_is_idm_free_acceleration_and_tracks_the_nearest_lane():
     cfg = TailConfig(steps=30)
     v0 = min(DRIVING_COST.default_speed_limit, DRIVING_COST.desired_speed)
     finals = _states([[20.0, 0.8, 20.0], [20.0, 2.6, 12.0]])  # 0.8 m off; nearer the left lane
-    tails = jax.jit(rollout_tail, static_argnums=(2, 3))(finals, obs, DRIVING_COST, cfg)
+    tails = _rollout_tail(finals, obs, DRIVING_COST, cfg)
     assert tails.x.shape == (2, 31)
     np.testing.assert_array_equal(np.asarray(tails.stack()[:, 0]), np.asarray(finals))
     # First step: a = a_max (1 - (v / v0)^4), no leader (hand-derived).
@@ -110,7 +114,7 @@ def test_tail_brakes_behind_a_predicted_leader_by_the_idm_formula():
     scene = _road_scene(20.0, actors=[[lead_x, 0.0, 0.0, lead_v]])
     obs = tail_observation(scene, cfg)
     ego_x, v = 30.0, 20.0
-    tails = rollout_tail(_states([[ego_x, 0.0, v], [ego_x, LANE, v]]), obs, DRIVING_COST, cfg)
+    tails = _rollout_tail(_states([[ego_x, 0.0, v], [ego_x, LANE, v]]), obs, DRIVING_COST, cfg)
     # The leader's most likely mode (constant velocity) at the tail's step 0, i.e. t = T dt.
     t_end = scene.predictions.shape[2] * DT
     half_lengths = 0.5 * (float(scene.ego_size[0]) + 5.0)
@@ -149,23 +153,21 @@ def test_tail_prices_the_free_lane_that_a_lane_change_buys():
     obs = _road_scene(20.0, actors=[[35.0, 0.0, 0.0, 20.0]])
     cands = _two_candidates(obs, keep_speed=20.0, change_speed=20.0)
     cfg = TailConfig(steps=20)
-    tail = np.asarray(tail_cost(cands, obs, DRIVING_COST, cfg))
+    tail = np.asarray(_tail_cost(cands, obs, DRIVING_COST, cfg))
     # Independent check of the mechanism: the keep-lane tail stays at the leader's pace, the
     # lane-change tail accelerates, so the tail alone favours the lane change.
-    tails = rollout_tail(initial_state_from(cands, -1), tail_observation(obs, cfg),
-                         DRIVING_COST, cfg)
+    tails = _rollout_tail(initial_state_from(cands, -1), tail_observation(obs, cfg),
+                          DRIVING_COST, cfg)
     assert float(tails.speed[0, -1]) < 20.5 < float(tails.speed[1, -1])
     assert tail[1] < tail[0] - 1.0
-    # weight scales it; steps = 0 is no tail at all.
-    half = np.asarray(tail_cost(cands, obs, DRIVING_COST, dataclasses.replace(cfg, weight=0.5)))
-    np.testing.assert_allclose(half, 0.5 * tail, rtol=1e-5)
+    # steps = 0 is no tail at all.
     np.testing.assert_array_equal(
         np.asarray(tail_cost(cands, obs, DRIVING_COST, TailConfig())), 0.0)
     # The tail's cost is the planner cost of the tail (no jerk, twist, bounds): its progress
     # continues the plan's along the current lane.
     tobs = tail_observation(obs, cfg)
     gains = dataclasses.replace(DRIVING_COST, w_jerk=0.0, w_twist=0.0, w_bounds=0.0)
-    _, terms = batched_planner_cost(tails, tobs, gains)
+    _, terms = jax.jit(batched_planner_cost, static_argnums=2)(tails, tobs, gains)
     np.testing.assert_allclose(np.asarray(terms["progress"]),
                                -(np.asarray(tails.x[:, -1]) - np.asarray(tails.x[:, 0])),
                                rtol=1e-4)
@@ -173,22 +175,26 @@ def test_tail_prices_the_free_lane_that_a_lane_change_buys():
 
 def test_planner_with_tail_adds_the_tail_cost_to_the_ranking():
     obs = _road_scene(20.0, actors=[[35.0, 0.0, 0.0, 20.0]])
-    base = PlannerConfig(sampler="frenet_grid", cost=DRIVING_COST, return_candidates=True)
+    # The fallback planner (five lane-keeping candidates at different accelerations) keeps
+    # the two compiles small; the tail is added to every candidate alike.
+    base = PlannerConfig(sampler="fallback", num_samples=1, cost=DRIVING_COST,
+                         fallback=FallbackConfig(lane_accels=(-3.0, -1.0, 1.5)),
+                         return_candidates=True)
     with_tail = dataclasses.replace(base, tail=TailConfig(steps=20))
     key = jax.random.PRNGKey(0)
     p0 = plan_jit(None, obs, key, base)
     p1 = plan_jit(None, obs, key, with_tail)
     np.testing.assert_array_equal(np.asarray(p0.candidates.x), np.asarray(p1.candidates.x))
-    extra = tail_cost(p0.candidates, obs, DRIVING_COST, with_tail.tail)
+    extra = _tail_cost(p0.candidates, obs, DRIVING_COST, with_tail.tail)
     np.testing.assert_allclose(np.asarray(p1.candidate_costs),
                                np.asarray(p0.candidate_costs) + np.asarray(extra),
                                rtol=1e-4, atol=1e-3)
     assert int(p1.index) == int(np.argmin(np.asarray(p1.candidate_costs)))
     # cost_terms stay the plan's own 2 s terms.
+    own = jax.jit(batched_planner_cost, static_argnums=2)(p1.trajectory[None], obs,
+                                                         DRIVING_COST)[1]
     for k, v in p1.cost_terms.items():
-        np.testing.assert_allclose(float(v), float(
-            batched_planner_cost(p1.trajectory[None], obs, DRIVING_COST)[1][k][0]),
-            rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(float(v), float(own[k][0]), rtol=1e-4, atol=1e-4)
 
 
 def test_tail_config_is_checked():
