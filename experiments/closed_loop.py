@@ -343,7 +343,8 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
     out: dict = {"seeds": seeds, "steps": args.highway_steps, "cost": args.cost,
                  "checkpoint": str(getattr(args, "checkpoint", None)),
                  "flowplan_checkpoint": str(getattr(args, "flowplan_checkpoint", None)),
-                 "control": args.control, "tail_steps": getattr(args, "tail_steps", TAIL_STEPS),
+                 "control": args.control,
+                 "tail_steps": getattr(args, "tail_steps", TAIL_STEPS),
                  "idm_target_speed": idm_speed, "results": {}}
     steps = {name: hw.jitted_plan_step(p, pcfg) if pcfg is not None else None
              for name, p, pcfg in planners}  # one compile per planner
@@ -448,7 +449,8 @@ def main(argv: list[str] | None = None) -> int:
             "",
             f"Seeds {hw_out['seeds']}, up to {args.highway_steps} steps of 0.1 s "
             f"(simulation 20 Hz, policy 10 Hz, ContinuousAction); cost {args.cost}, control "
-            f"{args.control}. Min time gap: bumper gap to the leader in the ego's lane / ego "
+            f"{args.control}, tail {hw_out['tail_steps']} steps. Min time gap: bumper gap to "
+            "the leader in the ego's lane / ego "
             "speed while the ego is settled in its lane, from 2 s on (the spawn spacing is "
             "not the policy's), the minimum over all episodes (median of the per-episode "
             "minima); 'from 0 s' counts every step. IDM: highway-env's IDMVehicle drives the "
@@ -516,6 +518,7 @@ def _replay(args: argparse.Namespace, data_dir: Path, config: replay.SimConfig,
         "skipped": skipped,
         "sim_config": {"max_steps": config.max_steps, "dt": config.scene.dt,
                        "control": args.control, "cost": args.cost,
+                       "tail_steps": getattr(args, "tail_steps", TAIL_STEPS),
                        "idm": dataclasses.asdict(config.idm),
                        "lane_half_width_m": mcfg.lane_half_width,
                        "off_route_margin_m": mcfg.off_route_margin},
@@ -533,7 +536,8 @@ def _replay(args: argparse.Namespace, data_dir: Path, config: replay.SimConfig,
         f"{len(metas)} episodes ({args.split} split of {data_dir.name}, up to "
         f"{config.max_steps * config.scene.dt:.0f} s each, mean "
         f"{np.mean([m['num_steps'] for m in metas]) * 0.1:.2f} s); cost {args.cost}, control "
-        f"{args.control}. Non-reactive: the other vehicles replay the log; reactive: IDM agents "
+        f"{args.control}, tail {getattr(args, 'tail_steps', TAIL_STEPS)} steps. Non-reactive: "
+        "the other vehicles replay the log; reactive: IDM agents "
         "on their logged paths (the log until a leader is closer than in the log). Off-route: "
         f"farther than {mcfg.lane_half_width} + {mcfg.off_route_margin} m from every lane "
         "option of the route's road at t0 (route lane, left, right). Lane changes: the "

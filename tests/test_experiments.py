@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import pytest
 
@@ -119,15 +120,24 @@ def test_rerun_skips_trained_stages(quick_run, data_dir):
 
 
 def test_evaluate_cli_reads_the_run_folder(quick_run, data_dir, tmp_path):
-    # Smoke test of the CLI on the saved models. (Its numbers were compared with run()'s,
-    # but both come from the same evaluation function: not an independent reference.)
+    # The CLI on run()'s model files, data and profile evaluates the same weights and scenes,
+    # so it finds run()'s finished sections by their key (weights, scenes, profile) and
+    # recomputes only the one removed here: the whole evaluation is not repeated in CI.
+    # (Its numbers come from the same evaluation function as run()'s: a smoke test of the
+    # CLI and of the key, not an independent reference.)
     out, results = quick_run
+    sections = tmp_path / "eval-sections"
+    shutil.copytree(out / "eval-sections", sections)
+    copied = sorted(p.stem.replace("__", "/") for p in sections.glob("*.json"))
+    assert "table" in copied and len(copied) > 3
+    (sections / "table.json").unlink()
     code = evaluate_cli.main([
         "--checkpoint", str(out / "models"), "--data", str(data_dir), "--out", str(tmp_path),
         "--profile", "quick", "--split", "test",
     ])
     assert code == 0
     again = json.loads((tmp_path / "results.json").read_text())
+    assert sorted(again["resumed_sections"]) == [c for c in copied if c != "table"]
     assert set(again["table"]) == set(results["table"]) and _all_finite(again["table"])
     assert set(again["best_of_n"]) == set(results["best_of_n"])
 

@@ -3,6 +3,8 @@ and the closed-loop planner rows of `experiments.closed_loop` (their fallbacks a
 
 from __future__ import annotations
 
+import json
+
 import jax
 import numpy as np
 from scene_factory import make_scene
@@ -93,3 +95,20 @@ def test_closed_loop_rows_use_the_driving_cost_and_the_extra_fallbacks(monkeypat
     args.planners = "IDM"
     steps.clear()
     assert list(cl.run_highway(args, None, 8)["results"]["highway-v0"]) == [cl.IDM_ROW]
+
+
+def test_closed_loop_cli_end_to_end_records_the_tail(tmp_path):
+    # The whole CLI on a tiny budget: one 3-step highway-v0 episode, the fallback planner
+    # and the IDM row (one small compile), report and JSON.
+    from experiments import closed_loop as cl
+
+    code = cl.main(["--no-replay", "--out", str(tmp_path), "--planners", "fallback only,IDM",
+                    "--highway-seeds", "1", "--highway-steps", "3", "--highway-envs",
+                    "highway-v0"])
+    assert code == 0
+    hw = json.loads((tmp_path / "highway_env.json").read_text())
+    assert hw["tail_steps"] == cl.TAIL_STEPS
+    assert set(hw["results"]["highway-v0"]) == {"fallback only", cl.IDM_ROW}
+    assert hw["results"]["highway-v0"]["fallback only"]["runs"][0]["steps"] == 3.0
+    report = (tmp_path / "report.md").read_text()
+    assert f"tail {cl.TAIL_STEPS} steps" in report and "## highway-env" in report
