@@ -6,6 +6,7 @@ import json
 import math
 import shutil
 
+import numpy as np
 import pytest
 
 from experiments import evaluate as evaluate_cli
@@ -93,9 +94,16 @@ def test_the_quick_profile_means_something(quick_run):
     out, results = quick_run
     table, bon = results["table"], results["best_of_n"]
     fp, prior = table["FlowPlan"], table["sigma-VAE"]
-    # rows that differ beyond print precision (they were identical to the last digit)
-    assert abs(fp["cost"] - prior["cost"]) > 0.05
-    assert abs(fp["progress"] - prior["progress"]) > 0.05
+    # The rows differ (an untrained flow gave the prior's row to the last digit), checked
+    # per (seed, scene) rather than on the means: two trained rows can have means within
+    # print precision by coincidence (an AMD EPYC machine trained a flow whose mean cost
+    # came 0.02 from the prior's while its scene costs differed by up to 1.5).
+    per_scene = json.loads((out / "per_scene.json").read_text())["table"]
+    for metric in ("cost", "progress"):
+        diff = np.abs(np.asarray(per_scene["FlowPlan"]["values"][metric])
+                      - np.asarray(per_scene["sigma-VAE"]["values"][metric]))
+        assert np.mean(diff > 0.05) > 0.5, (metric, diff)
+    assert fp["cost"] != prior["cost"] and fp["progress"] != prior["progress"]
     # Not asserted here: FlowPlan below the prior at N = 1. On the synthetic scenes it is
     # (test split -23.7 vs -22.5, val -25.5 vs -22.9), but on this 6-file NGSIM slice the
     # flow stops on its validation plateau after 4 epochs and sits 0.2 below the prior with
