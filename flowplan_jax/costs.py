@@ -413,10 +413,7 @@ def _lane_terms(
       distance beyond h outside the outermost lane option (0 between two options).
     """
     s, d, length, valid = project_to_lanes(xy, scene.lanes, scene.lanes_mask)  # (L, ...)
-    shape = (s.shape[0],) + (1,) * (s.ndim - 1)
-    length, valid = length.reshape(shape), valid.reshape(shape)
-    current = (jnp.arange(s.shape[0]) == 0).reshape(shape)
-    option = current | (valid & (s >= 0.0) & (s <= length))
+    option = lane_options(s, length, valid)
     d2 = jnp.min(jnp.where(option, d * d, jnp.inf), axis=0)
     if road_half_width is None:
         return s[0], d2
@@ -424,6 +421,16 @@ def _lane_terms(
     left = jnp.min(jnp.where(option, d, jnp.inf), axis=0) - road_half_width
     right = jnp.min(jnp.where(option, -d, jnp.inf), axis=0) - road_half_width
     return s[0], d2, jax.nn.relu(left) ** 2 + jax.nn.relu(right) ** 2
+
+
+def lane_options(s: jnp.ndarray, length: jnp.ndarray, valid: jnp.ndarray) -> jnp.ndarray:
+    """Where each lane of `project_to_lanes` is an option `(L, ...)` bool: the current lane
+    (index 0) always, a side lane where it exists and the point projects inside its valid
+    extent (`0 <= s <= length`). `s` `(L, ...)`, `length` and `valid` `(L,)`."""
+    shape = (s.shape[0],) + (1,) * (s.ndim - 1)
+    length, valid = length.reshape(shape), valid.reshape(shape)
+    current = (jnp.arange(s.shape[0]) == 0).reshape(shape)
+    return current | (valid & (s >= 0.0) & (s <= length))
 
 
 def desired_speed(scene: Observation, config: CostConfig) -> jnp.ndarray:

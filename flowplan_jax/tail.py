@@ -45,10 +45,10 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from flowplan_jax.costs import CostConfig, batched_planner_cost, desired_speed
+from flowplan_jax.costs import CostConfig, batched_planner_cost, desired_speed, lane_options
 from flowplan_jax.dynamics import BicycleConfig, initial_state_from, step_bicycle
 from flowplan_jax.fallbacks import FallbackConfig, lane_tracking_steer
-from flowplan_jax.geometry import CenterlineLookup, arc_length, safe_norm
+from flowplan_jax.geometry import CenterlineLookup, project_to_lanes, safe_norm
 from flowplan_jax.types import Observation, Trajectory
 
 
@@ -134,17 +134,6 @@ def tail_observation(obs: Observation, config: TailConfig) -> Observation:
     )
 
 
-def _lane_choice(
-    s: jnp.ndarray, d: jnp.ndarray, lanes_mask: jnp.ndarray, lanes: jnp.ndarray
-) -> jnp.ndarray:
-    """Index `(N,)` of the nearest lane option for points with Frenet `(s, d)` `(L, N)`."""
-    length = jax.vmap(arc_length)(lanes, lanes_mask)[:, -1][:, None]
-    valid = (jnp.sum(lanes_mask.astype(jnp.int32), -1) >= 2)[:, None]
-    current = (jnp.arange(s.shape[0]) == 0)[:, None]
-    option = current | (valid & (s >= 0.0) & (s <= length))
-    return jnp.argmin(jnp.where(option, jnp.abs(d), jnp.inf), axis=0)
-
-
 def rollout_tail(
     final_states: jnp.ndarray,
     obs: Observation,
@@ -179,9 +168,10 @@ def rollout_tail(
     in_lane = (jnp.abs(d_act) < config.lane_half_width) & obs.actor_mask[None, :, None]
     half_len = 0.5 * (obs.ego_size[0] + obs.actor_size[:, 0])  # (A,)
 
-    s0 = jnp.stack([lk.project(final_states[:, :2])[0] for lk in lookups])
-    d0 = jnp.stack([lk.project(final_states[:, :2])[1] for lk in lookups])
-    lane = _lane_choice(s0, d0, masks, lanes)  # (N,)
+    # The nearest lane option at the final position, as the cost's centerline term sees it.
+    s0, d0, length, valid = project_to_lanes(final_states[:, :2], lanes, masks)  # (L, N)
+    option = lane_options(s0, length, valid)
+    lane = jnp.argmin(jnp.where(option, jnp.abs(d0), jnp.inf), axis=0)  # (N,)
     pick = jax.nn.one_hot(lane, lanes.shape[0], dtype=jnp.float32).T  # (L, N)
     v_des = desired_speed(obs, cost)
     root_ab = 2.0 * jnp.sqrt(config.idm_max_accel * config.idm_comfort_decel)
