@@ -6,7 +6,11 @@ when the plan ends, so its cost sees the lateral manoeuvre (centerline, jerk, tw
 not the free lane it buys, and keep-lane wins; on highway-v0 FlowPlan and the Frenet grid
 followed slow leaders for whole episodes while highway-env's IDM/MOBIL vehicles overtook.
 The tail gives every candidate (samples and fallbacks alike) the same simple continuation
-from its final state, so the ranking sees where each plan leaves the car:
+from its final state, so the ranking sees where each plan leaves the car. Measured on
+highway-env val seeds 100-109 (`costs.CostConfig`, DRIVING_COST): with the cut-in weight
+0.005 the tail adds 0.2 m/s (23.51 -> 23.73) and raises the min settled time gaps
+(highway-v0 1.15 -> 1.28 s, merge-v0 0.51 -> 0.73 s); the larger part of the speed came
+from the cut-in weight (0.02 -> 0.005), not from the tail.
 
 - lane: the lane option nearest to the candidate's final position (the current lane always
   counts, a side lane where the point lies inside its valid extent, as in the cost);
@@ -29,8 +33,9 @@ from its final state, so the ranking sees where each plan leaves the car:
   the planner's gains except jerk, twist and bounds (the tail is a model of what follows,
   not a plan to smooth) and the headway's cut-in hypothesis for cars in the next lane
   (`headway_adjacent_weight`: a hedge of the plan; the tail's IDM follows its own lane's
-  leader, and on highway-v0 val the hypothesis made every tail that passes a car in the
-  next lane pay 15-55 more, so the ego matched that car's speed), times `weight`. Its
+  leader; at a traced step of highway-v0 val seed 103 the hypothesis charged the tails
+  15-57 of headway, the most to those that pass the car in the next lane, so the ego kept
+  that car's pace), times `weight`. Its
   progress term continues the plan's along the same current-lane centerline, so plan +
   tail is the progress over T + tail steps.
 
