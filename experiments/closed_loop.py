@@ -203,8 +203,17 @@ def cost_config(name: str) -> costs.CostConfig:
 def planner_config(args: argparse.Namespace, **kw) -> PlannerConfig:
     """A closed-loop planner row's config: `--cost`, the closed-loop fallbacks and the
     `--tail-steps` tail (`flowplan_jax.tail`) on top of `kw`."""
-    tail = TailConfig(steps=getattr(args, "tail_steps", TAIL_STEPS))
-    return PlannerConfig(cost=cost_config(args.cost), fallback=FALLBACK, tail=tail, **kw)
+    cost = cost_config(args.cost)
+    cut_in = getattr(args, "cut_in_weight", None)
+    if cut_in is not None:  # the validation sweep of costs.CostConfig's cut-in weight
+        cost = dataclasses.replace(cost, headway_adjacent_weight=cut_in)
+    tail = TailConfig(steps=tail_steps(args))
+    return PlannerConfig(cost=cost, fallback=FALLBACK, tail=tail, **kw)
+
+
+def tail_steps(args: argparse.Namespace) -> int:
+    """`--tail-steps` (TAIL_STEPS where the namespace has none)."""
+    return getattr(args, "tail_steps", TAIL_STEPS)
 
 
 def load_params(checkpoint: Path | None, example, flowplan_checkpoint: Path | None = None):
@@ -344,7 +353,8 @@ def run_highway(args: argparse.Namespace, params, n: int) -> dict:
                  "checkpoint": str(getattr(args, "checkpoint", None)),
                  "flowplan_checkpoint": str(getattr(args, "flowplan_checkpoint", None)),
                  "control": args.control,
-                 "tail_steps": getattr(args, "tail_steps", TAIL_STEPS),
+                 "tail_steps": tail_steps(args),
+                 "cut_in_weight": getattr(args, "cut_in_weight", None),
                  "idm_target_speed": idm_speed, "results": {}}
     steps = {name: hw.jitted_plan_step(p, pcfg) if pcfg is not None else None
              for name, p, pcfg in planners}  # one compile per planner
@@ -402,6 +412,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="rank candidates with a lane-following IDM tail of this many 0.1 s "
                          f"steps after the plan (flowplan_jax.tail; default {TAIL_STEPS}, "
                          "0: off)")
+    ap.add_argument("--cut-in-weight", type=float, default=None,
+                    help="override the driving cost's headway_adjacent_weight (the cut-in "
+                         "hypothesis; default: DRIVING_COST's, chosen on val seeds 100-109)")
     ap.add_argument("--control", default="track", choices=CONTROL_MODES,
                     help="plan -> executed control (sim.control)")
     ap.add_argument("--modes", default="non-reactive,reactive",
@@ -518,7 +531,7 @@ def _replay(args: argparse.Namespace, data_dir: Path, config: replay.SimConfig,
         "skipped": skipped,
         "sim_config": {"max_steps": config.max_steps, "dt": config.scene.dt,
                        "control": args.control, "cost": args.cost,
-                       "tail_steps": getattr(args, "tail_steps", TAIL_STEPS),
+                       "tail_steps": tail_steps(args),
                        "idm": dataclasses.asdict(config.idm),
                        "lane_half_width_m": mcfg.lane_half_width,
                        "off_route_margin_m": mcfg.off_route_margin},
@@ -536,7 +549,7 @@ def _replay(args: argparse.Namespace, data_dir: Path, config: replay.SimConfig,
         f"{len(metas)} episodes ({args.split} split of {data_dir.name}, up to "
         f"{config.max_steps * config.scene.dt:.0f} s each, mean "
         f"{np.mean([m['num_steps'] for m in metas]) * 0.1:.2f} s); cost {args.cost}, control "
-        f"{args.control}, tail {getattr(args, 'tail_steps', TAIL_STEPS)} steps. Non-reactive: "
+        f"{args.control}, tail {tail_steps(args)} steps. Non-reactive: "
         "the other vehicles replay the log; reactive: IDM agents "
         "on their logged paths (the log until a leader is closer than in the log). Off-route: "
         f"farther than {mcfg.lane_half_width} + {mcfg.off_route_margin} m from every lane "

@@ -180,7 +180,9 @@ class CostConfig:
     speed on seeds 100-104 of highway-v0 21.9 -> 22.9 m/s, IDM 22.8; min settled time gap >=
     1.1 s). Tried on the same seeds: closing 4 (21.1 m/s), adjacent weight 0.05 (20.2 m/s),
     0 (merge crash). **Re-chosen with the closed-loop tail** (issue 13, `flowplan_jax.tail`,
-    `experiments.closed_loop --tail-steps 20`) on highway-env val seeds 100-109 (30 s;
+    `python -m experiments.closed_loop --checkpoint outputs/fast_run/models --no-replay
+    --highway-seeds 10 --highway-first-seed 100 --highway-steps 300 --planners FlowPlan
+    --cut-in-weight W --tail-steps S`) on highway-env val seeds 100-109 (30 s;
     highway-v0 and merge-v0; FlowPlan of the fast profile, N = 128; IDM baseline 22.66 m/s):
     `headway_adjacent_weight` 0.02 held FlowPlan at 21.4 m/s (21.5 without the tail): on the
     seeds it lost most it drove beside or just behind cars in the next lane at their pace

@@ -74,7 +74,9 @@ class PlannerConfig:
       return_candidates: also return every candidate trajectory and cost.
       tail: a lane-following IDM continuation of every candidate, costed and added to its
         cost for the ranking (`flowplan_jax.tail`; `tail.steps = 0`, the default, is off).
-        For closed loop: the executed controls stay the candidate's own.
+        For closed loop: the executed controls stay the candidate's own. CEM's "cost"
+        objective refines on the plan's cost without the tail; its samples are then ranked
+        with it like every candidate.
       cost, bicycle, frenet, fallback: configs of the parts.
     """
 

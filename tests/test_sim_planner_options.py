@@ -3,6 +3,7 @@ and the closed-loop planner rows of `experiments.closed_loop` (their fallbacks a
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -58,6 +59,11 @@ def test_closed_loop_rows_use_the_driving_cost_and_the_extra_fallbacks(monkeypat
     from experiments import closed_loop as cl
 
     assert cl.cost_config("driving") is costs.DRIVING_COST
+    # --cut-in-weight overrides only the cut-in weight (the validation sweep of CostConfig)
+    swept = cl.planner_config(argparse.Namespace(cost="driving", cut_in_weight=0.01),
+                              sampler="fallback", num_samples=1).cost
+    assert swept == dataclasses.replace(costs.DRIVING_COST, headway_adjacent_weight=0.01)
+    assert swept != costs.DRIVING_COST
     assert cl.cost_config("paper") == costs.CostConfig()
     assert cl.FALLBACK.lane_accels  # closed loop plans with the extra fallbacks
     steps = []
