@@ -11,6 +11,8 @@ fallbacks) `gflop_per_call` is a lower bound and `achieved_gflops` with it. Rand
 cost the same FLOPs as trained ones, so no checkpoint is needed; `--checkpoint` uses
 trained weights and the first test scene of the data instead of a synthetic scene. Scenes
 and weights are device arrays before timing (host-to-device copies are not planning).
+Each row also times the same plan from `planner.make_planner` (weights compiled into the
+executable, not passed per call), interleaved with the first: `median_ms_weights_compiled_in`.
 
 Quality against latency (`--curve NAME=RUN_MODELS,... --data DIR`): for each trained model
 folder, the median ms of one FlowPlan `plan()` call (batch 1) and the mean best-of-N plan
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import statistics
 import sys
 from pathlib import Path
 from typing import Any
@@ -32,11 +35,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import device_info, measure_matmul_gflops, median_time, write_json
+from benchmarks.common import (
+    device_info,
+    measure_matmul_gflops,
+    median_time,
+    timings,
+    write_json,
+)
 from flowplan_jax.checkpoints import init_planner_params, load_planner_params
 from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.data.synthetic import synthetic_scenes
-from flowplan_jax.planner import PlannerConfig, plan, plan_batch
+from flowplan_jax.planner import PlannerConfig, make_planner, plan, plan_batch
+from flowplan_jax.types import observation_of
 
 NS = (1, 16, 64, 256, 1024, 4096)
 BATCHES = (1, 32)
@@ -52,21 +62,36 @@ def xla_flops(compiled: Any) -> float:
 
 
 def bench_one(params: Any, scenes: Any, sampler: str, n: int, batch: int, repeats: int) -> dict:
-    """One row: median ms per call and FLOPs per call for (sampler, n, batch)."""
+    """One row: median ms per call and FLOPs per call for (sampler, n, batch).
+
+    `median_ms` is `plan()` with the weights as arguments (what `plan_jit` does);
+    `median_ms_weights_compiled_in` is the same plan from `make_planner` (the weights
+    constants of the executable), timed interleaved with it, call for call.
+    """
     config = PlannerConfig(sampler=sampler, num_samples=n)
     key = jax.random.key(0)
     # The scene is put on the device once, as a caller's JAX arrays would be: copying a
-    # NumPy scene in on every call measured ~0.1 ms at N = 16 that is not planning.
+    # NumPy scene in on every call measured ~0.1 ms at N = 16 that is not planning. What is
+    # passed is the Observation, what a car has (a whole Scene would also hand over its
+    # labels on every call, unread).
+    scenes = observation_of(scenes)
     if batch == 1:
         scene = jax.device_put(jax.tree_util.tree_map(lambda x: x[0], scenes))
         fn = jax.jit(lambda p, s, k: plan(p, s, k, config).cost)
-        args = (params, scene, key)
     else:
-        batch_scenes = jax.device_put(jax.tree_util.tree_map(lambda x: x[:batch], scenes))
+        scene = jax.device_put(jax.tree_util.tree_map(lambda x: x[:batch], scenes))
         fn = jax.jit(lambda p, s, k: plan_batch(p, s, k, config).cost)
-        args = (params, batch_scenes, key)
+    args = (params, scene, key)
     compiled = fn.lower(*args).compile()
-    seconds = median_time(compiled, *args, repeats=repeats)
+    planner = make_planner(params, config, batched=batch > 1)
+    baked = jax.jit(lambda s, k: planner(s, k).cost).lower(scene, key).compile()
+    # Interleaved rounds: the two modes see the same machine state.
+    argument, compiled_in = [], []
+    rounds = max(1, min(repeats, 5))
+    for _ in range(rounds):
+        argument += timings(compiled, *args, repeats=max(1, repeats // rounds), warmup=1)
+        compiled_in += timings(baked, scene, key, repeats=max(1, repeats // rounds), warmup=1)
+    seconds = statistics.median(argument)
     flops = xla_flops(compiled)
     return {
         "sampler": sampler,
@@ -74,6 +99,7 @@ def bench_one(params: Any, scenes: Any, sampler: str, n: int, batch: int, repeat
         "batch": batch,
         "median_ms": 1e3 * seconds,
         "ms_per_scene": 1e3 * seconds / batch,
+        "median_ms_weights_compiled_in": 1e3 * statistics.median(compiled_in),
         "gflop_per_call": flops / 1e9,
         "achieved_gflops": flops / 1e9 / seconds,
     }
@@ -194,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(row)
                 print(
                     f"{sampler:14s} n={n:5d} batch={batch:3d}  {row['median_ms']:9.2f} ms/call  "
+                    f"({row['median_ms_weights_compiled_in']:7.2f} compiled-in)  "
                     f"{row['ms_per_scene']:8.2f} ms/scene  {row['gflop_per_call']:8.3f} GFLOP  "
                     f"{row['achieved_gflops']:7.2f} GFLOP/s",
                     flush=True,

@@ -25,6 +25,7 @@ None); `config` is a frozen, hashable `PlannerConfig` of static choices, so
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -309,4 +310,34 @@ def plan_batch(
 
 
 plan_batch_jit = jax.jit(plan_batch, static_argnames="config")
+
+
+def make_planner(
+    params: PlannerParams | None, config: PlannerConfig, *, batched: bool = False
+) -> Callable[[Observation | Scene, jax.Array], Plan]:
+    """A jitted `planner(observation, key) -> Plan` with `params` compiled into it.
+
+    The same plan as `plan_jit(params, observation, key, config)` (or `plan_batch_jit` with
+    `batched=True`), for a deployed planner whose weights do not change between calls: the
+    weights are constants of the executable instead of arguments, so a call does not
+    flatten and hand over the weights' pytree (77 arrays for FlowPlan and its sigma-VAE),
+    which is a fixed cost per call, about a tenth of a millisecond on a 2-core CPU,
+    the same at N = 1 as at N = 1024. The fields of `params` the sampler does not use are
+    dropped first. New weights need a new planner (and a new compilation).
+    """
+    if params is not None:
+        params = jax.device_put(_used_params(params, config.sampler))
+    fn = plan_batch if batched else plan
+    return jax.jit(lambda obs, key: fn(params, obs, key, config))
+
+
+def _used_params(params: PlannerParams, sampler: str) -> PlannerParams:
+    """`params` without the models `sampler` does not read."""
+    keep = {
+        "flowplan": ("vae", "flowplan"),
+        "vae": ("vae",),
+        "il": ("vae", "il"),
+        "naf": ("naf",),
+    }.get(sampler, ())
+    return params.replace(**{f: None for f in ("vae", "flowplan", "naf", "il") if f not in keep})
 

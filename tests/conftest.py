@@ -9,6 +9,13 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The suite is mostly XLA compilation of programs that then run for milliseconds: LLVM at
+# -O0 compiles them 20-30 % faster (measured on the planner, training and closed-loop
+# tests). Float semantics do not change (XLA:CPU does not enable fast-math either way);
+# benchmarks never run under it. An XLA_FLAGS that sets the level itself wins.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 from pathlib import Path  # noqa: E402
 
@@ -36,3 +43,13 @@ def pytest_configure(config: pytest.Config) -> None:
 
     jax.config.update("jax_compilation_cache_dir", str(cache_dir() / "jax"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    # `-n auto` (pyproject addopts): one worker per core, at most 4. The tests are mostly
+    # XLA compilation, which is single-threaded: on a 2-core machine, cold caches, the
+    # suite took 1450 s on two workers against about 1850 s on one (1038 s with -O0
+    # above). The cap of 4 is a guess, not a measurement: each worker builds its own
+    # fixtures (datasets, the quick profile's run) and holds several GB.
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, min(cores or 1, 4))

@@ -369,3 +369,27 @@ def test_horizon_comes_from_the_config(scene):
         plan(None, scene, jax.random.key(0), PlannerConfig(
             sampler="fallback", horizon=10,
             frenet=dataclasses.replace(PlannerConfig().frenet, horizon=10)))
+
+
+def test_make_planner_plans_like_plan_jit_with_the_weights_compiled_in(scene):
+    from flowplan_jax.planner import make_planner, plan_batch_jit
+
+    params = _small_params(scene)
+    cfg = PlannerConfig(sampler="flowplan", num_samples=16)
+    key = jax.random.key(3)
+    obs = scene.observation
+    ref = plan_jit(params, obs, key, cfg)
+    got = make_planner(params, cfg)(obs, key)
+    assert int(got.index) == int(ref.index)
+    chex.assert_trees_all_close(got, ref, rtol=1e-5, atol=1e-5)
+
+    two = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), obs, _generic_scene().observation)
+    ref_b = plan_batch_jit(params, two, key, cfg)
+    got_b = make_planner(params, cfg, batched=True)(two, key)
+    np.testing.assert_array_equal(np.asarray(got_b.index), np.asarray(ref_b.index))
+    chex.assert_trees_all_close(got_b, ref_b, rtol=1e-5, atol=1e-5)
+    # The sigma-VAE sampler reads only the sigma-VAE: the flows are not compiled in.
+    from flowplan_jax.planner import _used_params
+
+    kept = _used_params(params, "vae")
+    assert kept.vae is params.vae and kept.flowplan is None and kept.il is None
