@@ -177,10 +177,10 @@ def evaluate_models(
         keys=keys, rows=rows, base=base,
     )
     # today's deployed setting, for comparison: fallbacks in, the default grid, one seed
+    # (derived from the table's seed 0 and one fallback-only pass)
     per["table_with_fallbacks"] = timed(
-        "table_with_fallbacks", ev.table_per_scene, params, scenes,
-        num_samples=profile.table_samples, keys=keys[:1], rows=rows, base=base,
-        include_fallbacks=True, size_grid=False,
+        "table_with_fallbacks", ev.table_with_fallbacks_per_scene, params, scenes,
+        per["table"], key=keys[0], base=base,
     )
     per["best_of_n"] = {}
     for sampler in rows.values():

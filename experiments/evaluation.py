@@ -324,6 +324,52 @@ def table_per_scene(
     return out
 
 
+def table_with_fallbacks_per_scene(
+    params: Any,
+    scenes: Scene,
+    table: dict[str, dict[str, Any]],
+    *,
+    key: jax.Array,
+    base: PlannerConfig = PlannerConfig(),
+) -> dict[str, dict[str, Any]]:
+    """`table_per_scene(..., keys=[key], include_fallbacks=True, size_grid=False)` from the
+    fallback-free `table` (the same rows and N, its seed 0 planned with `key`) and one
+    fallback-only pass, instead of planning every row again with the fallbacks in.
+
+    With fallbacks, `plan()` takes the argmin of the costs of [samples, fallbacks]: the
+    samples' best unless a fallback costs strictly less (argmin's first index wins ties),
+    and the fallbacks do not depend on the sampler or the key. So each scene's metrics are
+    the fallback-free plan's where its cost is <= the best fallback's, else the
+    fallback-only plan's. The grid row uses the default grid (`size_grid=False`), which
+    `table` (the grid sized to N) does not hold: that row is planned fallback-free once
+    more. Not valid with a tail or gradient refinement in `base` (their choice is not an
+    argmin over independent candidates); those are off in the table's protocol.
+    """
+    if base.tail.steps or base.refine.steps:
+        raise ValueError("table_with_fallbacks_per_scene: the tail and refinement must be off")
+    fb_cfg = sampler_config("fallback", base.num_samples, base, include_fallbacks=True)
+    fallback = planner_per_scene(params, scenes, fb_cfg, [key])
+    out: dict[str, dict[str, Any]] = {}
+    for name, entry in table.items():
+        if entry["sampler"] == "expert":
+            out[name] = entry
+            continue
+        cfg = sampler_config(entry["sampler"], entry["num_samples"], base, size_grid=False)
+        if entry["sampler"] == "frenet_grid":
+            values = planner_per_scene(params, scenes, cfg, [key])
+        else:
+            values = {m: np.asarray(v, np.float64)[:1] for m, v in entry["values"].items()}
+        use_fb = fallback["cost"] < values["cost"]
+        merged = {m: np.where(use_fb, fallback[m], v) for m, v in values.items()
+                  if m in fallback and m != "num_infeasible"}
+        merged["is_fallback"] = use_fb.astype(np.float64)
+        if "num_infeasible" in values:  # the sampler's own rejections, fallbacks or not
+            merged["num_infeasible"] = values["num_infeasible"]
+        out[name] = {"sampler": entry["sampler"], "num_samples": samples_of(cfg),
+                     "include_fallbacks": True, "values": _lists(merged)}
+    return out
+
+
 def best_of_n_per_scene(
     params: Any,
     scenes: Scene,
