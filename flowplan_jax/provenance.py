@@ -53,6 +53,7 @@ ADDED_OPTIONS: dict[str, Any] = {
     "latent_gate": False,
     "prior_match_weight": 0.0,
     "prior_match_bandwidth": 3.0,
+    "output_match_weight": 0.0,
     # costs.CostConfig, nested in the flow configs (issue 13's road term)
     "w_road": 0.0,
     "road_half_width": 1.0,

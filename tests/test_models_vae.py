@@ -669,3 +669,59 @@ def test_prior_match_weight_adds_the_mmd_to_the_loss(norm, data):
     assert all(np.all(np.isfinite(a)) for a in jax.tree.leaves(g))
     with pytest.raises(ValueError, match="prior_match"):
         V.VAEConfig(prior_match_bandwidth=0.0)
+
+
+def test_output_features_of_hand_derived_rollouts():
+    from flowplan_jax.dynamics import rollout_bicycle
+
+    bic = BicycleConfig()
+    s0 = jnp.asarray(_state0(3, 10.0))
+    u = np.zeros((3, T, 2), np.float32)
+    u[1, :, 0] = 1.0  # +1 m/s^2 for 2 s: 0.5 a t^2 = 2 m beyond constant speed
+    kappa = 0.01  # a 100 m circle: heading v t kappa, lateral (1 - cos) / kappa
+    u[2, :, 1] = math.atan(kappa * bic.wheelbase)
+    f = np.asarray(V.output_features(rollout_bicycle(s0, jnp.asarray(u), bic), s0[:, 3]))
+    np.testing.assert_allclose(f[0], 0.0, atol=1e-4)
+    np.testing.assert_allclose(f[1], [2.0, 0.0, 0.0, 0.0], atol=1e-3)
+    th_half, th_end = 10.0 * 1.0 * kappa, 10.0 * 2.0 * kappa
+    want = [math.sin(th_end) / kappa - 20.0, (1 - math.cos(th_half)) / kappa,
+            (1 - math.cos(th_end)) / kappa, th_end]
+    np.testing.assert_allclose(f[2], want, atol=2e-3)
+
+
+def test_output_match_weight_adds_the_trajectory_mmd_of_decoded_prior_draws(norm, data):
+    from flowplan_jax.dynamics import rollout_bicycle
+
+    x, c = data
+    s0 = jnp.asarray(_state0(16, 8.0 + np.arange(16, dtype=np.float32)))
+    base = V.VAEConfig(latent_dim=5, **SMALL, **LAT)
+    cfg = V.VAEConfig(latent_dim=5, **SMALL, **LAT, output_match_weight=5.0)
+    assert cfg.needs_state0 and V.VAEConfig.from_dict(cfg.to_dict()) == cfg
+    m = V.init_vae(cfg, norm, key=jax.random.PRNGKey(4))
+    key = jax.random.PRNGKey(7)
+    xs, cs = jnp.asarray(x[:16]), jnp.asarray(c[:16])
+    args = (m.params, m.batch_stats, norm, xs, cs)
+    l0, (_, m0) = V.sigma_vae_loss(*args, base, key=key, train=False, state0=s0)
+    l1, (_, m1) = V.sigma_vae_loss(*args, cfg, key=key, train=False, state0=s0)
+    assert float(m0["output_mmd"]) == 0.0 and float(m1["output_mmd"]) > 0
+    assert float(l1) == pytest.approx(float(l0) + 5.0 * float(m1["output_mmd"]), rel=1e-5)
+    # Independent wiring check: decode the same prior draws with the public decoder, roll
+    # both out, and take the MMD of the standardised features with a float64 loop.
+    e = jax.random.normal(jax.random.fold_in(key, 2), (16, 5))
+    bic = cfg.bicycle()
+    smooth = V.smooth_controls(xs, cfg.smoothing_steps)
+    fp = np.asarray(V.output_features(rollout_bicycle(s0, V.decode(m, e, cs), bic), s0[:, 3]),
+                    np.float64)
+    fe = np.asarray(V.output_features(rollout_bicycle(s0, smooth, bic), s0[:, 3]), np.float64)
+    scale = fe.std(0) + 1e-3
+    fp, fe, v = fp / scale, fe / scale, np.asarray(c[:16, -1, 2], np.float64)
+    cs = [8.0 * s for s in V.OUTPUT_MMD_SCALES]  # C = 2 D s, D = 4 features
+    k = lambda a, b: sum(c_ / (c_ + np.sum((a - b) ** 2)) for c_ in cs)  # noqa: E731
+    ref = np.mean([[math.exp(-0.5 * ((v[i] - v[j]) / 3.0) ** 2)
+                    * (k(fp[i], fp[j]) + k(fe[i], fe[j]) - k(fp[i], fe[j]) - k(fe[i], fp[j]))
+                    for j in range(16) if j != i] for i in range(16)])
+    assert float(m1["output_mmd"]) == pytest.approx(ref, rel=1e-3, abs=1e-6)
+    g = jax.grad(lambda p: V.sigma_vae_loss(p, *args[1:], cfg, key=key, state0=s0)[0])(m.params)
+    assert all(np.all(np.isfinite(a)) for a in jax.tree.leaves(g))
+    with pytest.raises(ValueError, match="output_match_weight"):
+        V.VAEConfig(output_match_weight=-1.0)

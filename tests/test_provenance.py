@@ -42,9 +42,14 @@ def test_options_added_later_keep_old_hashes_at_their_old_value():
     # value the new options leave the hash, and so the trained models, as they were.
     from experiments.profiles import FAST
 
-    assert prov.config_hash(FAST.vae) == "c7fdc8083031275e"
-    for name in ("latent_gate", "prior_match_weight", "prior_match_bandwidth"):
-        assert getattr(FAST.vae, name) == prov.ADDED_OPTIONS[name]
+    # output_match_weight was added later still, and the trained loss now sets it (300):
+    # at its ADDED_OPTIONS value (0) the hash is the old one, at 300 a new model.
+    old_vae = dataclasses.replace(FAST.vae, output_match_weight=0.0)
+    assert prov.config_hash(old_vae) == "c7fdc8083031275e"
+    assert prov.config_hash(FAST.vae) != "c7fdc8083031275e"
+    for name in ("latent_gate", "prior_match_weight", "prior_match_bandwidth",
+                 "output_match_weight"):
+        assert getattr(old_vae, name) == prov.ADDED_OPTIONS[name]
     # nested: the flows' cost config gained the road term (w_road = 0 in the paper's cost)
     assert prov.config_hash(FAST.naf) == "6dc25c9c5107ab90"
     assert FAST.naf.cost.w_road == prov.ADDED_OPTIONS["w_road"]
@@ -52,9 +57,9 @@ def test_options_added_later_keep_old_hashes_at_their_old_value():
         dataclasses.replace(FAST.naf, cost=dataclasses.replace(FAST.naf.cost, w_road=1.0))
     ) != "6dc25c9c5107ab90"
     # any other value is a different config
-    assert prov.config_hash(dataclasses.replace(FAST.vae, latent_gate=True)) != "c7fdc8083031275e"
+    assert prov.config_hash(dataclasses.replace(old_vae, latent_gate=True)) != "c7fdc8083031275e"
     assert prov.config_hash(
-        dataclasses.replace(FAST.vae, prior_match_weight=100.0)) != "c7fdc8083031275e"
+        dataclasses.replace(old_vae, prior_match_weight=100.0)) != "c7fdc8083031275e"
 
 
 def test_model_hash_and_decision(tmp_path):

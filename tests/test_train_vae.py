@@ -21,8 +21,12 @@ from flowplan_jax.train import vae as TV
 from flowplan_jax.train.common import CHECKPOINT_DIR, make_mesh
 
 MAX_FILES = 4
+# output_match_weight 0 in the training curves of the 2-device test: the batch-level MMD's
+# reductions run in another order per device, which moved the val mse after one epoch by
+# 2.7e-3 (relative) where the per-example loss moves it by 1.2e-3; that test checks the MMD
+# on one sharded batch instead.
 TINY = {"conv_channels": (8, 8, 8), "hidden": 32, "batch_size": 64, "progress": False,
-        "learning_rate": 3e-3, "warmup_epochs": 0.5}
+        "learning_rate": 3e-3, "warmup_epochs": 0.5, "output_match_weight": 0.0}
 
 
 @pytest.fixture(scope="module")
@@ -106,14 +110,14 @@ def test_vae_config_takes_every_shared_field():
               & {f.name for f in dataclasses.fields(TV.VAETrainConfig)})
     assert {"latent_dim", "conv_channels", "decoder", "decoder_layers", "kl_weight",
             "steer_target", "position_weight", "latent_gate",
-            "prior_match_weight"} <= shared and len(shared) == 17
+            "prior_match_weight", "output_match_weight"} <= shared and len(shared) == 18
     bic = BicycleConfig(max_steer=0.5, wheelbase=3.0)
     cfg = TV.VAETrainConfig(latent_dim=7, conv_channels=[4, 6, 8], kernel_size=5, hidden=16,
                             smoothing_steps=0.0, init_log_std=-1.0, steer_target="angle",
                             min_steer_speed=0.5, per_channel_sigma=False, position_weight=0.2,
                             steer_output="lateral_accel", kl_weight=2.0, decoder="split",
                             decoder_layers=3, latent_gate=True, prior_match_weight=5.0,
-                            prior_match_bandwidth=2.0, bicycle=bic)
+                            prior_match_bandwidth=2.0, output_match_weight=9.0, bicycle=bic)
     v = cfg.vae_config()
     for name in shared - {"conv_channels"}:
         assert getattr(v, name) == getattr(cfg, name), name
@@ -132,10 +136,10 @@ def test_vae_config_takes_every_shared_field():
         with pytest.raises(SystemExit):
             TV.main(["--out", "unused", "--decoder", "split", "--decoder-layers", "4",
                      "--kl-weight", "3", "--latent-gate", "1",
-                     "--prior-match-weight", "7"])
+                     "--prior-match-weight", "7", "--output-match-weight", "11"])
     v = seen["cfg"].vae_config()
-    assert (v.decoder, v.decoder_layers, v.kl_weight, v.latent_gate, v.prior_match_weight) == (
-        "split", 4, 3.0, True, 7.0)
+    assert (v.decoder, v.decoder_layers, v.kl_weight, v.latent_gate, v.prior_match_weight,
+            v.output_match_weight) == ("split", 4, 3.0, True, 7.0, 11.0)
 
 
 def test_bad_dataset_raises(dataset):
@@ -159,6 +163,26 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
         _, h = TV.train_vae(ds, cfg, {tmp!r} + f"/d{{n}}", resume=False,
                             mesh=make_mesh(jax.devices()[:n]))
         out[n] = {{"loss": h["train_loss"], "mse": h["val_mse"]}}
+    # The batch-level trajectory MMD (output_match_weight) on a batch split over 2 devices
+    # against the same batch on one: one loss and gradient, not a training curve.
+    import dataclasses
+    import jax.numpy as jnp
+    from jax.sharding import NamedSharding, PartitionSpec as P
+    from flowplan_jax.models import vae as V
+    arr = TV.scene_arrays(ds.train)
+    vcfg = dataclasses.replace(cfg.vae_config(), output_match_weight=300.0)
+    m = V.init_vae(vcfg, V.compute_normalizer(arr["x"], arr["c"]), key=jax.random.PRNGKey(0))
+    b = {{k: jnp.asarray(arr[k][:64]) for k in ("x", "c", "state0")}}
+    lg = jax.jit(jax.value_and_grad(lambda p, b: V.sigma_vae_loss(
+        p, m.batch_stats, m.norm, b["x"], b["c"], vcfg, key=jax.random.PRNGKey(3),
+        state0=b["state0"])[0]))
+    l1, g1 = lg(m.params, b)
+    mesh = make_mesh(jax.devices()[:2])
+    l2, g2 = lg(m.params, jax.device_put(b, NamedSharding(mesh, P(mesh.axis_names[0]))))
+    out["mmd_loss"] = [float(l1), float(l2)]
+    diff = max(float(jnp.max(jnp.abs(a - c)))
+               for a, c in zip(jax.tree.leaves(g2), jax.tree.leaves(g1)))
+    out["mmd_grad_rel"] = diff / max(float(jnp.max(jnp.abs(c))) for c in jax.tree.leaves(g1))
     print("RESULT" + json.dumps(out))
     """
 )
@@ -180,3 +204,5 @@ def test_two_devices_match_one_device(data_dir, dataset, tmp_path):
     # (val mse: 2e-3; the default loss's rollout channels sum in another order per device,
     # measured 1.2e-3 after one epoch while the training losses agree to 2e-4)
     np.testing.assert_allclose(res["2"]["mse"], res["1"]["mse"], rtol=2e-3)
+    assert res["mmd_loss"][1] == pytest.approx(res["mmd_loss"][0], rel=1e-5)
+    assert res["mmd_grad_rel"] < 1e-4, res

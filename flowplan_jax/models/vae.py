@@ -65,7 +65,7 @@ import numpy as np
 
 from flowplan_jax.dynamics import BicycleConfig, rollout_bicycle
 from flowplan_jax.models.arrays import load_tree, save_tree
-from flowplan_jax.types import HISTORY_STEPS, HORIZON_STEPS, Scene
+from flowplan_jax.types import DT, HISTORY_STEPS, HORIZON_STEPS, Scene, Trajectory
 
 __all__ = [
     "CVAE",
@@ -161,7 +161,15 @@ class VAEConfig:
         position loss that of the > 15 m/s snippets fills only 2-3 of the 5 directions
         (covariance eigenvalues down to ~0.1), and prior samples in the others decode to
         lateral offsets the experts do not drive.
-      prior_match_bandwidth: m/s, the speed kernel's width exp(-(v_i - v_j)^2 / (2 h^2)).
+      prior_match_bandwidth: m/s, the speed kernel's width exp(-(v_i - v_j)^2 / (2 h^2))
+        (of both MMD terms).
+      output_match_weight: weight of a speed-conditional MMD in trajectory space between
+        the rollouts of decoded prior draws e_i ~ N(0, I) and of the expert controls, both
+        from the snippet's step-0 state and paired with the same contexts
+        (`output_features`, `conditional_mmd`); 0 disables. The ELBO only ever decodes
+        posterior samples, so what the decoder makes of prior draws in the aggregate
+        posterior's holes is not trained: this term trains it, on what the coverage
+        target measures (the endpoints' spread per speed), not on the latent.
       latent_gate: multiply z by a per-dimension gain of the context before the decoder
         uses it (both decoders): g(c) = 2 sigmoid(W_2 relu(W_1 flatten(c_n) + b_1) + b_2)
         `(D,)`, W_2 and b_2 zero at init (g = 1, the ungated decoder). Without it the
@@ -198,6 +206,7 @@ class VAEConfig:
     latent_gate: bool = False
     prior_match_weight: float = 0.0
     prior_match_bandwidth: float = 3.0
+    output_match_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.latent_dim < 1:
@@ -229,9 +238,10 @@ class VAEConfig:
                              f"{self.decoder!r}")
         if self.decoder_layers < 1:
             raise ValueError(f"VAEConfig.decoder_layers must be >= 1, got {self.decoder_layers}")
-        if self.prior_match_weight < 0 or not self.prior_match_bandwidth > 0:
-            raise ValueError("VAEConfig: prior_match_weight must be >= 0 and "
-                             "prior_match_bandwidth > 0")
+        if (self.prior_match_weight < 0 or self.output_match_weight < 0
+                or not self.prior_match_bandwidth > 0):
+            raise ValueError("VAEConfig: prior_match_weight and output_match_weight must be "
+                             ">= 0 and prior_match_bandwidth > 0")
         if self.min_steer_speed < 0 or self.position_weight < 0 or not self.wheelbase > 0:
             raise ValueError("VAEConfig: min_steer_speed, position_weight must be >= 0 and "
                              "wheelbase > 0")
@@ -240,7 +250,7 @@ class VAEConfig:
     def needs_state0(self) -> bool:
         """Whether `sigma_vae_loss` needs the step-0 state (rollout-based terms)."""
         return (self.steer_target != "angle" or self.min_steer_speed > 0
-                or self.position_weight > 0)
+                or self.position_weight > 0 or self.output_match_weight > 0)
 
     def bicycle(self) -> BicycleConfig:
         return BicycleConfig(wheelbase=self.wheelbase, min_accel=self.min_accel,
@@ -668,19 +678,46 @@ def _channel_nll(
 
 
 def conditional_mmd(z: jnp.ndarray, e: jnp.ndarray, speed: jnp.ndarray,
-                    bandwidth: float) -> jnp.ndarray:
+                    bandwidth: float, *, unbiased: bool = False,
+                    scales: tuple[float, ...] = (1.0,)) -> jnp.ndarray:
     """Squared MMD between the joint samples (v_i, z_i) and (v_i, e_i), `z`, `e` `(B, D)`,
     `speed` `(B,)`: mean_{i,j} K_v(i, j) [k(z_i, z_j) + k(e_i, e_j) - 2 k(z_i, e_j)] with
     K_v = exp(-(v_i - v_j)^2 / (2 bandwidth^2)) and the inverse multiquadratic k(a, b) =
     C / (C + |a - b|^2), C = 2 D (Tolstikhin et al., WAE). Zero in expectation when the z
-    of every speed are N(0, I) like the e, so it penalises per-speed prior holes."""
-    c = 2.0 * z.shape[-1]
+    of every speed are N(0, I) like the e, so it penalises per-speed prior holes.
+
+    `unbiased` leaves out the pairs i = j (the U-statistic, mean over i != j): the
+    V-statistic's diagonal -2 k(z_i, e_i) pulls each z_i towards its own partner e_i, which
+    shrinks the z towards the e one by one when the two are not independent draws.
+    `scales` sums the kernel over C = 2 D s for each s (one kernel is blind to differences
+    much finer than its width)."""
+    cs = [2.0 * z.shape[-1] * s for s in scales]
 
     def k(a, b):
-        return c / (c + jnp.sum((a[:, None] - b[None]) ** 2, axis=-1))
+        d2 = jnp.sum((a[:, None] - b[None]) ** 2, axis=-1)
+        return sum(c / (c + d2) for c in cs)
 
     kv = jnp.exp(-0.5 * ((speed[:, None] - speed[None]) / bandwidth) ** 2)
-    return jnp.mean(kv * (k(z, z) + k(e, e) - k(z, e) - k(e, z)))
+    terms = kv * (k(z, z) + k(e, e) - k(z, e) - k(e, z))
+    if not unbiased:
+        return jnp.mean(terms)
+    n = z.shape[0]
+    return (jnp.sum(terms) - jnp.trace(terms)) / (n * (n - 1))
+
+
+# Kernel scales of the trajectory-space MMD (features standardised over the batch): the
+# > 15 m/s snippets spread a tenth of the batch's lateral std, which the unit-scale kernel
+# alone does not resolve.
+OUTPUT_MMD_SCALES = (0.01, 0.1, 1.0)
+
+
+def output_features(traj: Trajectory, speed0: jnp.ndarray) -> jnp.ndarray:
+    """`(B, 4)` features of rollouts `(B, T+1)` (ego frame) for the trajectory-space MMD:
+    progress beyond constant speed x_T - v_0 T dt, lateral offsets at T/2 and T (m), and
+    heading at T (rad), with `speed0` `(B,)` the step-0 speed (m/s)."""
+    t = traj.x.shape[-1] - 1
+    return jnp.stack([traj.x[..., -1] - speed0 * t * DT, traj.y[..., t // 2],
+                      traj.y[..., -1], traj.heading[..., -1]], axis=-1)
 
 
 def sigma_vae_loss(
@@ -717,18 +754,24 @@ def sigma_vae_loss(
     module = CVAE(config)
     variables = {"params": params, "batch_stats": batch_stats}
 
+    match_output = config.output_match_weight > 0
+
     def run(mdl):
         mean, log_std = mdl.encode(x_n, c_n, train)
         eps = jax.random.normal(key, mean.shape, mean.dtype)
         z = mean + jnp.exp(log_std) * eps
-        return mdl.decode(z, c_n, train), mean, log_std, z
+        u_prior = None
+        if match_output:
+            e = jax.random.normal(jax.random.fold_in(key, 2), mean.shape, mean.dtype)
+            u_prior = mdl.decode(e, c_n, train)
+        return mdl.decode(z, c_n, train), mean, log_std, z, u_prior
 
     if train:
-        (u, mean, log_std, z), updates = nn.apply(run, module, mutable=["batch_stats"])(
-            variables)
+        (u, mean, log_std, z, u_prior), updates = nn.apply(
+            run, module, mutable=["batch_stats"])(variables)
         new_stats = updates["batch_stats"]
     else:
-        u, mean, log_std, z = nn.apply(run, module)(variables)
+        u, mean, log_std, z, u_prior = nn.apply(run, module)(variables)
         new_stats = batch_stats
     x_hat = squash(u, norm, config, c[:, -1, 2])
     x_hat_n = _normalize_x(x_hat, norm)
@@ -744,6 +787,21 @@ def sigma_vae_loss(
         prior = jax.random.normal(jax.random.fold_in(key, 1), z.shape, z.dtype)
         mmd = conditional_mmd(z, prior, c[:, -1, 2], config.prior_match_bandwidth)
         loss = loss + config.prior_match_weight * mmd
+    out_mmd = jnp.zeros((), loss.dtype)
+    if match_output:
+        if s0 is None:
+            raise ValueError("sigma_vae_loss: output_match_weight > 0 needs state0 (B, 6)")
+        bicycle = config.bicycle()
+        x_prior = squash(u_prior, norm, config, c[:, -1, 2])
+        expert = jax.lax.stop_gradient(
+            output_features(rollout_bicycle(s0, x, bicycle), s0[:, 3]))
+        prior_f = output_features(rollout_bicycle(s0, x_prior, bicycle), s0[:, 3])
+        scale = jnp.std(expert, axis=0) + 1e-3  # unit-free features, as the kernel assumes
+        # Unbiased: prior draw i is paired with snippet i only through its context.
+        out_mmd = conditional_mmd(prior_f / scale, expert / scale, c[:, -1, 2],
+                                  config.prior_match_bandwidth, unbiased=True,
+                                  scales=OUTPUT_MMD_SCALES)
+        loss = loss + config.output_match_weight * out_mmd
     metrics = {
         "loss": loss,
         "nll": jnp.mean(nll),
@@ -754,6 +812,7 @@ def sigma_vae_loss(
         "sigma_channels": jnp.exp(log_sigmas),
         "kl_per_dim": jnp.mean(kl_dims, axis=0),
         "prior_mmd": mmd,
+        "output_mmd": out_mmd,
     }
     return loss, (new_stats, metrics)
 

@@ -70,7 +70,7 @@ class VAETrainConfig:
       latent_dim, conv_channels, kernel_size, hidden, smoothing_steps, init_log_std,
         steer_target, min_steer_speed, per_channel_sigma, position_weight, steer_output,
         kl_weight, decoder, decoder_layers, latent_gate, prior_match_weight,
-        prior_match_bandwidth: the model's `models.vae.VAEConfig` fields of
+        prior_match_bandwidth, output_match_weight: the model's `models.vae.VAEConfig` fields of
         these names (`vae_config` passes every field the two share, so a field added here
         reaches the model without more code); the loss fields default to the trained loss,
         not to `VAEConfig()`'s original one.
@@ -109,6 +109,12 @@ class VAETrainConfig:
     latent_gate: bool = VAEConfig().latent_gate
     prior_match_weight: float = VAEConfig().prior_match_weight
     prior_match_bandwidth: float = VAEConfig().prior_match_bandwidth
+    # Trajectory-space prior matching (issue 12), chosen on the val split (all 756 snippets,
+    # fast profile, seeds 0-2): p90 |y_T| of decoded prior samples / experts' at > 15 m/s
+    # 3.0-3.5 -> 1.5-1.7, at 8-15 m/s 1.0-1.2 -> 0.8-0.9, at 3-8 m/s 0.7-1.0 -> 1.2-1.35;
+    # median 2 s error 0.15-0.19 m either way. Weights 100-3000 and a 1 m/s speed kernel
+    # did not do better at > 15 m/s (`outputs/s23` sweep, see the issue 12 note).
+    output_match_weight: float = 300.0
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
     keep_checkpoints: int = 3
@@ -352,6 +358,11 @@ def main(argv: list[str] | None = None) -> int:
                         "N(0, I) (models.vae.VAEConfig.prior_match_weight)")
     p.add_argument("--prior-match-bandwidth", type=float,
                    default=VAETrainConfig.prior_match_bandwidth, help="m/s")
+    p.add_argument("--output-match-weight", type=float,
+                   default=VAETrainConfig.output_match_weight,
+                   help="weight of the speed-conditional MMD between rollouts of decoded "
+                        "prior draws and of the expert controls "
+                        "(models.vae.VAEConfig.output_match_weight)")
     p.add_argument("--max-files", type=int, default=None, help="use only the first N files")
     p.add_argument("--synthetic", action="store_true", help="built-in synthetic scenes")
     p.add_argument("--no-resume", action="store_true", help="start over in --out")
@@ -375,6 +386,7 @@ def main(argv: list[str] | None = None) -> int:
                              latent_gate=bool(args.latent_gate),
                              prior_match_weight=args.prior_match_weight,
                              prior_match_bandwidth=args.prior_match_bandwidth,
+                             output_match_weight=args.output_match_weight,
                              progress=not args.no_progress)
         run_dir = out if args.sweep is None else out / f"D{d}"
         t0 = time.perf_counter()
