@@ -113,7 +113,9 @@ class VAETrainConfig:
     # fast profile, seeds 0-2): p90 |y_T| of decoded prior samples / experts' at > 15 m/s
     # 3.0-3.5 -> 1.5-1.7, at 8-15 m/s 1.0-1.2 -> 0.8-0.9, at 3-8 m/s 0.7-1.0 -> 1.2-1.35;
     # median 2 s error 0.15-0.19 m either way. Weights 100-3000 and a 1 m/s speed kernel
-    # did not do better at > 15 m/s (`outputs/s23` sweep, see the issue 12 note).
+    # did not do better at > 15 m/s. Each point: `python -m flowplan_jax.train.vae --data DIR
+    # --epochs 30 --decoder split --output-match-weight W --seed S --out RUN`, then
+    # `python -m experiments.vae_coverage --vae RUN/model --data DIR --split val`.
     output_match_weight: float = 300.0
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
