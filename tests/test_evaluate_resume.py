@@ -21,8 +21,8 @@ class Interrupted(Exception):
     pass
 
 
-SECTION_FNS = ("table_per_scene", "best_of_n_per_scene", "cem_on_density", "cem_on_cost",
-               "partition_estimates")
+SECTION_FNS = ("table_per_scene", "table_with_fallbacks_per_scene", "best_of_n_per_scene",
+               "cem_on_density", "cem_on_cost", "partition_estimates")
 
 
 @pytest.fixture()
