@@ -21,12 +21,13 @@ from flowplan_jax.train import vae as TV
 from flowplan_jax.train.common import CHECKPOINT_DIR, make_mesh
 
 MAX_FILES = 4
+TINY = {"conv_channels": (8, 8, 8), "hidden": 32, "batch_size": 64, "progress": False,
+        "learning_rate": 3e-3, "warmup_epochs": 0.5}
 # output_match_weight 0 in the training curves of the 2-device test: the batch-level MMD's
 # reductions run in another order per device, which moved the val mse after one epoch by
 # 2.7e-3 (relative) where the per-example loss moves it by 1.2e-3; that test checks the MMD
 # on one sharded batch instead.
-TINY = {"conv_channels": (8, 8, 8), "hidden": 32, "batch_size": 64, "progress": False,
-        "learning_rate": 3e-3, "warmup_epochs": 0.5, "output_match_weight": 0.0}
+TINY_TWO_DEVICE = TINY | {"output_match_weight": 0.0}
 
 
 @pytest.fixture(scope="module")
@@ -192,7 +193,7 @@ def test_two_devices_match_one_device(data_dir, dataset, tmp_path):
     env = dict(os.environ)
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     env["JAX_PLATFORMS"] = "cpu"
-    script = TWO_DEVICE_SCRIPT.format(data=str(data_dir), mf=MAX_FILES, tiny=TINY,
+    script = TWO_DEVICE_SCRIPT.format(data=str(data_dir), mf=MAX_FILES, tiny=TINY_TWO_DEVICE,
                                       tmp=str(tmp_path))
     proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
                           text=True, timeout=600)
