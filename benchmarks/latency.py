@@ -8,7 +8,13 @@ GFLOP/s and this machine's float32 matmul GFLOP/s measured in the same run (the 
 dense workload could reach here). XLA's cost analysis counts the body of a loop once, not
 once per trip, so for the scanned parts (the flow's layers, the bicycle rollout, the
 fallbacks) `gflop_per_call` is a lower bound and `achieved_gflops` with it. Random weights
-cost the same FLOPs as trained ones, so no checkpoint is needed; `--checkpoint` uses
+cost the same FLOPs as trained ones, so no checkpoint is needed. The learned samplers' rows
+are measured at the model sizes of each profile named by `--models` (default "fast,paper",
+the row's `models` field): "fast" is what `experiments.run --profile fast` trains, the
+models sized for a planning budget (chosen on the validation quality-latency curve below:
+sigma-VAE split decoder, 64-unit flow conditioners, K = 4 sigmoids), "paper" the paper's
+(256-unit conditioners, K = 8, the tiled decoder); Frenet rows have no models and are
+measured once (`models` None). `--checkpoint` uses
 trained weights and the first test scene of the data instead of a synthetic scene. Scenes
 and weights are device arrays before timing (host-to-device copies are not planning).
 Each row also times the same plan from `planner.make_planner` (weights compiled into the
@@ -45,12 +51,14 @@ from benchmarks.common import (
 from flowplan_jax.checkpoints import init_planner_params, load_planner_params
 from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.data.synthetic import synthetic_scenes
-from flowplan_jax.planner import PlannerConfig, make_planner, plan, plan_batch
+from flowplan_jax.models.flow_setup import FlowArchitecture
+from flowplan_jax.planner import LATENT_SAMPLERS, PlannerConfig, make_planner, plan, plan_batch
 from flowplan_jax.types import observation_of
 
 NS = (1, 16, 64, 256, 1024, 4096)
 BATCHES = (1, 32)
 SAMPLERS = ("flowplan", "frenet_random")
+MODEL_PROFILES = ("fast", "paper")
 
 
 def xla_flops(compiled: Any) -> float:
@@ -59,6 +67,22 @@ def xla_flops(compiled: Any) -> float:
     if isinstance(analysis, list | tuple):
         analysis = analysis[0] if analysis else {}
     return float((analysis or {}).get("flops", float("nan")))
+
+
+def profile_params(example: Any, profile: str, flow_overrides: dict | None = None) -> Any:
+    """Random weights at the model sizes of `experiments.profiles.PROFILES[profile]`: its
+    FlowPlan / NAF / IL architecture fields (FlowPlan's, overridden by `flow_overrides`,
+    for every flow) and its sigma-VAE config."""
+    from experiments.profiles import PROFILES
+
+    if profile not in PROFILES:
+        raise ValueError(f"--models: unknown profile {profile!r}, expected some of "
+                         f"{sorted(PROFILES)}")
+    prof = PROFILES[profile]
+    names = [f.name for f in dataclasses.fields(FlowArchitecture) if f.name != "variant"]
+    arch = {k: getattr(prof.flowplan, k) for k in names} | dict(flow_overrides or {})
+    return init_planner_params(example, key=jax.random.key(0), flow_config=arch,
+                               vae_config=prof.vae.vae_config())
 
 
 def bench_one(params: Any, scenes: Any, sampler: str, n: int, batch: int, repeats: int) -> dict:
@@ -175,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ns", type=str, default=",".join(map(str, NS)))
     parser.add_argument("--batches", type=str, default=",".join(map(str, BATCHES)))
     parser.add_argument("--samplers", type=str, default=",".join(SAMPLERS))
+    parser.add_argument("--models", type=str, default=",".join(MODEL_PROFILES),
+                        help="profiles whose model sizes the random weights take "
+                             "(ignored with --checkpoint)")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--curve", type=str, default=None,
                         help="NAME=MODELS_DIR,...: quality-latency curve (needs --data)")
@@ -205,26 +232,31 @@ def main(argv: list[str] | None = None) -> int:
             test = load_dataset(args.data, DatasetConfig()).test
             scenes = getattr(test, "scenes", test)
             example = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), scenes)
-        params = load_planner_params(args.checkpoint, example)
+        model_sets = {"trained": load_planner_params(args.checkpoint, example)}
     else:
-        params = init_planner_params(example, key=jax.random.key(0), flow_config=flow_config)
+        model_sets = {name: profile_params(example, name, flow_config)
+                      for name in args.models.split(",")}
 
     matmul = measure_matmul_gflops()
     rows = []
     for sampler in samplers:
-        for batch in batches:
-            for n in ns:
-                # Big batched configurations are slow on a CPU: fewer repeats there.
-                reps = max(3, args.repeats // (4 if batch * n >= 32 * 1024 else 1))
-                row = bench_one(params, scenes, sampler, n, batch, reps)
-                rows.append(row)
-                print(
-                    f"{sampler:14s} n={n:5d} batch={batch:3d}  {row['median_ms']:9.2f} ms/call  "
-                    f"({row['median_ms_weights_compiled_in']:7.2f} compiled-in)  "
-                    f"{row['ms_per_scene']:8.2f} ms/scene  {row['gflop_per_call']:8.3f} GFLOP  "
-                    f"{row['achieved_gflops']:7.2f} GFLOP/s",
-                    flush=True,
-                )
+        sets = model_sets if sampler in LATENT_SAMPLERS else {None: next(iter(model_sets.values()))}
+        for models, params in sets.items():
+            for batch in batches:
+                for n in ns:
+                    # Big batched configurations are slow on a CPU: fewer repeats there.
+                    reps = max(3, args.repeats // (4 if batch * n >= 32 * 1024 else 1))
+                    row = {"models": models} | bench_one(params, scenes, sampler, n, batch, reps)
+                    rows.append(row)
+                    print(
+                        f"{sampler:14s} {models or '':7s} n={n:5d} batch={batch:3d}  "
+                        f"{row['median_ms']:9.2f} ms/call  "
+                        f"({row['median_ms_weights_compiled_in']:7.2f} compiled-in)  "
+                        f"{row['ms_per_scene']:8.2f} ms/scene  "
+                        f"{row['gflop_per_call']:8.3f} GFLOP  "
+                        f"{row['achieved_gflops']:7.2f} GFLOP/s",
+                        flush=True,
+                    )
     curve = []
     if args.curve:
         if args.data is None:
@@ -238,6 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         "matmul_gflops": matmul,
         "device": device_info(),
         "weights": "trained" if args.checkpoint else "random",
+        "models": list(model_sets),
         "flow_config_overrides": flow_config,
         "flops_note": "XLA cost analysis counts each loop body once: a lower bound for scans",
         "config": dataclasses.asdict(PlannerConfig()) | {"samplers": samplers},

@@ -30,6 +30,7 @@ command that retrains it.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -210,14 +211,17 @@ def init_planner_params(
     key: jax.Array,
     latent_dim: int = 5,
     flow_config: dict | None = None,
+    vae_config: vae_lib.VAEConfig | None = None,
     sizes: ObservationSizes | None = None,
 ) -> SamplerParams:
     """Randomly initialised weights of every sampler (for latency benchmarks and tests).
 
     A random network costs the same FLOPs as a trained one. The VAE gets identity
     normalisation statistics; `flow_config` overrides `models.flow_setup.FlowArchitecture`
-    fields (the architecture fields of the trainer's `FlowTrainConfig`). The observation
-    sizes come from `example_scene` (one unbatched Scene or Observation) or `sizes`
+    fields (the architecture fields of the trainer's `FlowTrainConfig`); `vae_config` is the
+    sigma-VAE's config (default `VAEConfig(latent_dim=latent_dim)`; its horizon and history
+    are set to the observation's, and its `latent_dim` wins over `latent_dim`). The
+    observation sizes come from `example_scene` (one unbatched Scene or Observation) or `sizes`
     (default `ObservationSizes()`) and are stored with the flow models.
     """
     if example_scene is not None:
@@ -231,8 +235,10 @@ def init_planner_params(
         c_mean=np.zeros(3, np.float32),
         c_std=np.ones(3, np.float32),
     )
-    vae_cfg = vae_lib.VAEConfig(latent_dim=latent_dim, horizon=sizes.horizon_steps,
-                                history=sizes.history_steps)
+    if vae_config is None:
+        vae_config = vae_lib.VAEConfig(latent_dim=latent_dim)
+    vae_cfg = dataclasses.replace(vae_config, horizon=sizes.horizon_steps,
+                                  history=sizes.history_steps)
     vae = vae_lib.init_vae(vae_cfg, norm, key=k_vae)
     models = {}
     for variant, k in (("flowplan", k_fp), ("naf", k_naf), ("il", k_il)):

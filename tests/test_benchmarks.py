@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import pytest
 
 from benchmarks.latency import parse_curve_spec, xla_flops
@@ -83,3 +84,25 @@ def test_curve_spec_names_models_and_rejects_bad_entries(tmp_path):
         parse_curve_spec(str(tmp_path / "a"))
     with pytest.raises(ValueError, match="does not exist"):
         parse_curve_spec(f"x={tmp_path / 'missing'}")
+
+
+def test_latency_random_weights_take_each_profiles_model_sizes():
+    """The latency rows labelled "fast" / "paper" are planned with those profiles' model
+    sizes, read off the built models (not off the profile objects again)."""
+    from benchmarks.latency import profile_params
+    from experiments.profiles import FAST
+
+    fast, paper = profile_params(None, "fast"), profile_params(None, "paper")
+    assert fast.flowplan.flow_config.hidden == 64 and paper.flowplan.flow_config.hidden == 256
+    assert fast.flowplan.flow_config.num_components == 4
+    assert paper.flowplan.flow_config.num_components == 8
+    assert fast.vae.config.decoder == "split" and paper.vae.config.decoder == "tiled"
+    assert fast.vae.config.decoder == FAST.vae.decoder
+    # The flow's conditioner weights have the profile's width.
+    widths = {leaf.shape[-1] for leaf in jax.tree_util.tree_leaves(fast.flowplan.flow_params)
+              if getattr(leaf, "ndim", 0) == 2}
+    assert 64 in widths and 256 not in widths
+    # The horizon and history follow the observation, not the profile.
+    assert fast.vae.config.horizon == paper.vae.config.horizon
+    with pytest.raises(ValueError, match="--models: unknown profile 'huge'"):
+        profile_params(None, "huge")
