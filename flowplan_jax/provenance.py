@@ -54,6 +54,7 @@ ADDED_OPTIONS: dict[str, Any] = {
     "prior_match_weight": 0.0,
     "prior_match_bandwidth": 3.0,
     "output_match_weight": 0.0,
+    "route_features": False,
     # costs.CostConfig, nested in the flow configs (issue 13's road term)
     "w_road": 0.0,
     "road_half_width": 1.0,

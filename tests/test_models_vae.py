@@ -65,29 +65,80 @@ def test_normalizer_matches_numpy(data, norm):
         V.compute_normalizer(np.full((3, T, 2), np.nan), c[:3])
 
 
+def _route_lines() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Four ego-frame centerlines `(4, 64, 2)` with their masks and the hand-derived y and
+    heading at `ROUTE_DISTANCES` ahead: a straight lane 1.5 m to the left; one rotated by
+    0.3 rad through (0, -1); a left turn of radius 20 m starting at the ego; a short
+    straight line (8 valid points, the end extended)."""
+    from flowplan_jax.geometry import resample_polyline
+
+    d = np.asarray(V.ROUTE_DISTANCES)
+    t = np.linspace(-20.0, 60.0, 200)
+    lines, masks, ys, hs = [], [], [], []
+
+    def add(raw, y, h, n=64):
+        line, mask = resample_polyline(raw, n)
+        pad = np.zeros((64, 2), np.float32)
+        pad[: line.shape[0]] = line
+        full = np.zeros(64, bool)
+        full[: mask.shape[0]] = mask
+        lines.append(pad), masks.append(full), ys.append(y), hs.append(h)
+
+    add(np.stack([t, np.full_like(t, 1.5)], -1), np.full_like(d, 1.5), 0 * d)
+    th = 0.3  # foot of the origin on the line p(u) = (0, -1) + u (cos, sin): u0 = sin(th)
+    u = t + np.sin(th)
+    add(np.stack([u * np.cos(th), -1 + u * np.sin(th)], -1),
+        -1 + (np.sin(th) + d) * np.sin(th), np.full_like(d, th))
+    r, a = 20.0, np.linspace(-0.5, 2.0, 400)  # arc length r * a, a = 0 at the ego
+    add(np.stack([r * np.sin(a), r * (1 - np.cos(a))], -1), r * (1 - np.cos(d / r)), d / r)
+    add(np.stack([np.linspace(-4.0, 3.0, 8), np.zeros(8)], -1), 0 * d, 0 * d)
+    return np.stack(lines), np.stack(masks), np.stack(ys), np.stack(hs)
+
+
 def test_vae_context_channels():
     rng = np.random.default_rng(1)
     hc = rng.normal(size=(4, H, 2)).astype(np.float32)
     speed = rng.uniform(0, 20, size=(4, H + 1)).astype(np.float32)
     zeros = np.zeros((4, H + 1), np.float32)
     hist = Trajectory(zeros, zeros, zeros, speed, zeros, zeros)
+    lines, masks, ys, hs = _route_lines()
 
-    class _S:  # only the two fields vae_context reads
+    class _S:  # only the fields vae_context reads
         history_controls = hc
         history = hist
+        centerline = lines
+        centerline_mask = masks
 
     ctx = np.asarray(V.vae_context(_S()))
-    assert ctx.shape == (4, H, 3)
+    k = len(V.ROUTE_DISTANCES)
+    assert ctx.shape == (4, H, V.CONTEXT_CHANNELS) and V.CONTEXT_CHANNELS == 3 + 2 * k
     np.testing.assert_array_equal(ctx[..., :2], hc)
     np.testing.assert_array_equal(ctx[..., 2], speed[:, 1:])
     np.testing.assert_array_equal(ctx[:, -1, 2], speed[:, -1])  # the current speed is last
+    # The route channels: the same in every row, the hand-derived values (the 20 m arc is
+    # a resampled polyline: chord error ~ spacing^2 / (8 r), about 0.02 m and 0.01 rad).
+    np.testing.assert_array_equal(ctx[:, :1, 3:].repeat(H, 1), ctx[..., 3:])
+    np.testing.assert_allclose(ctx[:, 0, 3:3 + k], ys, atol=0.03)
+    np.testing.assert_allclose(ctx[:, 0, 3 + k:], hs, atol=0.02)
+    # One scene (no batch axis) gives that scene's row.
+    one = type("_One", (), {"history_controls": hc[2], "history": jax.tree_util.tree_map(
+        lambda a: a[2], hist), "centerline": lines[2], "centerline_mask": masks[2]})
+    np.testing.assert_allclose(np.asarray(V.vae_context(one())), ctx[2], atol=1e-6)
 
     class _Bad:
         history_controls = hc
         history = Trajectory(zeros[:, :5], zeros, zeros, speed[:, :5], zeros, zeros)
+        centerline = lines
+        centerline_mask = masks
 
     with pytest.raises(ValueError, match="history.speed"):
         V.vae_context(_Bad())
+
+    class _BadLine(_S):
+        centerline = lines[:2]
+
+    with pytest.raises(ValueError, match="centerline"):
+        V.vae_context(_BadLine())
 
 
 @pytest.mark.parametrize("latent_dim", [3, 5, 8, 16, 32])
@@ -725,3 +776,54 @@ def test_output_match_weight_adds_the_trajectory_mmd_of_decoded_prior_draws(norm
     assert all(np.all(np.isfinite(a)) for a in jax.tree.leaves(g))
     with pytest.raises(ValueError, match="output_match_weight"):
         V.VAEConfig(output_match_weight=-1.0)
+
+
+# ------------------------------------------------------------------------- route features
+
+
+def _with_route(c: np.ndarray, seed: int) -> np.ndarray:
+    """A 3-channel context `(N, H, 3)` with 10 route channels, constant over the rows."""
+    rng = np.random.default_rng(seed)
+    route = (rng.normal(size=(c.shape[0], 1, V.CONTEXT_CHANNELS - 3))
+             * ([2.0] * 5 + [0.2] * 5)).astype(np.float32)
+    return np.concatenate([c, np.repeat(route, c.shape[1], 1)], -1)
+
+
+@pytest.mark.parametrize("decoder", ["split", "tiled"])
+def test_route_features_reach_encoder_and_decoder_only_when_on(decoder, data, tmp_path):
+    x, c3 = data
+    c = _with_route(c3, 0)
+    c_other = _with_route(c3, 1)  # the same history, another route
+    norm13 = V.compute_normalizer(x, c)
+    assert np.asarray(norm13.c_mean).shape == (V.CONTEXT_CHANNELS,)
+    on = V.init_vae(V.VAEConfig(route_features=True, decoder=decoder, **SMALL), norm13,
+                    key=jax.random.PRNGKey(0))
+    off = V.init_vae(V.VAEConfig(decoder=decoder, **SMALL), norm13, key=jax.random.PRNGKey(0))
+    assert on.config.context_channels == V.CONTEXT_CHANNELS and off.config.context_channels == 3
+    assert np.asarray(off.norm.c_mean).shape == (3,)  # a model keeps what it reads
+    z = jax.random.normal(jax.random.PRNGKey(2), (8, 5))
+    # The route-conditioned model's decoder and encoder read the route channels ...
+    a, b = V.decode(on, z, c[:8]), V.decode(on, z, c_other[:8])
+    assert float(jnp.max(jnp.abs(a - b))) > 1e-4
+    ma, mb = V.encode(on, x[:8], c[:8])[0], V.encode(on, x[:8], c_other[:8])[0]
+    assert float(jnp.max(jnp.abs(ma - mb))) > 1e-4
+    # ... and equal decode_for_context of one shared context.
+    np.testing.assert_allclose(V.decode_for_context(on, z, c[3]),
+                               V.decode(on, z, jnp.broadcast_to(c[3], (8, *c.shape[1:]))),
+                               rtol=1e-5, atol=1e-6)
+    # The model without them ignores them: the 13-channel and 3-channel contexts agree.
+    np.testing.assert_array_equal(V.decode(off, z, c[:8]), V.decode(off, z, c_other[:8]))
+    np.testing.assert_array_equal(V.decode(off, z, c[:8]), V.decode(off, z, c3[:8]))
+    # The loss reads them too, and stays finite with gradients into the route weights.
+    loss = lambda p, cc: V.sigma_vae_loss(  # noqa: E731
+        p, on.batch_stats, on.norm, x, cc, on.config, key=jax.random.PRNGKey(3))[0]
+    assert abs(float(loss(on.params, c)) - float(loss(on.params, c_other))) > 1e-4
+    grads = jax.grad(loss)(on.params, c)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grads))
+    # A history-only context is refused by name; the model round-trips through its files.
+    with pytest.raises(ValueError, match=r"context: expected shape \(\.\.\., 20, C\) with C >= 13"):
+        V.decode(on, z, c3[:8])
+    V.save_vae(on, tmp_path / "m")
+    loaded = V.load_vae(tmp_path / "m")
+    assert loaded.config == on.config
+    np.testing.assert_array_equal(V.decode(loaded, z, c[:8]), a)

@@ -1,8 +1,10 @@
 """Conditional sigma-VAE over 2 s control trajectories (paper: "Expert Demonstration Encoding").
 
 x = the expert's future controls `(T, 2)` (acceleration m/s^2, steering rad), c = the 2 s
-history `(H, 3)` (acceleration, steering, speed; see `vae_context`). Both are normalised per
-channel with training-split statistics (`Normalizer`, stored in the `VAEModel`).
+history `(H, 3)` (acceleration, steering, speed; see `vae_context`), with
+`VAEConfig.route_features` also the route ahead (the centerline's lateral offset and heading
+at 0-30 m, 10 more channels, constant over the rows). Both are normalised per channel with
+training-split statistics (`Normalizer`, stored in the `VAEModel`).
 
 Architecture (paper appendix "Model Details": 3 convolutional layers with batch
 normalisation followed by 2 fully connected layers, on each side):
@@ -64,6 +66,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from flowplan_jax.dynamics import BicycleConfig, rollout_bicycle
+from flowplan_jax.geometry import frenet_to_cartesian, project_to_centerline, wrap_angle
 from flowplan_jax.models.arrays import load_tree, save_tree
 from flowplan_jax.types import DT, HISTORY_STEPS, HORIZON_STEPS, Scene, Trajectory
 
@@ -97,6 +100,9 @@ STEER_TARGETS = ("angle", "lateral_accel")
 
 DECODERS = ("tiled", "split")
 LATENT_GATE_HIDDEN = 32  # width of the hidden layer of `VAEConfig.latent_gate`'s gain
+ROUTE_DISTANCES = (0.0, 5.0, 10.0, 20.0, 30.0)  # m of arc length ahead, `route_features`
+HISTORY_CHANNELS = 3  # acceleration, steering, speed per history step
+CONTEXT_CHANNELS = HISTORY_CHANNELS + 2 * len(ROUTE_DISTANCES)  # what `vae_context` returns
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,6 +185,17 @@ class VAEConfig:
         there land in the prior's holes (issue 12: with the position loss, the >15 m/s
         aggregate posterior has variance ~0.1 in 3 of 5 dims and prior samples spread
         2.4x the experts). The gate lets a context switch a dimension off or rescale it.
+      route_features: condition encoder and decoder on the route ahead as well: the
+        lateral offset y (m) and heading (rad) in the ego frame of the current lane's
+        centerline at `ROUTE_DISTANCES` metres of arc length ahead of the ego's projection
+        onto it (`route_features`), tiled over the history rows as 10 more context
+        channels (`vae_context` always computes them; a config without them reads the
+        first 3 channels). The history alone cannot tell a turn lane at an intersection
+        from a straight road, so without the map the prior's lateral spread at urban speeds
+        is that of all roads at that speed (issue 12: expert p90 |y_T| at 3-8 m/s is 1.1 m
+        on train, 0.5 m on val and 3.8 m on test, where the split's Lankershim turns are).
+        The route is the map's, chosen from the lanelet graph and the navigation roads
+        (`data.routes`), never from the expert's future.
     """
 
     latent_dim: int = 5
@@ -207,6 +224,7 @@ class VAEConfig:
     prior_match_weight: float = 0.0
     prior_match_bandwidth: float = 3.0
     output_match_weight: float = 0.0
+    route_features: bool = False
 
     def __post_init__(self) -> None:
         if self.latent_dim < 1:
@@ -247,6 +265,11 @@ class VAEConfig:
                              "wheelbase > 0")
 
     @property
+    def context_channels(self) -> int:
+        """C, the context channels the networks read: 3 (history), + 10 with the route."""
+        return CONTEXT_CHANNELS if self.route_features else HISTORY_CHANNELS
+
+    @property
     def needs_state0(self) -> bool:
         """Whether `sigma_vae_loss` needs the step-0 state (rollout-based terms)."""
         return (self.steer_target != "angle" or self.min_steer_speed > 0
@@ -284,7 +307,8 @@ class Normalizer:
     """Per-channel statistics of the training split.
 
     - `x_mean`, `x_std`: `(2,)` of the future controls (m/s^2, rad).
-    - `c_mean`, `c_std`: `(3,)` of the context (m/s^2, rad, m/s).
+    - `c_mean`, `c_std`: `(C,)` of the context channels (m/s^2, rad, m/s; then m and rad
+      of the route features), C = `VAEConfig.context_channels` in a `VAEModel`.
     """
 
     x_mean: Any
@@ -308,12 +332,24 @@ class VAEModel:
         return {"params": self.params, "batch_stats": self.batch_stats}
 
 
+def route_features(centerline: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """The route ahead in the ego frame: `(10,)` = y (m) at `ROUTE_DISTANCES`, then the
+    heading (rad, wrapped) there, of the centerline `(P, 2)` (ego frame, `mask` `(P,)` a
+    valid prefix) at arc lengths `s0 + ROUTE_DISTANCES`, s0 the ego's (the origin's)
+    projection onto it; past the last point the end segment is extended."""
+    s0, _ = project_to_centerline(jnp.zeros((2,), jnp.float32), centerline, mask)
+    s = s0 + jnp.asarray(ROUTE_DISTANCES, jnp.float32)
+    xy, heading, _ = frenet_to_cartesian(s, jnp.zeros_like(s), centerline, mask)
+    return jnp.concatenate([xy[:, 1], wrap_angle(heading)])
+
+
 def vae_context(scene: Scene) -> jnp.ndarray:
-    """Context features `(..., H, 3)` from a Scene (any leading batch shape).
+    """Context features `(..., H, 13)` from a Scene or Observation (any leading shape).
 
     Channel 0, 1: `history_controls` (acceleration m/s^2, steering rad) of step i -> i+1;
     channel 2: `history.speed[..., 1:]` (m/s), the speed at the end of that step, so the
-    last row holds the current speed.
+    last row holds the current speed; channels 3-12: `route_features` of the centerline
+    (the same in every row). A model reads the first `VAEConfig.context_channels`.
     """
     hc = jnp.asarray(scene.history_controls, dtype=jnp.float32)
     speed = jnp.asarray(scene.history.speed, dtype=jnp.float32)
@@ -324,7 +360,29 @@ def vae_context(scene: Scene) -> jnp.ndarray:
             f"Scene.history.speed: expected {(*hc.shape[:-2], hc.shape[-2] + 1)} to match "
             f"history_controls {hc.shape}, got {speed.shape}"
         )
-    return jnp.concatenate([hc, speed[..., 1:, None]], axis=-1)
+    line = jnp.asarray(scene.centerline, dtype=jnp.float32)
+    mask = jnp.asarray(scene.centerline_mask, dtype=bool)
+    if line.shape[:-2] != hc.shape[:-2] or line.shape[-1:] != (2,) or mask.shape != line.shape[:-1]:
+        raise ValueError(
+            f"Scene.centerline / centerline_mask: expected ({', '.join(map(str, hc.shape[:-2]))}"
+            f"{', ' if hc.ndim > 2 else ''}P, 2) and (..., P), got {line.shape} and {mask.shape}"
+        )
+    route = jnp.vectorize(route_features, signature="(p,c),(p)->(k)")(line, mask)
+    route = jnp.broadcast_to(route[..., None, :], (*hc.shape[:-1], route.shape[-1]))
+    return jnp.concatenate([hc, speed[..., 1:, None], route], axis=-1)
+
+
+def _context_of(context: jnp.ndarray, config: VAEConfig, name: str = "context") -> jnp.ndarray:
+    """The channels a model with `config` reads: `context[..., :config.context_channels]`;
+    ValueError naming the shape when the rows or channels do not fit."""
+    shape = jnp.shape(context)
+    need = config.context_channels
+    if len(shape) < 2 or shape[-2] != config.history or shape[-1] < need:
+        raise ValueError(
+            f"{name}: expected shape (..., {config.history}, C) with C >= {need} channels "
+            f"(`vae_context` gives {CONTEXT_CHANNELS}), got {shape}"
+        )
+    return context[..., :need]
 
 
 def smoothing_matrix(num_steps: int, sigma_steps: float) -> np.ndarray:
@@ -355,12 +413,13 @@ def _prepare(x: jnp.ndarray | None, c: jnp.ndarray, config: VAEConfig):
 
 
 def compute_normalizer(controls: Any, context: Any) -> Normalizer:
-    """Statistics from training arrays: `controls (N, T, 2)`, `context (N, H, 3)` (numpy).
+    """Statistics from training arrays: `controls (N, T, 2)`, `context (N, H, C)` (numpy).
 
     Std floored at 1e-3 so a constant channel never divides by zero.
     """
     x = np.asarray(controls, dtype=np.float64).reshape(-1, 2)
-    c = np.asarray(context, dtype=np.float64).reshape(-1, 3)
+    c = np.asarray(context, dtype=np.float64)
+    c = c.reshape(-1, c.shape[-1])
     if x.shape[0] == 0 or c.shape[0] == 0:
         raise ValueError("compute_normalizer: empty training arrays")
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(c))):
@@ -408,10 +467,15 @@ class _Encoder(nn.Module):
         cfg = self.config
         b = x_n.shape[0]
         hist = jnp.concatenate([c_n, jnp.zeros((b, cfg.history, 1), x_n.dtype)], -1)
+        # The future rows: the controls, speed 0, the route channels (constant over rows)
+        # and the is-future flag.
+        route = jnp.broadcast_to(c_n[:, -1:, HISTORY_CHANNELS:],
+                                 (b, cfg.horizon, c_n.shape[-1] - HISTORY_CHANNELS))
         fut = jnp.concatenate(
-            [x_n, jnp.zeros((b, cfg.horizon, 1), x_n.dtype), jnp.ones((b, cfg.horizon, 1))], -1
+            [x_n, jnp.zeros((b, cfg.horizon, 1), x_n.dtype), route,
+             jnp.ones((b, cfg.horizon, 1))], -1
         )
-        seq = jnp.concatenate([hist, fut], axis=1)  # (B, H+T, 4)
+        seq = jnp.concatenate([hist, fut], axis=1)  # (B, H+T, C+1)
         h = _ConvStack(cfg.conv_channels, cfg.kernel_size, cfg.bn_momentum)(seq, train)
         h = nn.relu(nn.Dense(cfg.hidden)(h))
         out = nn.Dense(2 * cfg.latent_dim)(h)
@@ -501,7 +565,8 @@ def _normalize_x(x: jnp.ndarray, norm: Normalizer) -> jnp.ndarray:
 
 
 def _normalize_c(c: jnp.ndarray, norm: Normalizer) -> jnp.ndarray:
-    return (c - norm.c_mean) / norm.c_std
+    n = c.shape[-1]  # a Normalizer of a whole `vae_context` serves a 3-channel model too
+    return (c - norm.c_mean[..., :n]) / norm.c_std[..., :n]
 
 
 def _check_last(name: str, arr: jnp.ndarray, tail: tuple[int, ...]) -> tuple[int, ...]:
@@ -530,8 +595,9 @@ def encode(
       (mean `(..., D)`, log_std `(..., D)`).
     """
     cfg = model.config
+    context = _context_of(context, cfg)
     bx = _check_last("controls", controls, (cfg.horizon, 2))
-    bc = _check_last("context", context, (cfg.history, 3))
+    bc = _check_last("context", context, (cfg.history, cfg.context_channels))
     if bx != bc:
         raise ValueError(f"controls batch shape {bx} does not match context batch shape {bc}")
     x, c = _prepare(_flat(controls, 2), _flat(context, 2), cfg)
@@ -550,8 +616,9 @@ def decode(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray
       context: `(..., H, 3)` from `vae_context`, same leading shape as `z`.
     """
     cfg = model.config
+    context = _context_of(context, cfg)
     bz = _check_last("z", z, (cfg.latent_dim,))
-    bc = _check_last("context", context, (cfg.history, 3))
+    bc = _check_last("context", context, (cfg.history, cfg.context_channels))
     if bz != bc:
         raise ValueError(f"z batch shape {bz} does not match context batch shape {bc}")
     _, c = _prepare(None, _flat(context, 2), cfg)
@@ -566,8 +633,9 @@ def decode_for_context(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) ->
     the context's convolutions run once instead of N times."""
     cfg = model.config
     _check_last("z", z, (cfg.latent_dim,))
-    if jnp.shape(context) != (cfg.history, 3):
-        raise ValueError(f"context: expected shape ({cfg.history}, 3), got {jnp.shape(context)}")
+    if jnp.ndim(context) != 2:
+        raise ValueError(f"context: expected shape ({cfg.history}, C), got {jnp.shape(context)}")
+    context = _context_of(context, cfg)
     if z.ndim != 2:
         raise ValueError(f"z: expected shape (N, {cfg.latent_dim}), got {z.shape}")
     _, c = _prepare(None, context[None], cfg)
@@ -594,9 +662,16 @@ def sample_controls(
 
 
 def init_vae(config: VAEConfig, norm: Normalizer, *, key: jax.Array) -> VAEModel:
-    """Fresh parameters and batch statistics."""
+    """Fresh parameters and batch statistics. `norm` may hold more context channels than
+    the config reads (`compute_normalizer` of a whole `vae_context`): the model keeps the
+    first `config.context_channels`."""
+    n = config.context_channels
+    if jnp.shape(norm.c_mean)[-1] < n or jnp.shape(norm.c_std)[-1] < n:
+        raise ValueError(f"init_vae: the Normalizer has {jnp.shape(norm.c_mean)[-1]} context "
+                         f"channels, this VAEConfig reads {n}")
+    norm = Normalizer(norm.x_mean, norm.x_std, norm.c_mean[..., :n], norm.c_std[..., :n])
     x = jnp.zeros((2, config.horizon, 2), jnp.float32)
-    c = jnp.zeros((2, config.history, 3), jnp.float32)
+    c = jnp.zeros((2, config.history, n), jnp.float32)
     variables = jax.jit(lambda k: CVAE(config).init(k, x, c, False))(key)
     return VAEModel(variables["params"], variables["batch_stats"], norm, config)
 
@@ -748,6 +823,7 @@ def sigma_vae_loss(
       over dims), mse (normalised controls), log_sigma, sigma (of the first channel, the
       shared one without per_channel_sigma), sigma_channels `(K,)`, kl_per_dim `(D,)`.
     """
+    context = _context_of(jnp.asarray(context), config)
     x, c = _prepare(controls.astype(jnp.float32), context.astype(jnp.float32), config)
     x_n = _normalize_x(x, norm)
     c_n = _normalize_c(c, norm)
@@ -835,7 +911,7 @@ def load_vae(directory: str | Path) -> VAEModel:
         if not p.is_file():
             raise ValueError(f"load_vae: missing {p}")
     config = VAEConfig.from_dict(json.loads(cfg_path.read_text()))
-    norm0 = compute_normalizer(np.zeros((1, 1, 2)), np.zeros((1, 1, 3)))
+    norm0 = compute_normalizer(np.zeros((1, 1, 2)), np.zeros((1, 1, config.context_channels)))
     template = jax.eval_shape(lambda k: init_vae(config, norm0, key=k), jax.random.PRNGKey(0))
     target = {"params": template.params, "batch_stats": template.batch_stats,
               "norm": template.norm}

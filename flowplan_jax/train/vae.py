@@ -117,6 +117,7 @@ class VAETrainConfig:
     # --epochs 30 --decoder split --output-match-weight W --seed S --out RUN`, then
     # `python -m experiments.vae_coverage --vae RUN/model --data DIR --split val`.
     output_match_weight: float = 300.0
+    route_features: bool = VAEConfig().route_features
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
     keep_checkpoints: int = 3
@@ -139,8 +140,8 @@ class VAETrainConfig:
 
 def scene_arrays(scenes: Any, name: str = "scenes") -> dict[str, np.ndarray]:
     """Host arrays of a batched Scene (or a `data.scenes.SceneBatch`) for the VAE: x
-    `(N, T, 2)`, c `(N, H, 3)`, state0 `(N, 6)` (expert step 0), expert_xy `(N, T+1, 2)`.
-    Raises ValueError on bad input."""
+    `(N, T, 2)`, c `(N, H, 13)` (`vae_context`), state0 `(N, 6)` (expert step 0),
+    expert_xy `(N, T+1, 2)`. Raises ValueError on bad input."""
     scenes = getattr(scenes, "scenes", scenes)
     if not isinstance(scenes, Scene):
         raise ValueError(f"{name}: expected a batched Scene or SceneBatch, got "
@@ -244,7 +245,8 @@ def train_vae(
             f"dataset.train: horizon/history {train['x'].shape[1]}/{train['c'].shape[1]} do "
             f"not match the VAEConfig {vcfg.horizon}/{vcfg.history}"
         )
-    x_s, c_s = _prepare(jnp.asarray(train["x"]), jnp.asarray(train["c"]), vcfg)
+    c_read = jnp.asarray(train["c"])[..., : vcfg.context_channels]
+    x_s, c_s = _prepare(jnp.asarray(train["x"]), c_read, vcfg)
     norm = compute_normalizer(np.asarray(x_s), np.asarray(c_s))  # of what the networks see
     key_init, key_state = jax.random.split(jax.random.PRNGKey(config.seed))
     model0 = init_vae(vcfg, norm, key=key_init)
@@ -365,6 +367,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="weight of the speed-conditional MMD between rollouts of decoded "
                         "prior draws and of the expert controls "
                         "(models.vae.VAEConfig.output_match_weight)")
+    p.add_argument("--route-features", type=int, default=int(VAETrainConfig.route_features),
+                   help="1: condition on the route ahead as well "
+                        "(models.vae.VAEConfig.route_features)")
     p.add_argument("--max-files", type=int, default=None, help="use only the first N files")
     p.add_argument("--synthetic", action="store_true", help="built-in synthetic scenes")
     p.add_argument("--no-resume", action="store_true", help="start over in --out")
@@ -389,6 +394,7 @@ def main(argv: list[str] | None = None) -> int:
                              prior_match_weight=args.prior_match_weight,
                              prior_match_bandwidth=args.prior_match_bandwidth,
                              output_match_weight=args.output_match_weight,
+                             route_features=bool(args.route_features),
                              progress=not args.no_progress)
         run_dir = out if args.sweep is None else out / f"D{d}"
         t0 = time.perf_counter()
