@@ -117,7 +117,11 @@ class VAETrainConfig:
     # --epochs 30 --decoder split --output-match-weight W --seed S --out RUN`, then
     # `python -m experiments.vae_coverage --vae RUN/model --data DIR --split val`.
     output_match_weight: float = 300.0
-    route_features: bool = VAEConfig().route_features
+    # The route ahead as context (issue 12), chosen on the val split (all 756 snippets, fast
+    # profile, seeds 0-2, p90 |y_T| ratio prior / experts at 3-8 / 8-15 / > 15 m/s): without
+    # 1.29-1.88 / 0.78-0.88 / 1.52-1.68, with 1.17-1.43 / 0.87-0.99 / 1.34-1.48; median 2 s
+    # error 0.16 -> 0.18-0.21 m. Same commands as above with `--route-features 1`.
+    route_features: bool = True
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
     keep_checkpoints: int = 3
