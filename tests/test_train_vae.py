@@ -111,14 +111,16 @@ def test_vae_config_takes_every_shared_field():
               & {f.name for f in dataclasses.fields(TV.VAETrainConfig)})
     assert {"latent_dim", "conv_channels", "decoder", "decoder_layers", "kl_weight",
             "steer_target", "position_weight", "latent_gate",
-            "prior_match_weight", "output_match_weight"} <= shared and len(shared) == 18
+            "prior_match_weight", "output_match_weight", "route_features"} <= shared and (
+        len(shared) == 19)
     bic = BicycleConfig(max_steer=0.5, wheelbase=3.0)
     cfg = TV.VAETrainConfig(latent_dim=7, conv_channels=[4, 6, 8], kernel_size=5, hidden=16,
                             smoothing_steps=0.0, init_log_std=-1.0, steer_target="angle",
                             min_steer_speed=0.5, per_channel_sigma=False, position_weight=0.2,
                             steer_output="lateral_accel", kl_weight=2.0, decoder="split",
                             decoder_layers=3, latent_gate=True, prior_match_weight=5.0,
-                            prior_match_bandwidth=2.0, output_match_weight=9.0, bicycle=bic)
+                            prior_match_bandwidth=2.0, output_match_weight=9.0,
+                            route_features=False, bicycle=bic)
     v = cfg.vae_config()
     for name in shared - {"conv_channels"}:
         assert getattr(v, name) == getattr(cfg, name), name
@@ -137,10 +139,12 @@ def test_vae_config_takes_every_shared_field():
         with pytest.raises(SystemExit):
             TV.main(["--out", "unused", "--decoder", "split", "--decoder-layers", "4",
                      "--kl-weight", "3", "--latent-gate", "1",
-                     "--prior-match-weight", "7", "--output-match-weight", "11"])
+                     "--prior-match-weight", "7", "--output-match-weight", "11",
+                     "--route-features", "0"])
     v = seen["cfg"].vae_config()
     assert (v.decoder, v.decoder_layers, v.kl_weight, v.latent_gate, v.prior_match_weight,
-            v.output_match_weight) == ("split", 4, 3.0, True, 7.0, 11.0)
+            v.output_match_weight, v.route_features) == ("split", 4, 3.0, True, 7.0, 11.0, False)
+    assert TV.VAETrainConfig().vae_config().route_features  # the trained default reads it
 
 
 def test_bad_dataset_raises(dataset):
