@@ -229,16 +229,16 @@ def init_planner_params(
     sizes = ObservationSizes() if sizes is None else sizes
     example = sizes.zeros()
     k_vae, k_fp, k_naf, k_il = jax.random.split(key, 4)
-    norm = vae_lib.Normalizer(
-        x_mean=np.zeros(2, np.float32),
-        x_std=np.ones(2, np.float32),
-        c_mean=np.zeros(3, np.float32),
-        c_std=np.ones(3, np.float32),
-    )
     if vae_config is None:
         vae_config = vae_lib.VAEConfig(latent_dim=latent_dim)
     vae_cfg = dataclasses.replace(vae_config, horizon=sizes.horizon_steps,
                                   history=sizes.history_steps)
+    norm = vae_lib.Normalizer(
+        x_mean=np.zeros(2, np.float32),
+        x_std=np.ones(2, np.float32),
+        c_mean=np.zeros(vae_cfg.context_channels, np.float32),
+        c_std=np.ones(vae_cfg.context_channels, np.float32),
+    )
     vae = vae_lib.init_vae(vae_cfg, norm, key=k_vae)
     models = {}
     for variant, k in (("flowplan", k_fp), ("naf", k_naf), ("il", k_il)):
