@@ -589,7 +589,8 @@ def encode(
     Args:
       model: the trained `VAEModel`.
       controls: `(..., T, 2)` future controls, physical units (m/s^2, rad).
-      context: `(..., H, 3)` from `vae_context`, same leading shape.
+      context: `(..., H, C)` from `vae_context` (C >= `context_channels`), same
+        leading shape.
 
     Returns:
       (mean `(..., D)`, log_std `(..., D)`).
@@ -613,7 +614,8 @@ def decode(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray
     Args:
       model: the trained `VAEModel` (frozen; differentiable w.r.t. `z` and `context`).
       z: `(..., D)` latents.
-      context: `(..., H, 3)` from `vae_context`, same leading shape as `z`.
+      context: `(..., H, C)` from `vae_context` (C >= `context_channels`), same
+        leading shape as `z`.
     """
     cfg = model.config
     context = _context_of(context, cfg)
@@ -628,7 +630,7 @@ def decode(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray
 
 
 def decode_for_context(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray:
-    """`decode` of N latents `z (N, D)` that share one context `(H, 3)`: controls
+    """`decode` of N latents `z (N, D)` that share one context `(H, C)`: controls
     `(N, T, 2)`. Equals `decode(model, z, broadcast(context))`; with the "split" decoder
     the context's convolutions run once instead of N times."""
     cfg = model.config
@@ -653,7 +655,7 @@ def reconstruct(model: VAEModel, controls: jnp.ndarray, context: jnp.ndarray) ->
 def sample_controls(
     model: VAEModel, context: jnp.ndarray, num_samples: int, *, key: jax.Array
 ) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Decode `num_samples` z ~ N(0, I) for one context `(H, 3)`.
+    """Decode `num_samples` z ~ N(0, I) for one context `(H, C)`.
 
     Returns (z `(N, D)`, controls `(N, T, 2)`).
     """
@@ -813,7 +815,7 @@ def sigma_vae_loss(
 
     Args:
       controls: `(B, T, 2)` physical units (raw; smoothed here as in `encode`, and the
-        smoothed controls are the reconstruction target); context: `(B, H, 3)`.
+        smoothed controls are the reconstruction target); context: `(B, H, C)`.
       key: PRNG key of the reparameterised sample z = mean + std * eps.
       train: batch-norm mode; True uses batch statistics and returns updated running ones.
       state0: `(B, 6)` the expert's step-0 state, needed by the rollout-based options.
