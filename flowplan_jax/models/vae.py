@@ -598,7 +598,7 @@ def encode(
     cfg = model.config
     context = _context_of(context, cfg)
     bx = _check_last("controls", controls, (cfg.horizon, 2))
-    bc = _check_last("context", context, (cfg.history, cfg.context_channels))
+    bc = tuple(jnp.shape(context)[:-2])  # rows and channels checked by _context_of
     if bx != bc:
         raise ValueError(f"controls batch shape {bx} does not match context batch shape {bc}")
     x, c = _prepare(_flat(controls, 2), _flat(context, 2), cfg)
@@ -620,7 +620,7 @@ def decode(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray
     cfg = model.config
     context = _context_of(context, cfg)
     bz = _check_last("z", z, (cfg.latent_dim,))
-    bc = _check_last("context", context, (cfg.history, cfg.context_channels))
+    bc = tuple(jnp.shape(context)[:-2])  # rows and channels checked by _context_of
     if bz != bc:
         raise ValueError(f"z batch shape {bz} does not match context batch shape {bc}")
     _, c = _prepare(None, _flat(context, 2), cfg)
