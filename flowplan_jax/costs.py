@@ -60,6 +60,7 @@ closed-loop preset with speed, headway, bounds and road) are exported presets.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -673,17 +674,153 @@ def _positive_offsets(length: jnp.ndarray, num_circles: int) -> tuple[list[jnp.n
     return [length * f for f in fracs if f > 1e-9], num_circles % 2 == 1
 
 
+# Rows (actor-mode slots of one step) per pass of the pruned obstacle loop, and the number
+# of candidates from which pruning pays for its row sort (measured with
+# `benchmarks.costs`' scene: at N = 64 the sort costs more than the skipped rows save,
+# from N = 256 it pays).
+_OBSTACLE_CHUNK = 16
+_PRUNE_MIN_CANDIDATES = 256
+
+
+def _rows_in_reach(
+    ex: jnp.ndarray, ey: jnp.ndarray, ax: jnp.ndarray, ay: jnp.ndarray, slack: jnp.ndarray
+) -> jnp.ndarray:
+    """Which (step, actor-mode) rows can charge any candidate `(T, AK, 1)` bool.
+
+    A row is out of reach when its actor centre lies farther than `slack` from the
+    bounding box of all candidates' centres at that step (ego `ex, ey` `(T, 1, N)`, actor
+    `ax, ay` `(T, AK, 1)`, m). With `slack = reach + (L_ego + L_actor) / 2`, more than
+    the circles' largest offsets (`(C - 1) / (2 C)` of each length) plus `reach`, every
+    circle pair of such a row is farther than `reach` apart: its penalty and its gradient
+    are exactly 0 for every candidate. Non-finite candidates do not widen the box.
+    """
+    finite = jnp.isfinite(ex) & jnp.isfinite(ey)
+    lo_x = jnp.min(jnp.where(finite, ex, jnp.inf), axis=-1, keepdims=True)
+    hi_x = jnp.max(jnp.where(finite, ex, -jnp.inf), axis=-1, keepdims=True)
+    lo_y = jnp.min(jnp.where(finite, ey, jnp.inf), axis=-1, keepdims=True)
+    hi_y = jnp.max(jnp.where(finite, ey, -jnp.inf), axis=-1, keepdims=True)
+    gap_x = jnp.maximum(jnp.maximum(lo_x - ax, ax - hi_x), 0.0)
+    gap_y = jnp.maximum(jnp.maximum(lo_y - ay, ay - hi_y), 0.0)
+    return jax.lax.stop_gradient(gap_x * gap_x + gap_y * gap_y < slack * slack)
+
+
+def _active_rows_first(fields: jnp.ndarray, active: jnp.ndarray) -> jnp.ndarray:
+    """Reorder each step's rows so the active ones come first, padded with zero rows to a
+    multiple of the chunk: `fields` `(F, T, AK)`, `active` `(T, AK)` -> `(F, T, AK')`."""
+    order = jnp.argsort(~active, axis=-1, stable=True)  # (T, AK)
+    fields = jnp.take_along_axis(fields, order[None], axis=-1)
+    chunk = min(_OBSTACLE_CHUNK, fields.shape[-1])
+    pad = (-fields.shape[-1]) % chunk
+    return jnp.pad(fields, ((0, 0), (0, 0), (0, pad))) if pad else fields
+
+
+def _obstacle_rows(
+    num_circles: int,
+    ego_len: jnp.ndarray,
+    ex: jnp.ndarray,
+    ey: jnp.ndarray,
+    ecos: jnp.ndarray,
+    esin: jnp.ndarray,
+    rows: jnp.ndarray,
+) -> jnp.ndarray:
+    """Weighted obstacle penalty `(N,)` of the rows `(F, T, R)` (fields: actor x, y,
+    reach, weight, then the five `_min_pair_d2` factors per positive actor offset) against
+    the candidates' poses `(T, 1, N)`."""
+    ego_off, odd = _positive_offsets(ego_len, num_circles)
+    ax, ay, reach, weight, *flat = (rows[k][..., None] for k in range(rows.shape[0]))
+    act_terms = [tuple(flat[5 * i : 5 * i + 5]) for i in range(len(flat) // 5)]
+    d2 = _min_pair_d2(ex - ax, ey - ay, (ecos, esin), ego_off, act_terms, odd)
+    # penalty = relu(r - (|.| - radii))^2; sqrt(max(., eps)) has a zero gradient at the
+    # clamp, so coincident centres stay finite.
+    penalty = jax.nn.relu(reach - jnp.sqrt(jnp.maximum(d2, 1e-12))) ** 2  # (T, R, N)
+    # A mat-vec over the major axes is ~2x faster on CPU than a broadcast-multiply-reduce.
+    return weight.reshape(-1) @ penalty.reshape(-1, penalty.shape[-1])
+
+
+def _chunk_count(fields: jnp.ndarray, chunk: int) -> jnp.ndarray:
+    """Chunks holding every step's active rows (weight field > 0, sorted first)."""
+    per_step = jnp.sum((fields[3] > 0).astype(jnp.int32), axis=-1)  # (T,)
+    return (jnp.max(per_step) + chunk - 1) // chunk
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _pruned_obstacle(
+    num_circles: int,
+    ego_len: jnp.ndarray,
+    ex: jnp.ndarray,
+    ey: jnp.ndarray,
+    ecos: jnp.ndarray,
+    esin: jnp.ndarray,
+    fields: jnp.ndarray,
+) -> jnp.ndarray:
+    """`_obstacle_rows` over only the chunks that hold active rows (`_active_rows_first`
+    order): a `while_loop` over chunks of `_OBSTACLE_CHUNK` rows per step, so the work
+    follows the number of actor-mode slots near the candidates, not the padded maximum.
+    Reverse-mode autodiff runs the same loop in the backward pass (`jax.vjp` per chunk),
+    since a `while_loop` itself has no transpose."""
+    return _pruned_obstacle_fwd(num_circles, ego_len, ex, ey, ecos, esin, fields)[0]
+
+
+def _chunk_at(fields: jnp.ndarray, i: jnp.ndarray) -> jnp.ndarray:
+    chunk = min(_OBSTACLE_CHUNK, fields.shape[-1])
+    return jax.lax.dynamic_slice_in_dim(fields, i * chunk, chunk, axis=2)
+
+
+def _pruned_obstacle_fwd(num_circles, ego_len, ex, ey, ecos, esin, fields):
+    chunks = _chunk_count(fields, min(_OBSTACLE_CHUNK, fields.shape[-1]))
+
+    def body(carry):
+        i, total = carry
+        rows = _chunk_at(fields, i)
+        return i + 1, total + _obstacle_rows(num_circles, ego_len, ex, ey, ecos, esin, rows)
+
+    zero = jnp.zeros(ex.shape[-1:], jnp.result_type(ex, fields))
+    _, total = jax.lax.while_loop(lambda c: c[0] < chunks, body, (jnp.int32(0), zero))
+    return total, (ego_len, ex, ey, ecos, esin, fields, chunks)
+
+
+def _pruned_obstacle_bwd(num_circles, residuals, cotangent):
+    ego_len, ex, ey, ecos, esin, fields, chunks = residuals
+    chunk = min(_OBSTACLE_CHUNK, fields.shape[-1])
+
+    def body(carry):
+        i, grads, d_fields = carry
+        rows = _chunk_at(fields, i)
+        _, vjp = jax.vjp(functools.partial(_obstacle_rows, num_circles),
+                         ego_len, ex, ey, ecos, esin, rows)
+        *d_ego, d_rows = vjp(cotangent)
+        grads = tuple(g + d for g, d in zip(grads, d_ego, strict=True))
+        d_fields = jax.lax.dynamic_update_slice_in_dim(d_fields, d_rows, i * chunk, axis=2)
+        return i + 1, grads, d_fields
+
+    zeros = tuple(jnp.zeros_like(v) for v in (ego_len, ex, ey, ecos, esin))
+    _, grads, d_fields = jax.lax.while_loop(
+        lambda c: c[0] < chunks, body, (jnp.int32(0), zeros, jnp.zeros_like(fields))
+    )
+    return (*grads, d_fields)
+
+
+_pruned_obstacle.defvjp(_pruned_obstacle_fwd, _pruned_obstacle_bwd)
+
+
 def batched_cost_terms_raw(
     trajs: Trajectory, scene: Observation, config: CostConfig = DEFAULT_COST_CONFIG
 ) -> dict[str, jnp.ndarray]:
     """`cost_terms_raw` for N candidates of one scene at once; each value `(N,)`.
 
     One `project_to_lanes` call on all `N (T+1)` points and lane options. The obstacle
-    (and headway) terms are laid
-    out `(T, A K, N)` with the candidates on the fast (minor) axis, the circle-pair
-    minimum is taken in closed form (`_min_pair_d2`) before a single square root per
-    (step, actor, mode, candidate), in one fused vectorised loop that never materialises
-    the C x C pairs; the probability-weighted sum is a mat-vec.
+    (and headway) terms are laid out `(T, A K, N)` with the candidates on the fast (minor)
+    axis, the circle-pair minimum is taken in closed form (`_min_pair_d2`) before a single
+    square root per (step, actor, mode, candidate), in fused vectorised loops that never
+    materialise the C x C pairs; the probability-weighted sums are mat-vecs.
+
+    The obstacle term skips the (step, actor-mode) rows that cannot charge any candidate
+    (padded or zero-probability slots, and actors farther from the candidates' bounding box
+    at that step than the penalty reaches, `_rows_in_reach`): each step's rows are sorted
+    active-first and a `while_loop` runs only the chunks of 16 rows that hold active ones
+    (`_pruned_obstacle`, with a custom VJP for reverse mode). Skipped rows contribute
+    exactly 0 to the value and the gradient, so the result is that of the dense loop. The
+    headway term (driving costs) stays dense: its gate reaches much farther ahead.
     """
     _check(trajs, scene, batched=True)
     s, d2, *road = _lane_terms(trajs.xy, scene, _road_half(config))  # (N, T+1)
@@ -705,39 +842,44 @@ def batched_cost_terms_raw(
     ego_len, ego_wid = scene.ego_size[0], scene.ego_size[1]
     act_len = jnp.repeat(scene.actor_size[:, 0], num_modes)[None, :, None]  # (1, AK, 1)
     act_wid = jnp.repeat(scene.actor_size[:, 1], num_modes)[None, :, None]
-    ego_off, odd = _positive_offsets(ego_len, c)
     act_off, _ = _positive_offsets(act_len, c)
     radius = jnp.sqrt((0.5 * ego_len / c) ** 2 + (0.5 * ego_wid) ** 2) + jnp.sqrt(
         (0.5 * act_len / c) ** 2 + (0.5 * act_wid) ** 2
     )  # (1, AK, 1)
-    # Candidate-major -> step-major transposes, transcendentals and every per-row factor
-    # are computed once here (see `geometry.compute_once`); the (T, AK, N) loop below then
-    # streams contiguous rows and does ~35 flops per element.
-    ex, ey, ecos, esin = compute_once(ex, ey, jnp.cos(eh), jnp.sin(eh))  # (T, 1, N)
+    reach = config.obstacle_radius + radius
+    ecos, esin = jnp.cos(eh), jnp.sin(eh)  # (T, 1, N)
     acos, asin = jnp.cos(ah), jnp.sin(ah)
-    row = lambda v: jnp.broadcast_to(v, ax.shape)  # noqa: E731
-    rows = [ax, ay, row(config.obstacle_radius + radius)]
+    weight = (scene.prediction_probs * scene.actor_mask[:, None]).reshape(1, ak, 1)
+    active = _rows_in_reach(ex, ey, ax, ay, reach + 0.5 * (ego_len + act_len)) & (weight > 0)
+    row = lambda v: jnp.broadcast_to(v, ax.shape)[..., 0]  # noqa: E731  (T, AK)
+    fields = [ax[..., 0], ay[..., 0], row(reach), row(jnp.where(active, weight, 0.0))]
     for q in act_off:
-        rows += [row(q * q), 2.0 * q * acos, 2.0 * q * asin, q * acos, q * asin]
-    ax, ay, reach, *flat = compute_once(*rows)  # each (T, AK, 1)
-    act_terms = [tuple(flat[5 * i : 5 * i + 5]) for i in range(len(act_off))]
-    dx, dy = ex - ax, ey - ay  # (T, AK, N), actor -> ego centre
-    d2 = _min_pair_d2(dx, dy, (ecos, esin), ego_off, act_terms, odd)
-    # penalty = relu(r - (|.| - radii))^2; sqrt(max(., eps)) has a zero gradient at the
-    # clamp, so coincident centres stay finite.
-    penalty = jax.nn.relu(reach - jnp.sqrt(jnp.maximum(d2, 1e-12))) ** 2  # (T, AK, N)
-    weight = (scene.prediction_probs * scene.actor_mask[:, None]).reshape(1, ak)
-    weight = jnp.broadcast_to(weight, (horizon, ak)).reshape(-1)  # (T AK,)
-    # A mat-vec over the major axes is ~2x faster on CPU than a broadcast-multiply-reduce.
-    obstacle = weight @ penalty.reshape(horizon * ak, -1)  # (N,)
+        fields += [row(q * q), row(2.0 * q * acos), row(2.0 * q * asin), row(q * acos),
+                   row(q * asin)]
+    if trajs.x.shape[0] >= _PRUNE_MIN_CANDIDATES:
+        obstacle = _pruned_obstacle(
+            c, ego_len, ex, ey, ecos, esin, _active_rows_first(jnp.stack(fields), active[..., 0])
+        )  # (N,)
+    else:  # few candidates: sorting the rows costs more than the skipped rows save
+        fields[3] = row(weight)
+        # Computed once (`geometry.compute_once`): otherwise the fused (T, AK, N) loop
+        # re-evaluates the transposes and cos/sin per element.
+        obstacle = _obstacle_rows(
+            c, ego_len, *compute_once(ex, ey, ecos, esin), jnp.stack(compute_once(*fields))
+        )
 
     if config.w_headway > 0.0:
+        # Step-major copies computed once (`geometry.compute_once`): otherwise the fused
+        # (T, AK, N) loop below re-evaluates the transposes and cos/sin per element.
+        hx, hy, hcos, hsin = compute_once(ex, ey, ecos, esin)  # (T, 1, N)
+        dx, dy = hx - ax, hy - ay  # (T, AK, N), actor -> ego centre
+        weight = jnp.broadcast_to(weight.reshape(1, ak), (horizon, ak)).reshape(-1)  # (T AK,)
         speed = trajs.speed[:, 1:].T[:, None, :]  # (T, 1, N)
         lead = step_major(_lead_speed(pred, config.dt)) if config.headway_closing_decel > 0.0 \
             else None  # (T, AK, 1)
         pen = _headway_penalty(
-            -(dx * ecos + dy * esin),
-            jnp.abs(dy * ecos - dx * esin),
+            -(dx * hcos + dy * hsin),
+            jnp.abs(dy * hcos - dx * hsin),
             speed,
             ego_len,
             act_len,

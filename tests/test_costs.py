@@ -221,6 +221,137 @@ def test_obstacle_matches_numpy_float64_bruteforce(synth):
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=2e-3)
 
 
+def _crowded_scene(seed: int):
+    """All 16 actors within a few metres of the ego's path, each mode drifting differently:
+    every (step, actor-mode) row is in reach, so the pruned obstacle loop runs all its
+    chunks (48 rows per step = 3 chunks of 16)."""
+    rng = np.random.default_rng(seed)
+    scene = make_scene(num_actors=0, speed=10.0)
+    for i in range(16):
+        scene = _place_actor(scene, i, rng.uniform(-5.0, 25.0), rng.uniform(-3.0, 3.0),
+                             rng.uniform(-0.3, 0.3))
+    pred = np.array(scene.predictions)
+    steps = np.arange(1, T + 1) * 0.1
+    pred[..., 0] += rng.uniform(0.0, 10.0, (16, 3, 1)) * steps
+    pred[..., 1] += rng.uniform(-1.0, 1.0, (16, 3, 1)) * steps
+    probs = rng.dirichlet(np.ones(3), 16).astype(np.float32)
+    return jax.tree_util.tree_map(jnp.asarray, scene.replace(predictions=pred,
+                                                             prediction_probs=probs))
+
+
+def _spread_candidates(num: int, seed: int) -> Trajectory:
+    """Bicycle rollouts at 10 m/s under random accelerations and steering angles."""
+    rng = np.random.default_rng(seed)
+    controls = np.stack([rng.uniform(-4, 2, (num, T)),
+                         np.repeat(rng.uniform(-0.06, 0.06, (num, 1)), T, 1)], -1)
+    state = np.broadcast_to(np.array([0, 0, 0, 10.0, 0, 0], np.float32), (num, 6))
+    return jax.jit(rollout_bicycle)(state, controls.astype(np.float32))
+
+
+def test_pruned_rows_have_zero_penalty_in_the_float64_reference(synth):
+    # The reach bound of the pruned loop is conservative: every row it skips has an exactly
+    # zero penalty for every candidate in an independent float64 brute force (3 x 3 circle
+    # pairs), and it does skip rows (far actors, padded slots).
+    scenes, cands = synth
+    for scene, trajs in zip(scenes + [_crowded_scene(1)], cands + [_spread_candidates(64, 1)],
+                            strict=True):
+        pred = np.asarray(scene.predictions, np.float64)  # (A, K, T, 3)
+        size = np.asarray(scene.actor_size, np.float64)
+        ego_len, ego_wid = (float(v) for v in np.asarray(scene.ego_size))
+        c = 3
+        r_e = np.hypot(ego_len / (2 * c), ego_wid / 2)
+        r_a = np.hypot(size[:, 0] / (2 * c), size[:, 1] / 2)  # (A,)
+        ex = np.asarray(trajs.x, np.float64)[:, 1:].T[:, None]  # (T, 1, N)
+        ey = np.asarray(trajs.y, np.float64)[:, 1:].T[:, None]
+        ax = np.moveaxis(pred[..., 0], 2, 0).reshape(T, -1, 1)  # (T, AK, 1)
+        ay = np.moveaxis(pred[..., 1], 2, 0).reshape(T, -1, 1)
+        act_len = np.repeat(size[:, 0], 3)[None, :, None]
+        reach = 3.0 + r_e + np.repeat(r_a, 3)[None, :, None]
+        inside = np.asarray(costs._rows_in_reach(
+            jnp.asarray(ex, jnp.float32), jnp.asarray(ey, jnp.float32),
+            jnp.asarray(ax, jnp.float32), jnp.asarray(ay, jnp.float32),
+            jnp.asarray(reach + 0.5 * (ego_len + act_len), jnp.float32)))[..., 0]  # (T, AK)
+        # Brute force: min over circle pairs of the centre distance minus both radii.
+        off = (np.arange(c) + 0.5) / c - 0.5
+        eh = np.asarray(trajs.heading, np.float64)[:, 1:].T[:, None]
+        ah = np.moveaxis(pred[..., 2], 2, 0).reshape(T, -1, 1)
+        ecx = ex[..., None] + ego_len * off * np.cos(eh)[..., None]  # (T, 1, N, C)
+        ecy = ey[..., None] + ego_len * off * np.sin(eh)[..., None]
+        acx = ax[..., None] + act_len[..., None] * off * np.cos(ah)[..., None]  # (T, AK, 1, C)
+        acy = ay[..., None] + act_len[..., None] * off * np.sin(ah)[..., None]
+        gap = np.hypot(ecx[..., :, None] - acx[..., None, :],
+                       ecy[..., :, None] - acy[..., None, :]).min(axis=(-1, -2))  # (T, AK, N)
+        weight = (np.asarray(scene.prediction_probs)
+                  * np.asarray(scene.actor_mask)[:, None]).reshape(1, -1, 1)
+        charged = weight * np.maximum(reach - gap, 0.0) ** 2  # (T, AK, N)
+        inside = inside & (weight[..., 0] > 0)  # as in batched_cost_terms_raw
+        assert np.all(charged[~inside] == 0.0)
+        assert np.any(charged[inside] > 0.0)
+        if scene is scenes[0]:
+            assert inside.mean() < 0.5  # the synthetic scenes have far and padded actors
+
+
+def _tiled(trajs: Trajectory, copies: int) -> Trajectory:
+    """`copies` shifted copies of the candidates (N -> copies N, enough to take the pruned
+    path of `batched_cost_terms_raw`, which starts at `_PRUNE_MIN_CANDIDATES`)."""
+    return jax.tree_util.tree_map(
+        lambda a: jnp.concatenate([a + 0.05 * i for i in range(copies)]), trajs)
+
+
+@pytest.mark.parametrize("num_circles", [3, 1, 2, 4])
+def test_pruned_obstacle_equals_dense_reference_with_every_row_active(num_circles):
+    cfg = dataclasses.replace(CFG, num_circles=num_circles)
+    scene, trajs = _crowded_scene(0), _spread_candidates(costs._PRUNE_MIN_CANDIDATES, 0)
+    got = raw_many(trajs, scene, cfg)["obstacle"]
+    want = jax.jit(jax.vmap(costs.cost_terms_raw, in_axes=(0, None, None)),
+                   static_argnums=2)(trajs, scene, cfg)["obstacle"]
+    assert float(jnp.min(want)) > 1.0
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("which", ["synthetic", "crowded"])
+def test_pruned_obstacle_gradients_equal_the_reference_vmapped_over_scenes(synth, which):
+    # Reverse mode through the pruned loop (its custom VJP) against the dense reference
+    # `cost_terms_raw`, for the candidates and for every scene array, with the scenes
+    # batched by vmap (so the loop runs as many chunks as the busiest scene needs).
+    n = costs._PRUNE_MIN_CANDIDATES
+    if which == "synthetic":
+        scenes, cands = synth
+        cands = [_tiled(c, n // 64) for c in cands]
+    else:
+        scenes = [_crowded_scene(2), _place_actor(make_scene(num_actors=0), 0, 12.0, 1.0)]
+        scenes[1] = jax.tree_util.tree_map(jnp.asarray, scenes[1])
+        cands = [_spread_candidates(n, 2), _spread_candidates(n, 3)]
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    scenes_b, trajs_b = stack(scenes), stack(cands)
+    weights = jnp.asarray(np.random.default_rng(4).uniform(0.5, 1.5, (2, n)), jnp.float32)
+    fields = ("predictions", "prediction_probs", "actor_size", "ego_size")
+
+    def total(one_scene_terms, per_candidate):
+        def fn(trajs, arrays):
+            scene = scenes_b.replace(**dict(zip(fields, arrays, strict=True)))
+            terms = jax.vmap(one_scene_terms if not per_candidate else jax.vmap(
+                one_scene_terms, in_axes=(0, None)))(trajs, scene)
+            return jnp.sum(weights * terms["obstacle"])
+        return jax.jit(jax.grad(fn, argnums=(0, 1)))
+
+    arrays = tuple(getattr(scenes_b, f) for f in fields)
+    gt_f, gs_f = total(lambda t, s: costs.batched_cost_terms_raw(t, s, CFG), False)(
+        trajs_b, arrays)
+    gt_r, gs_r = total(lambda t, s: costs.cost_terms_raw(t, s, CFG), True)(trajs_b, arrays)
+    for f in ("x", "y", "heading"):
+        g_r = np.asarray(getattr(gt_r, f))
+        assert np.abs(g_r).max() > 0.1, f
+        np.testing.assert_allclose(getattr(gt_f, f), g_r, rtol=2e-3, atol=2e-3 * np.abs(g_r).max())
+    for f, g_f, g_r in zip(fields, gs_f, gs_r, strict=True):
+        # Padded (zero-size) actors have NaN size gradients in both (sqrt at 0): compared
+        # as NaN == NaN; the valid actors' entries must match.
+        g_r = np.asarray(g_r)
+        scale = np.nanmax(np.abs(g_r))
+        assert scale > 0.01, f
+        np.testing.assert_allclose(g_f, g_r, rtol=2e-3, atol=2e-3 * scale, err_msg=f)
+
+
 def test_best_of_picks_argmin_and_vmaps_over_scenes(synth):
     scenes, cands = synth
     idx, cost, terms = best_of(cands[0], scenes[0], CFG)
