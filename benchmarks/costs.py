@@ -4,8 +4,10 @@ Full cost evaluation (`costs.batched_planner_cost`, jitted) of N candidates on o
 with 16 actors x 3 prediction modes and three 64-point lane options (current, left, right),
 for N in {64, 256, 1024, 4096}: median wall time over repeats after warm-up, reported per
 candidate, for the paper's cost (`costs.PAPER_COST`, the default) and the closed-loop
-`costs.DRIVING_COST` (speed, headway, bounds on). Also times the projection of 1024 x 20
-points onto one lane and onto the three lane options, and the straightforward
+`costs.DRIVING_COST` (speed, headway, bounds on). Also times the paper cost's centerline
+and obstacle terms alone at N = 1024 (`lane_terms_ms_n1024`, `obstacle_term_ms_n1024`),
+the projection of 1024 x 20 points onto one lane and onto the three lane options, and the
+straightforward
 `jax.vmap(planner_cost)` reference at N = 1024, and measures this machine's float32 matmul
 rate in the same run. Writes `{"n": [...], "us_per_candidate": [...] (paper),
 "driving_us_per_candidate": [...], "matmul_gflops": ..., ...}`.
@@ -144,6 +146,16 @@ def main(argv: list[str] | None = None) -> int:
                          repeats=max(args.repeats // 3, 3)) / 1024
     print(f"vmap(planner_cost)   paper   N= 1024: {ref_us * 1e6:7.3f} us/candidate (reference)")
 
+    # Where the paper cost's time goes at N = 1024: one raw term per jitted call (XLA drops
+    # the others), the lane terms (projection onto the three lane options) and the obstacle.
+    def term_ms(name: str) -> float:
+        fn = jax.jit(lambda t: costs.batched_cost_terms_raw(t, scene, costs.PAPER_COST)[name])
+        return median_time(fn, trajs, repeats=args.repeats) * 1e3
+
+    lane_ms, obstacle_ms = term_ms("centerline"), term_ms("obstacle")
+    print(f"paper cost N= 1024 alone: centerline (lane projection) {lane_ms:.3f} ms, "
+          f"obstacle {obstacle_ms:.3f} ms")
+
     points = jax.random.uniform(jax.random.key(1), (1024, 20, 2), minval=-10.0, maxval=80.0)
     proj = jax.jit(project_to_centerline)
     proj_ms = median_time(proj, points, scene.centerline, scene.centerline_mask,
@@ -166,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         "matmul_gflops": gflops,
         "load_average_1min": [load_start, load_average()],
         "reference_vmap_us_per_candidate_n1024": ref_us * 1e6,
+        "lane_terms_ms_n1024": lane_ms,
+        "obstacle_term_ms_n1024": obstacle_ms,
         "projection_ms_1024x20": proj_ms,
         "projection_3_lanes_ms_1024x20": proj3_ms,
         "device": device_info(),
