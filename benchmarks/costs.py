@@ -5,12 +5,13 @@ with 16 actors x 3 prediction modes and three 64-point lane options (current, le
 for N in {64, 256, 1024, 4096}: median wall time over repeats after warm-up, reported per
 candidate, for the paper's cost (`costs.PAPER_COST`, the default) and the closed-loop
 `costs.DRIVING_COST` (speed, headway, bounds on). Also times the paper cost's centerline
-and obstacle terms alone at N = 1024 (`lane_terms_ms_n1024`, `obstacle_term_ms_n1024`),
+and obstacle terms alone at N = 1024 (`lane_terms_ms_n1024`, `obstacle_term_ms_n1024`;
+the obstacle and the whole cost also with the obstacle rows' pruning off,
+`obstacle_term_dense_ms_n1024`, `dense_obstacle_us_per_candidate_n1024`),
 the projection of 1024 x 20 points onto one lane and onto the three lane options, and the
-straightforward
-`jax.vmap(planner_cost)` reference at N = 1024, and measures this machine's float32 matmul
-rate in the same run. Writes `{"n": [...], "us_per_candidate": [...] (paper),
-"driving_us_per_candidate": [...], "matmul_gflops": ..., ...}`.
+straightforward `jax.vmap(planner_cost)` reference at N = 1024, and measures this
+machine's float32 matmul rate in the same run. Writes `{"n": [...], "us_per_candidate":
+[...] (paper), "driving_us_per_candidate": [...], "matmul_gflops": ..., ...}`.
 """
 
 from __future__ import annotations
@@ -153,8 +154,19 @@ def main(argv: list[str] | None = None) -> int:
         return median_time(fn, trajs, repeats=args.repeats) * 1e3
 
     lane_ms, obstacle_ms = term_ms("centerline"), term_ms("obstacle")
+    # The same two calls with the obstacle rows' pruning off (traced while the threshold is
+    # out of reach): the dense loop over every (step, actor-mode) row, in the same run.
+    threshold = costs._PRUNE_MIN_CANDIDATES
+    costs._PRUNE_MIN_CANDIDATES = sys.maxsize
+    try:
+        obstacle_dense_ms = term_ms("obstacle")
+        dense = jax.jit(lambda t: costs.batched_planner_cost(t, scene, costs.PAPER_COST)[0])
+        dense_us = median_time(dense, trajs, repeats=args.repeats) / 1024 * 1e6
+    finally:
+        costs._PRUNE_MIN_CANDIDATES = threshold
     print(f"paper cost N= 1024 alone: centerline (lane projection) {lane_ms:.3f} ms, "
-          f"obstacle {obstacle_ms:.3f} ms")
+          f"obstacle {obstacle_ms:.3f} ms (dense, every row: {obstacle_dense_ms:.3f} ms; "
+          f"whole cost dense {dense_us:.3f} us/candidate)")
 
     points = jax.random.uniform(jax.random.key(1), (1024, 20, 2), minval=-10.0, maxval=80.0)
     proj = jax.jit(project_to_centerline)
@@ -180,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
         "reference_vmap_us_per_candidate_n1024": ref_us * 1e6,
         "lane_terms_ms_n1024": lane_ms,
         "obstacle_term_ms_n1024": obstacle_ms,
+        "obstacle_term_dense_ms_n1024": obstacle_dense_ms,
+        "dense_obstacle_us_per_candidate_n1024": dense_us,
         "projection_ms_1024x20": proj_ms,
         "projection_3_lanes_ms_1024x20": proj3_ms,
         "device": device_info(),

@@ -692,7 +692,9 @@ def _rows_in_reach(
     `ax, ay` `(T, AK, 1)`, m). With `slack = reach + (L_ego + L_actor) / 2`, more than
     the circles' largest offsets (`(C - 1) / (2 C)` of each length) plus `reach`, every
     circle pair of such a row is farther than `reach` apart: its penalty and its gradient
-    are exactly 0 for every candidate. Non-finite candidates do not widen the box.
+    are exactly 0 for every candidate. Non-finite candidates do not widen the box; a row
+    whose actor position or slack is NaN stays in (its NaN reaches the cost, as in the
+    dense loop, instead of the actor being dropped).
     """
     finite = jnp.isfinite(ex) & jnp.isfinite(ey)
     lo_x = jnp.min(jnp.where(finite, ex, jnp.inf), axis=-1, keepdims=True)
@@ -701,7 +703,7 @@ def _rows_in_reach(
     hi_y = jnp.max(jnp.where(finite, ey, -jnp.inf), axis=-1, keepdims=True)
     gap_x = jnp.maximum(jnp.maximum(lo_x - ax, ax - hi_x), 0.0)
     gap_y = jnp.maximum(jnp.maximum(lo_y - ay, ay - hi_y), 0.0)
-    return jax.lax.stop_gradient(gap_x * gap_x + gap_y * gap_y < slack * slack)
+    return jax.lax.stop_gradient(~(gap_x * gap_x + gap_y * gap_y >= slack * slack))
 
 
 def _active_rows_first(fields: jnp.ndarray, active: jnp.ndarray) -> jnp.ndarray:
@@ -738,8 +740,8 @@ def _obstacle_rows(
 
 
 def _chunk_count(fields: jnp.ndarray, chunk: int) -> jnp.ndarray:
-    """Chunks holding every step's active rows (weight field > 0, sorted first)."""
-    per_step = jnp.sum((fields[3] > 0).astype(jnp.int32), axis=-1)  # (T,)
+    """Chunks holding every step's active rows (weight field != 0, sorted first)."""
+    per_step = jnp.sum((fields[3] != 0).astype(jnp.int32), axis=-1)  # (T,), NaN counts
     return (jnp.max(per_step) + chunk - 1) // chunk
 
 
@@ -820,7 +822,10 @@ def batched_cost_terms_raw(
     active-first and a `while_loop` runs only the chunks of 16 rows that hold active ones
     (`_pruned_obstacle`, with a custom VJP for reverse mode). Skipped rows contribute
     exactly 0 to the value and the gradient, so the result is that of the dense loop. The
-    headway term (driving costs) stays dense: its gate reaches much farther ahead.
+    headway term (driving costs) stays dense: its gate reaches much farther ahead. Below
+    `_PRUNE_MIN_CANDIDATES` candidates the sort costs more than it saves and the obstacle
+    loop is dense too. The pruned loop supports reverse mode (`jax.grad`, `jax.vjp`) but,
+    as any `custom_vjp`, not forward mode (`jax.jvp`, `jax.jacfwd`).
     """
     _check(trajs, scene, batched=True)
     s, d2, *road = _lane_terms(trajs.xy, scene, _road_half(config))  # (N, T+1)
@@ -850,7 +855,8 @@ def batched_cost_terms_raw(
     ecos, esin = jnp.cos(eh), jnp.sin(eh)  # (T, 1, N)
     acos, asin = jnp.cos(ah), jnp.sin(ah)
     weight = (scene.prediction_probs * scene.actor_mask[:, None]).reshape(1, ak, 1)
-    active = _rows_in_reach(ex, ey, ax, ay, reach + 0.5 * (ego_len + act_len)) & (weight > 0)
+    in_reach = _rows_in_reach(ex, ey, ax, ay, reach + 0.5 * (ego_len + act_len))
+    active = (in_reach & (weight != 0)) | jnp.isnan(weight)  # a NaN weight reaches the cost
     row = lambda v: jnp.broadcast_to(v, ax.shape)[..., 0]  # noqa: E731  (T, AK)
     fields = [ax[..., 0], ay[..., 0], row(reach), row(jnp.where(active, weight, 0.0))]
     for q in act_off:

@@ -309,6 +309,22 @@ def test_pruned_obstacle_equals_dense_reference_with_every_row_active(num_circle
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-3)
 
 
+def test_pruned_obstacle_keeps_a_nan_actor_as_the_dense_loop_does():
+    # A NaN prediction or probability must reach the obstacle term (as in the dense loop
+    # and the reference), not make the pruning drop the actor and hide the bad input.
+    scene, trajs = _crowded_scene(5), _spread_candidates(costs._PRUNE_MIN_CANDIDATES, 5)
+    pred = np.array(scene.predictions)
+    pred[3, 1, 7, 0] = np.nan
+    probs = np.array(scene.prediction_probs)
+    probs[9, 2] = np.nan
+    for bad in (scene.replace(predictions=jnp.asarray(pred)),
+                scene.replace(prediction_probs=jnp.asarray(probs))):
+        got = np.asarray(raw_many(trajs, bad, CFG)["obstacle"])
+        small = np.asarray(raw_many(jax.tree_util.tree_map(lambda a: a[:64], trajs), bad,
+                                    CFG)["obstacle"])  # the dense loop (N < 256)
+        assert np.all(np.isnan(got)) and np.all(np.isnan(small))
+
+
 @pytest.mark.parametrize("which", ["synthetic", "crowded"])
 def test_pruned_obstacle_gradients_equal_the_reference_vmapped_over_scenes(synth, which):
     # Reverse mode through the pruned loop (its custom VJP) against the dense reference
