@@ -42,6 +42,23 @@ def median_time(fn: Callable[..., Any], *args: Any, repeats: int = 20, warmup: i
     return statistics.median(timings(fn, *args, repeats=repeats, warmup=warmup))
 
 
+def interleaved_medians(
+    fns: dict[str, Callable[..., Any]], *args: Any, rounds: int = 6, repeats: int = 5
+) -> dict[str, float]:
+    """Median wall-clock seconds of each of `fns` (name -> jitted fn of `args`), measured in
+    `rounds` interleaved rounds of `repeats` calls each: on a shared machine whose speed
+    drifts over seconds, every function then sees the same slow and fast spells, so their
+    ratios are comparable where back-to-back medians are not."""
+    if rounds < 1 or repeats < 1:
+        raise ValueError(f"interleaved_medians: rounds and repeats must be >= 1, got "
+                         f"{rounds} and {repeats}")
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            times[name] += timings(fn, *args, repeats=repeats, warmup=1)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
 def load_average() -> float | None:
     """The 1-minute load average (None where the OS has none): timings on a machine
     shared with other jobs are only comparable at similar load."""

@@ -4,10 +4,10 @@ Full cost evaluation (`costs.batched_planner_cost`, jitted) of N candidates on o
 with 16 actors x 3 prediction modes and three 64-point lane options (current, left, right),
 for N in {64, 256, 1024, 4096}: median wall time over repeats after warm-up, reported per
 candidate, for the paper's cost (`costs.PAPER_COST`, the default) and the closed-loop
-`costs.DRIVING_COST` (speed, headway, bounds on). Also times the paper cost's centerline
-and obstacle terms alone at N = 1024 (`lane_terms_ms_n1024`, `obstacle_term_ms_n1024`;
-the obstacle and the whole cost also with the obstacle rows' pruning off,
-`obstacle_term_dense_ms_n1024`, `dense_obstacle_us_per_candidate_n1024`),
+`costs.DRIVING_COST` (speed, headway, bounds on). Also times, at N = 1024 and in
+interleaved rounds (`paper_parts_ms_n1024`), the whole paper cost, its centerline and
+obstacle terms alone, and the whole cost and the obstacle term with the obstacle rows'
+pruning off (`whole_dense`, `obstacle_dense`),
 the projection of 1024 x 20 points onto one lane and onto the three lane options, and the
 straightforward `jax.vmap(planner_cost)` reference at N = 1024, and measures this
 machine's float32 matmul rate in the same run. Writes `{"n": [...], "us_per_candidate":
@@ -25,6 +25,7 @@ import numpy as np
 
 from benchmarks.common import (
     device_info,
+    interleaved_medians,
     load_average,
     measure_matmul_gflops,
     median_time,
@@ -147,26 +148,32 @@ def main(argv: list[str] | None = None) -> int:
                          repeats=max(args.repeats // 3, 3)) / 1024
     print(f"vmap(planner_cost)   paper   N= 1024: {ref_us * 1e6:7.3f} us/candidate (reference)")
 
-    # Where the paper cost's time goes at N = 1024: one raw term per jitted call (XLA drops
-    # the others), the lane terms (projection onto the three lane options) and the obstacle.
-    def term_ms(name: str) -> float:
-        fn = jax.jit(lambda t: costs.batched_cost_terms_raw(t, scene, costs.PAPER_COST)[name])
-        return median_time(fn, trajs, repeats=args.repeats) * 1e3
+    # Where the paper cost's time goes at N = 1024, and what the obstacle rows' pruning buys:
+    # one raw term per jitted call (XLA drops the others), and the obstacle term and the
+    # whole cost again with the pruning off (traced while its threshold is out of reach),
+    # all timed in interleaved rounds so that their ratios share the machine's state.
+    def term(name: str):
+        return jax.jit(lambda t: costs.batched_cost_terms_raw(t, scene, costs.PAPER_COST)[name])
 
-    lane_ms, obstacle_ms = term_ms("centerline"), term_ms("obstacle")
-    # The same two calls with the obstacle rows' pruning off (traced while the threshold is
-    # out of reach): the dense loop over every (step, actor-mode) row, in the same run.
+    def whole(t):
+        return costs.batched_planner_cost(t, scene, costs.PAPER_COST)[0]
+
+    parts = {"whole": jax.jit(whole), "centerline": term("centerline"),
+             "obstacle": term("obstacle")}
     threshold = costs._PRUNE_MIN_CANDIDATES
     costs._PRUNE_MIN_CANDIDATES = sys.maxsize
     try:
-        obstacle_dense_ms = term_ms("obstacle")
-        dense = jax.jit(lambda t: costs.batched_planner_cost(t, scene, costs.PAPER_COST)[0])
-        dense_us = median_time(dense, trajs, repeats=args.repeats) / 1024 * 1e6
+        dense = {"whole_dense": jax.jit(whole), "obstacle_dense": term("obstacle")}
+        for fn in dense.values():  # traced and compiled here, with the pruning off
+            jax.block_until_ready(fn(trajs))
     finally:
         costs._PRUNE_MIN_CANDIDATES = threshold
-    print(f"paper cost N= 1024 alone: centerline (lane projection) {lane_ms:.3f} ms, "
-          f"obstacle {obstacle_ms:.3f} ms (dense, every row: {obstacle_dense_ms:.3f} ms; "
-          f"whole cost dense {dense_us:.3f} us/candidate)")
+    part_ms = {k: v * 1e3 for k, v in interleaved_medians(
+        parts | dense, trajs, rounds=max(args.repeats // 5, 1)).items()}
+    print("paper cost N= 1024, interleaved: " + ", ".join(
+        f"{k} {v:.3f} ms" for k, v in part_ms.items()) + f"; pruning speed-up: whole "
+        f"{part_ms['whole_dense'] / part_ms['whole']:.2f}x, obstacle "
+        f"{part_ms['obstacle_dense'] / part_ms['obstacle']:.2f}x")
 
     points = jax.random.uniform(jax.random.key(1), (1024, 20, 2), minval=-10.0, maxval=80.0)
     proj = jax.jit(project_to_centerline)
@@ -190,10 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         "matmul_gflops": gflops,
         "load_average_1min": [load_start, load_average()],
         "reference_vmap_us_per_candidate_n1024": ref_us * 1e6,
-        "lane_terms_ms_n1024": lane_ms,
-        "obstacle_term_ms_n1024": obstacle_ms,
-        "obstacle_term_dense_ms_n1024": obstacle_dense_ms,
-        "dense_obstacle_us_per_candidate_n1024": dense_us,
+        "paper_parts_ms_n1024": part_ms,
         "projection_ms_1024x20": proj_ms,
         "projection_3_lanes_ms_1024x20": proj3_ms,
         "device": device_info(),

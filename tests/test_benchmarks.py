@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import pytest
 
+from benchmarks.common import interleaved_medians
 from benchmarks.latency import parse_curve_spec, xla_flops
 from benchmarks.samples_per_budget import (
     NS,
@@ -106,3 +107,25 @@ def test_latency_random_weights_take_each_profiles_model_sizes():
     assert fast.vae.config.horizon == paper.vae.config.horizon
     with pytest.raises(ValueError, match="--models: unknown profile 'huge'"):
         profile_params(None, "huge")
+
+
+def test_interleaved_medians_time_every_function_in_rounds():
+    import time
+
+    calls: list[str] = []
+
+    def sleeper(name: str, seconds: float):
+        def fn(x):
+            calls.append(name)
+            time.sleep(seconds)
+            return x
+        return fn
+
+    got = interleaved_medians({"short": sleeper("short", 0.001), "long": sleeper("long", 0.02)},
+                              jax.numpy.zeros(()), rounds=3, repeats=2)
+    assert set(got) == {"short", "long"}
+    assert 0.001 <= got["short"] < got["long"] and got["long"] >= 0.02
+    # Interleaved: each round runs both (1 warm-up + 2 timed calls), short first.
+    assert calls == (["short"] * 3 + ["long"] * 3) * 3
+    with pytest.raises(ValueError, match="rounds"):
+        interleaved_medians({"short": sleeper("short", 0.0)}, 0, rounds=0)
