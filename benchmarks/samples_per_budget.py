@@ -15,7 +15,9 @@ reports `infeasible_share`, the share of its samples whose re-roll leaves the po
 (`frenet_candidates`).
 
 Wall-clock budgets: the median latency of one jitted single-scene `plan()` call (batch 1,
-this machine) is measured for every (sampler, N); for a budget of B ms a sampler gets the
+this machine) is measured for every (sampler, N), all of them in interleaved rounds after
+the costs (`benchmarks.common.interleaved_medians`, `--repeats` calls each), so that a slow
+spell of a shared machine falls on every sampler alike; for a budget of B ms a sampler gets the
 largest measured N whose median fits in B (`best_within_budget`: the largest, not the
 cheapest, so no selection on noisy costs). `wall_clock` in the JSON holds, for B in 1, 2, 5
 and 10 ms, each sampler's N and mean plan cost with its 95 % paired-bootstrap interval over
@@ -37,7 +39,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import device_info, measure_matmul_gflops, median_time, write_json
+from benchmarks.common import (
+    device_info,
+    interleaved_medians,
+    measure_matmul_gflops,
+    write_json,
+)
 from experiments import evaluation as ev
 from flowplan_jax import stats
 from flowplan_jax.checkpoints import init_planner_params, load_planner_params
@@ -67,9 +74,20 @@ def samples_of(config: PlannerConfig) -> int:
     return config.frenet.grid_size if config.sampler == "frenet_grid" else config.num_samples
 
 
-def latency_ms(params: Any, scene: Any, config: PlannerConfig, repeats: int) -> float:
-    fn = jax.jit(lambda p, s, k: plan(p, s, k, config).cost)
-    return 1e3 * median_time(fn, params, scene, jax.random.key(0), repeats=repeats)
+def plan_cost_fn(config: PlannerConfig):
+    """A jitted `plan()` (params, scene, key) -> its cost, the call whose latency is timed."""
+    return jax.jit(lambda p, s, k: plan(p, s, k, config).cost)
+
+
+def latencies_ms(
+    params: Any, scene: Any, configs: dict[Any, PlannerConfig], repeats: int
+) -> dict[Any, float]:
+    """Median ms of one `plan()` call per config (name -> config), timed in interleaved
+    rounds of 2 calls (`repeats` calls each in all)."""
+    fns = {name: plan_cost_fn(cfg) for name, cfg in configs.items()}
+    medians = interleaved_medians(fns, params, scene, jax.random.key(0),
+                                  rounds=max(repeats // 2, 1), repeats=2)
+    return {name: 1e3 * sec for name, sec in medians.items()}
 
 
 def best_within_budget(rows: list[dict], sampler: str, budget_ms: float) -> dict | None:
@@ -146,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
         params = init_planner_params(example, key=jax.random.key(args.seed))
     key = jax.random.key(args.seed + 1000)
     matmul = measure_matmul_gflops()
-    rows = []
+    rows: list[dict] = []
+    configs: dict[int, PlannerConfig] = {}
     for sampler in samplers:
         for n in ns:
             cfg = config_for(sampler, n)
@@ -160,16 +179,20 @@ def main(argv: list[str] | None = None) -> int:
                 "collision_2s": float(np.mean(per["collision_2.0s"])),
                 "progress": float(np.mean(per["progress"])),
                 "fallback_rate": float(np.mean(per["is_fallback"])),
-                "latency_ms": latency_ms(params, example, cfg, args.repeats),
             }
             if sampler.startswith("frenet"):
                 out["infeasible_share"] = infeasible_share(scenes, cfg, key)
             if "num_infeasible" in per:
                 out["num_infeasible"] = float(np.mean(per["num_infeasible"]))
             rows.append(out)
+            configs[len(rows) - 1] = cfg
             print(f"{sampler:14s} N={out['n']:5d} cost={out['cost']:8.3f} "
                   f"coll2s={out['collision_2s']:.3f} progress={out['progress']:6.2f} "
-                  f"fallback={out['fallback_rate']:.2f} {out['latency_ms']:8.2f} ms", flush=True)
+                  f"fallback={out['fallback_rate']:.2f}", flush=True)
+    print(f"timing {len(rows)} plan() configs in interleaved rounds ...", flush=True)
+    for i, ms in latencies_ms(params, example, configs, args.repeats).items():
+        rows[i]["latency_ms"] = ms
+        print(f"{rows[i]['sampler']:14s} N={rows[i]['n']:5d} {ms:8.2f} ms", flush=True)
     by_budget = {}
     for sampler in samplers:
         by_budget[sampler] = []
