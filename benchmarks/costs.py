@@ -10,14 +10,18 @@ obstacle terms alone, and the whole cost and the obstacle term with the obstacle
 pruning off (`whole_dense`, `obstacle_dense`),
 the projection of 1024 x 20 points onto one lane and onto the three lane options, and the
 straightforward `jax.vmap(planner_cost)` reference at N = 1024, and measures this
-machine's float32 matmul rate in the same run. Writes `{"n": [...], "us_per_candidate":
-[...] (paper), "driving_us_per_candidate": [...], "matmul_gflops": ..., ...}`.
+machine's float32 matmul rate in the same run. With `--data DIR` it also times the whole
+paper cost with and without the pruning on `--scenes` validation scenes of that folder
+(`real_scenes`: per-scene interleaved medians, candidates from each scene's ego state).
+Writes `{"n": [...], "us_per_candidate": [...] (paper), "driving_us_per_candidate": [...],
+"matmul_gflops": ..., ...}`.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +38,7 @@ from benchmarks.common import (
 )
 from flowplan_jax import costs
 from flowplan_jax.cli import add_debug_flag, main_guard
-from flowplan_jax.dynamics import rollout_bicycle
+from flowplan_jax.dynamics import initial_state_from, rollout_bicycle
 from flowplan_jax.geometry import project_to_centerline, project_to_lanes, resample_polyline
 from flowplan_jax.types import (
     EGO_LENGTH,
@@ -106,14 +110,63 @@ def benchmark_scene(seed: int = 0) -> Scene:
     return jax.tree_util.tree_map(jnp.asarray, scene)
 
 
-def candidates(num: int, seed: int = 0) -> Trajectory:
-    """`num` bicycle rollouts from the ego state under random controls."""
+def candidates(num: int, seed: int = 0, state: jnp.ndarray | None = None) -> Trajectory:
+    """`num` bicycle rollouts under random controls (accelerations in [-4, 2] m/s^2, one
+    steering angle in [-0.05, 0.05] rad each) from `state` `(6,)` (TRAJECTORY_FIELDS
+    order; default the benchmark scene's ego: origin, heading 0, 12 m/s)."""
     key_a, key_s = jax.random.split(jax.random.key(seed))
     acc = jax.random.uniform(key_a, (num, HORIZON_STEPS), minval=-4.0, maxval=2.0)
     steer = jax.random.uniform(key_s, (num, 1), minval=-0.05, maxval=0.05)
     controls = jnp.stack([acc, jnp.broadcast_to(steer, acc.shape)], -1)
-    state = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 12.0, 0.0, 0.0]), (num, 6))
+    if state is None:
+        state = jnp.array([0.0, 0.0, 0.0, 12.0, 0.0, 0.0])
+    state = jnp.broadcast_to(jnp.asarray(state, jnp.float32), (num, 6))
     return jax.block_until_ready(rollout_bicycle(state, controls))
+
+
+def dense_obstacle(fn):
+    """`fn` jitted with the obstacle rows' pruning off: `costs._PRUNE_MIN_CANDIDATES` is out
+    of reach whenever jit traces it (the threshold is read at trace time)."""
+    def traced(*args):
+        threshold = costs._PRUNE_MIN_CANDIDATES
+        costs._PRUNE_MIN_CANDIDATES = sys.maxsize
+        try:
+            return fn(*args)
+        finally:
+            costs._PRUNE_MIN_CANDIDATES = threshold
+    return jax.jit(traced)
+
+
+def real_scene_timings(data: Path, num_scenes: int, repeats: int, num: int = 1024) -> dict:
+    """The paper cost of `num` candidates (`candidates` from each scene's current ego state)
+    on `num_scenes` validation scenes of a CommonRoad folder, with and without the obstacle
+    rows' pruning, timed interleaved per scene: per-scene medians and their ratio."""
+    from experiments.evaluate import load_split
+    from experiments.evaluation import select_scenes, split_meta
+    from experiments.profiles import FAST
+
+    dataset, scenes = load_split(data, FAST, "val")
+    scenes = select_scenes(scenes, split_meta(dataset, "val"), num_scenes, FAST.seed)[0]
+
+    def whole(t, s):
+        return costs.batched_planner_cost(t, s, costs.PAPER_COST)[0]
+
+    pruned, dense = jax.jit(whole), dense_obstacle(whole)
+    rows = []
+    for i in range(jax.tree_util.tree_leaves(scenes)[0].shape[0]):
+        scene = jax.tree_util.tree_map(lambda a, i=i: jnp.asarray(a[i]), scenes)
+        trajs = candidates(num, seed=i, state=initial_state_from(scene.history))
+        got = interleaved_medians({"pruned": pruned, "dense": dense}, trajs, scene,
+                                  rounds=max(repeats // 10, 2), repeats=5)
+        rows.append((got["pruned"] * 1e3, got["dense"] * 1e3))
+    ms = np.array(rows)
+    return {
+        "scenes": len(rows), "n": num, "split": "val",
+        "pruned_ms_median": float(np.median(ms[:, 0])),
+        "dense_ms_median": float(np.median(ms[:, 1])),
+        "dense_over_pruned_median": float(np.median(ms[:, 1] / ms[:, 0])),
+        "pruned_us_per_candidate_median": float(np.median(ms[:, 0])) / num * 1e3,
+    }
 
 
 @main_guard
@@ -121,6 +174,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", required=True, help="output JSON path")
     parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--data", type=Path, default=None,
+                        help="also time the cost on validation scenes of this CommonRoad "
+                             "folder, with and without the obstacle rows' pruning")
+    parser.add_argument("--scenes", type=int, default=32, help="scenes for --data")
     add_debug_flag(parser)
     args = parser.parse_args(argv)
     if args.repeats < 1:
@@ -150,8 +207,8 @@ def main(argv: list[str] | None = None) -> int:
 
     # Where the paper cost's time goes at N = 1024, and what the obstacle rows' pruning buys:
     # one raw term per jitted call (XLA drops the others), and the obstacle term and the
-    # whole cost again with the pruning off (traced while its threshold is out of reach),
-    # all timed in interleaved rounds so that their ratios share the machine's state.
+    # whole cost again with the pruning off (`dense_obstacle`), all timed in interleaved
+    # rounds so that their ratios share the machine's state.
     def term(name: str):
         return jax.jit(lambda t: costs.batched_cost_terms_raw(t, scene, costs.PAPER_COST)[name])
 
@@ -160,14 +217,8 @@ def main(argv: list[str] | None = None) -> int:
 
     parts = {"whole": jax.jit(whole), "centerline": term("centerline"),
              "obstacle": term("obstacle")}
-    threshold = costs._PRUNE_MIN_CANDIDATES
-    costs._PRUNE_MIN_CANDIDATES = sys.maxsize
-    try:
-        dense = {"whole_dense": jax.jit(whole), "obstacle_dense": term("obstacle")}
-        for fn in dense.values():  # traced and compiled here, with the pruning off
-            jax.block_until_ready(fn(trajs))
-    finally:
-        costs._PRUNE_MIN_CANDIDATES = threshold
+    dense = {"whole_dense": dense_obstacle(whole), "obstacle_dense": dense_obstacle(
+        lambda t: costs.batched_cost_terms_raw(t, scene, costs.PAPER_COST)["obstacle"])}
     part_ms = {k: v * 1e3 for k, v in interleaved_medians(
         parts | dense, trajs, rounds=max(args.repeats // 5, 1)).items()}
     print("paper cost N= 1024, interleaved: " + ", ".join(
@@ -188,6 +239,12 @@ def main(argv: list[str] | None = None) -> int:
     gflops = measure_matmul_gflops()
     print(f"float32 matmul (1024^3): {gflops:.1f} GFLOP/s; 1-min load average "
           f"{load_start} -> {load_average()}")
+    real = None
+    if args.data is not None:
+        real = real_scene_timings(args.data, args.scenes, args.repeats)
+        print(f"paper cost N= 1024 on {real['scenes']} val scenes of {args.data}: pruned "
+              f"{real['pruned_ms_median']:.3f} ms, dense {real['dense_ms_median']:.3f} ms "
+              f"(median per-scene ratio {real['dense_over_pruned_median']:.2f}x)")
     write_json(args.json, {
         "n": list(SIZES),
         "us_per_candidate": rows["paper"][0],
@@ -198,6 +255,7 @@ def main(argv: list[str] | None = None) -> int:
         "load_average_1min": [load_start, load_average()],
         "reference_vmap_us_per_candidate_n1024": ref_us * 1e6,
         "paper_parts_ms_n1024": part_ms,
+        "real_scenes": real,
         "projection_ms_1024x20": proj_ms,
         "projection_3_lanes_ms_1024x20": proj3_ms,
         "device": device_info(),
