@@ -51,7 +51,8 @@ trajectory (except where a side lane ends) and needs no discrete lane decision.
 
 `planner_cost` is the readable one-trajectory reference; `batched_planner_cost` is the fast
 path for N candidates of one scene (one projection call for all N (T+1) points and all lane
-options, one fused pass over all ego-circle / actor-circle pairs) and equals
+options, fused passes over the ego-circle / actor-circle pairs of the (step, actor-mode)
+rows within reach of the candidates) and equals
 `jax.vmap(planner_cost)` to float tolerance. `best_of` picks the cheapest candidate and
 vmaps over scenes. `PAPER_COST = CostConfig()` (the paper's terms) and `DRIVING_COST` (the
 closed-loop preset with speed, headway, bounds and road) are exported presets.
@@ -706,13 +707,17 @@ def _rows_in_reach(
     return jax.lax.stop_gradient(~(gap_x * gap_x + gap_y * gap_y >= slack * slack))
 
 
+def _chunk_size(rows: int) -> int:
+    """Rows per chunk of the pruned loop for `rows` rows per step."""
+    return min(_OBSTACLE_CHUNK, rows)
+
+
 def _active_rows_first(fields: jnp.ndarray, active: jnp.ndarray) -> jnp.ndarray:
     """Reorder each step's rows so the active ones come first, padded with zero rows to a
     multiple of the chunk: `fields` `(F, T, AK)`, `active` `(T, AK)` -> `(F, T, AK')`."""
     order = jnp.argsort(~active, axis=-1, stable=True)  # (T, AK)
     fields = jnp.take_along_axis(fields, order[None], axis=-1)
-    chunk = min(_OBSTACLE_CHUNK, fields.shape[-1])
-    pad = (-fields.shape[-1]) % chunk
+    pad = (-fields.shape[-1]) % _chunk_size(fields.shape[-1])
     return jnp.pad(fields, ((0, 0), (0, 0), (0, pad))) if pad else fields
 
 
@@ -739,9 +744,10 @@ def _obstacle_rows(
     return weight.reshape(-1) @ penalty.reshape(-1, penalty.shape[-1])
 
 
-def _chunk_count(fields: jnp.ndarray, chunk: int) -> jnp.ndarray:
+def _chunk_count(fields: jnp.ndarray) -> jnp.ndarray:
     """Chunks holding every step's active rows (weight field != 0, sorted first)."""
     per_step = jnp.sum((fields[3] != 0).astype(jnp.int32), axis=-1)  # (T,), NaN counts
+    chunk = _chunk_size(fields.shape[-1])
     return (jnp.max(per_step) + chunk - 1) // chunk
 
 
@@ -764,12 +770,12 @@ def _pruned_obstacle(
 
 
 def _chunk_at(fields: jnp.ndarray, i: jnp.ndarray) -> jnp.ndarray:
-    chunk = min(_OBSTACLE_CHUNK, fields.shape[-1])
+    chunk = _chunk_size(fields.shape[-1])
     return jax.lax.dynamic_slice_in_dim(fields, i * chunk, chunk, axis=2)
 
 
 def _pruned_obstacle_fwd(num_circles, ego_len, ex, ey, ecos, esin, fields):
-    chunks = _chunk_count(fields, min(_OBSTACLE_CHUNK, fields.shape[-1]))
+    chunks = _chunk_count(fields)
 
     def body(carry):
         i, total = carry
@@ -783,7 +789,7 @@ def _pruned_obstacle_fwd(num_circles, ego_len, ex, ey, ecos, esin, fields):
 
 def _pruned_obstacle_bwd(num_circles, residuals, cotangent):
     ego_len, ex, ey, ecos, esin, fields, chunks = residuals
-    chunk = min(_OBSTACLE_CHUNK, fields.shape[-1])
+    chunk = _chunk_size(fields.shape[-1])
 
     def body(carry):
         i, grads, d_fields = carry
