@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -124,10 +126,10 @@ def candidates(num: int, seed: int = 0, state: jnp.ndarray | None = None) -> Tra
     return jax.block_until_ready(rollout_bicycle(state, controls))
 
 
-def dense_obstacle(fn):
+def dense_obstacle(fn: Callable[..., Any]) -> Callable[..., Any]:
     """`fn` jitted with the obstacle rows' pruning off: `costs._PRUNE_MIN_CANDIDATES` is out
     of reach whenever jit traces it (the threshold is read at trace time)."""
-    def traced(*args):
+    def traced(*args: Any) -> Any:
         threshold = costs._PRUNE_MIN_CANDIDATES
         costs._PRUNE_MIN_CANDIDATES = sys.maxsize
         try:

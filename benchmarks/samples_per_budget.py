@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -74,7 +75,7 @@ def samples_of(config: PlannerConfig) -> int:
     return config.frenet.grid_size if config.sampler == "frenet_grid" else config.num_samples
 
 
-def plan_cost_fn(config: PlannerConfig):
+def plan_cost_fn(config: PlannerConfig) -> Callable[[Any, Any, jax.Array], jax.Array]:
     """A jitted `plan()` (params, scene, key) -> its cost, the call whose latency is timed."""
     return jax.jit(lambda p, s, k: plan(p, s, k, config).cost)
 
