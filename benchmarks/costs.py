@@ -142,7 +142,9 @@ def dense_obstacle(fn: Callable[..., Any]) -> Callable[..., Any]:
 def real_scene_timings(data: Path, num_scenes: int, repeats: int, num: int = 1024) -> dict:
     """The paper cost of `num` candidates (`candidates` from each scene's current ego state)
     on `num_scenes` validation scenes of a CommonRoad folder, with and without the obstacle
-    rows' pruning, timed interleaved per scene: per-scene medians and their ratio."""
+    rows' pruning, timed interleaved per scene: per-scene medians and their ratio; and the
+    first 8 scenes vmapped, the summed cost and its gradient w.r.t. the candidates
+    (`vmap_ms`: cost, cost_dense, grad, grad_dense)."""
     from experiments.evaluate import load_split
     from experiments.evaluation import select_scenes, split_meta
     from experiments.profiles import FAST
@@ -162,12 +164,34 @@ def real_scene_timings(data: Path, num_scenes: int, repeats: int, num: int = 102
                                   rounds=max(repeats // 10, 2), repeats=5)
         rows.append((got["pruned"] * 1e3, got["dense"] * 1e3))
     ms = np.array(rows)
+
+    # The first 8 scenes at once (vmap, as the evaluation and the flows' training batch
+    # them): the cost and its gradient w.r.t. the candidates (refinement, reverse KL).
+    batch = min(8, len(rows))
+    stacked = jax.tree_util.tree_map(lambda a: jnp.asarray(a[:batch]), scenes)
+    trajs_b = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[
+        candidates(num, seed=i, state=initial_state_from(
+            jax.tree_util.tree_map(lambda a, i=i: a[i], stacked).history))
+        for i in range(batch)])
+
+    def batched(t, s):
+        return jnp.sum(jax.vmap(whole)(t, s))
+
+    def grad(t, s):
+        return jax.grad(batched)(t, s).x
+
+    vm = {k: v * 1e3 for k, v in interleaved_medians(
+        {"cost": jax.jit(batched), "cost_dense": dense_obstacle(batched),
+         "grad": jax.jit(grad), "grad_dense": dense_obstacle(grad)},
+        trajs_b, stacked, rounds=max(repeats // 10, 2), repeats=3).items()}
     return {
         "scenes": len(rows), "n": num, "split": "val",
         "pruned_ms_median": float(np.median(ms[:, 0])),
         "dense_ms_median": float(np.median(ms[:, 1])),
         "dense_over_pruned_median": float(np.median(ms[:, 1] / ms[:, 0])),
         "pruned_us_per_candidate_median": float(np.median(ms[:, 0])) / num * 1e3,
+        "vmap_scenes": batch,
+        "vmap_ms": vm,
     }
 
 
@@ -246,7 +270,9 @@ def main(argv: list[str] | None = None) -> int:
         real = real_scene_timings(args.data, args.scenes, args.repeats)
         print(f"paper cost N= 1024 on {real['scenes']} val scenes of {args.data}: pruned "
               f"{real['pruned_ms_median']:.3f} ms, dense {real['dense_ms_median']:.3f} ms "
-              f"(median per-scene ratio {real['dense_over_pruned_median']:.2f}x)")
+              f"(median per-scene ratio {real['dense_over_pruned_median']:.2f}x); vmap over "
+              f"{real['vmap_scenes']} scenes: " + ", ".join(
+                  f"{k} {v:.2f} ms" for k, v in real["vmap_ms"].items()))
     write_json(args.json, {
         "n": list(SIZES),
         "us_per_candidate": rows["paper"][0],
