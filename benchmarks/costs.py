@@ -127,15 +127,15 @@ def candidates(num: int, seed: int = 0, state: jnp.ndarray | None = None) -> Tra
 
 
 def dense_obstacle(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """`fn` jitted with the obstacle rows' pruning off: `costs._PRUNE_MIN_CANDIDATES` is out
-    of reach whenever jit traces it (the threshold is read at trace time)."""
+    """`fn` jitted with the obstacle rows' pruning off, values and gradients:
+    `costs._PRUNE_OBSTACLE_ROWS` is False whenever jit traces it (it is read at trace
+    time)."""
     def traced(*args: Any) -> Any:
-        threshold = costs._PRUNE_MIN_CANDIDATES
-        costs._PRUNE_MIN_CANDIDATES = sys.maxsize
+        costs._PRUNE_OBSTACLE_ROWS = False
         try:
             return fn(*args)
         finally:
-            costs._PRUNE_MIN_CANDIDATES = threshold
+            costs._PRUNE_OBSTACLE_ROWS = True
     return jax.jit(traced)
 
 

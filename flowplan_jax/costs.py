@@ -676,11 +676,15 @@ def _positive_offsets(length: jnp.ndarray, num_circles: int) -> tuple[list[jnp.n
 
 
 # Rows (actor-mode slots of one step) per pass of the pruned obstacle loop, and the number
-# of candidates from which pruning pays for its row sort (measured with
-# `benchmarks.costs`' scene: at N = 64 the sort costs more than the skipped rows save,
-# from N = 256 it pays).
+# of candidates from which the pruning pays for its row sort in a plain (not
+# differentiated) evaluation: on `benchmarks.costs`' scene at N = 64 the sort costs more
+# than the skipped rows save, from N = 256 it pays. Gradients always take the pruned loop
+# (8 vmapped NGSIM val scenes: 2.3x faster at N = 64, 4.2x at N = 128, 2.2x at N = 1024).
 _OBSTACLE_CHUNK = 16
 _PRUNE_MIN_CANDIDATES = 256
+# False: no pruning at all, dense values and gradients (read at trace time; the dense
+# reference of `benchmarks.costs`).
+_PRUNE_OBSTACLE_ROWS = True
 
 
 def _rows_in_reach(
@@ -712,13 +716,16 @@ def _chunk_size(rows: int) -> int:
     return min(_OBSTACLE_CHUNK, rows)
 
 
-def _active_rows_first(fields: jnp.ndarray, active: jnp.ndarray) -> jnp.ndarray:
+def _active_rows_first(
+    fields: jnp.ndarray, active: jnp.ndarray
+) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Reorder each step's rows so the active ones come first, padded with zero rows to a
-    multiple of the chunk: `fields` `(F, T, AK)`, `active` `(T, AK)` -> `(F, T, AK')`."""
-    order = jnp.argsort(~active, axis=-1, stable=True)  # (T, AK)
+    multiple of the chunk: `fields` `(F, T, AK)`, `active` `(T, AK)` -> `(F, T, AK')`, and
+    the order `(T, AK)` (sorted row r of step t is row `order[t, r]`)."""
+    order = jnp.argsort(active <= 0, axis=-1, stable=True)  # (T, AK)
     fields = jnp.take_along_axis(fields, order[None], axis=-1)
     pad = (-fields.shape[-1]) % _chunk_size(fields.shape[-1])
-    return jnp.pad(fields, ((0, 0), (0, 0), (0, pad))) if pad else fields
+    return (jnp.pad(fields, ((0, 0), (0, 0), (0, pad))) if pad else fields), order
 
 
 def _obstacle_rows(
@@ -760,13 +767,27 @@ def _pruned_obstacle(
     ecos: jnp.ndarray,
     esin: jnp.ndarray,
     fields: jnp.ndarray,
+    active: jnp.ndarray,
 ) -> jnp.ndarray:
-    """`_obstacle_rows` over only the chunks that hold active rows (`_active_rows_first`
-    order): a `while_loop` over chunks of `_OBSTACLE_CHUNK` rows per step, so the work
-    follows the number of actor-mode slots near the candidates, not the padded maximum.
-    Reverse-mode autodiff runs the same loop in the backward pass (`jax.vjp` per chunk),
-    since a `while_loop` itself has no transpose."""
-    return _pruned_obstacle_fwd(num_circles, ego_len, ex, ey, ecos, esin, fields)[0]
+    """`_obstacle_rows` of `fields` `(F, T, AK)` over only the rows that are `active`
+    (`(T, AK)`, 1.0 / 0.0; the weight field is 0 on inactive rows).
+
+    The active rows of each step are sorted first (`_active_rows_first`) and a
+    `while_loop` runs only the chunks of `_OBSTACLE_CHUNK` rows that hold active ones, so
+    the work follows the number of actor-mode slots near the candidates, not the padded
+    maximum. Reverse-mode autodiff always takes that path (the forward pass saves the
+    sorted rows, the backward pass runs the same loop with `jax.vjp` per chunk, since a
+    `while_loop` itself has no transpose): the dense backward pass over every row costs
+    2-4x more. Without differentiation, fewer than `_PRUNE_MIN_CANDIDATES` candidates take
+    one dense pass over all rows instead (the sort costs more than it saves there). Both
+    give the same values: inactive rows contribute exactly 0.
+    """
+    if ex.shape[-1] >= _PRUNE_MIN_CANDIDATES:
+        return _pruned_obstacle_fwd(num_circles, ego_len, ex, ey, ecos, esin, fields, active)[0]
+    # Computed once (`geometry.compute_once`): otherwise the fused (T, AK, N) loop
+    # re-evaluates the transposes and cos/sin per element.
+    return _obstacle_rows(num_circles, ego_len, *compute_once(ex, ey, ecos, esin),
+                          jnp.stack(compute_once(*fields)))
 
 
 def _chunk_at(fields: jnp.ndarray, i: jnp.ndarray) -> jnp.ndarray:
@@ -774,38 +795,43 @@ def _chunk_at(fields: jnp.ndarray, i: jnp.ndarray) -> jnp.ndarray:
     return jax.lax.dynamic_slice_in_dim(fields, i * chunk, chunk, axis=2)
 
 
-def _pruned_obstacle_fwd(num_circles, ego_len, ex, ey, ecos, esin, fields):
-    chunks = _chunk_count(fields)
+def _pruned_obstacle_fwd(num_circles, ego_len, ex, ey, ecos, esin, fields, active):
+    rows, order = _active_rows_first(fields, active)
+    chunks = _chunk_count(rows)
 
     def body(carry):
         i, total = carry
-        rows = _chunk_at(fields, i)
-        return i + 1, total + _obstacle_rows(num_circles, ego_len, ex, ey, ecos, esin, rows)
+        chunk = _chunk_at(rows, i)
+        return i + 1, total + _obstacle_rows(num_circles, ego_len, ex, ey, ecos, esin, chunk)
 
     zero = jnp.zeros(ex.shape[-1:], jnp.result_type(ex, fields))
     _, total = jax.lax.while_loop(lambda c: c[0] < chunks, body, (jnp.int32(0), zero))
-    return total, (ego_len, ex, ey, ecos, esin, fields, chunks)
+    return total, (ego_len, ex, ey, ecos, esin, rows, order, chunks, active)
 
 
 def _pruned_obstacle_bwd(num_circles, residuals, cotangent):
-    ego_len, ex, ey, ecos, esin, fields, chunks = residuals
-    chunk = _chunk_size(fields.shape[-1])
+    ego_len, ex, ey, ecos, esin, rows, order, chunks, active = residuals
+    chunk = _chunk_size(rows.shape[-1])
 
     def body(carry):
-        i, grads, d_fields = carry
-        rows = _chunk_at(fields, i)
+        i, grads, d_rows = carry
+        part = _chunk_at(rows, i)
         _, vjp = jax.vjp(functools.partial(_obstacle_rows, num_circles),
-                         ego_len, ex, ey, ecos, esin, rows)
-        *d_ego, d_rows = vjp(cotangent)
+                         ego_len, ex, ey, ecos, esin, part)
+        *d_ego, d_part = vjp(cotangent)
         grads = tuple(g + d for g, d in zip(grads, d_ego, strict=True))
-        d_fields = jax.lax.dynamic_update_slice_in_dim(d_fields, d_rows, i * chunk, axis=2)
-        return i + 1, grads, d_fields
+        d_rows = jax.lax.dynamic_update_slice_in_dim(d_rows, d_part, i * chunk, axis=2)
+        return i + 1, grads, d_rows
 
     zeros = tuple(jnp.zeros_like(v) for v in (ego_len, ex, ey, ecos, esin))
-    _, grads, d_fields = jax.lax.while_loop(
-        lambda c: c[0] < chunks, body, (jnp.int32(0), zeros, jnp.zeros_like(fields))
+    _, grads, d_rows = jax.lax.while_loop(
+        lambda c: c[0] < chunks, body, (jnp.int32(0), zeros, jnp.zeros_like(rows))
     )
-    return (*grads, d_fields)
+    # Back to the callers' row order: sorted row r of step t is row order[t, r].
+    d_sorted = d_rows[..., : order.shape[-1]]
+    inverse = jnp.argsort(order, axis=-1)
+    d_fields = jnp.take_along_axis(d_sorted, inverse[None], axis=-1)
+    return (*grads, d_fields, jnp.zeros_like(active))
 
 
 _pruned_obstacle.defvjp(_pruned_obstacle_fwd, _pruned_obstacle_bwd)
@@ -828,10 +854,11 @@ def batched_cost_terms_raw(
     active-first and a `while_loop` runs only the chunks of 16 rows that hold active ones
     (`_pruned_obstacle`, with a custom VJP for reverse mode). Skipped rows contribute
     exactly 0 to the value and the gradient, so the result is that of the dense loop. The
-    headway term (driving costs) stays dense: its gate reaches much farther ahead. Below
-    `_PRUNE_MIN_CANDIDATES` candidates the sort costs more than it saves and the obstacle
-    loop is dense too. The pruned loop supports reverse mode (`jax.grad`, `jax.vjp`) but,
-    as any `custom_vjp`, not forward mode (`jax.jvp`, `jax.jacfwd`).
+    headway term (driving costs) stays dense: its gate reaches much farther ahead. A plain
+    evaluation of fewer than `_PRUNE_MIN_CANDIDATES` candidates runs one dense pass instead
+    (the sort costs more than it saves there); gradients always take the pruned loop. It
+    supports reverse mode (`jax.grad`, `jax.vjp`) but, as any `custom_vjp`, not forward
+    mode (`jax.jvp`, `jax.jacfwd`).
     """
     _check(trajs, scene, batched=True)
     s, d2, *road = _lane_terms(trajs.xy, scene, _road_half(config))  # (N, T+1)
@@ -868,17 +895,13 @@ def batched_cost_terms_raw(
     for q in act_off:
         fields += [row(q * q), row(2.0 * q * acos), row(2.0 * q * asin), row(q * acos),
                    row(q * asin)]
-    if trajs.x.shape[0] >= _PRUNE_MIN_CANDIDATES:
+    if _PRUNE_OBSTACLE_ROWS:
         obstacle = _pruned_obstacle(
-            c, ego_len, ex, ey, ecos, esin, _active_rows_first(jnp.stack(fields), active[..., 0])
+            c, ego_len, ex, ey, ecos, esin, jnp.stack(fields), active[..., 0].astype(jnp.float32)
         )  # (N,)
-    else:  # few candidates: sorting the rows costs more than the skipped rows save
-        fields[3] = row(weight)
-        # Computed once (`geometry.compute_once`): otherwise the fused (T, AK, N) loop
-        # re-evaluates the transposes and cos/sin per element.
-        obstacle = _obstacle_rows(
-            c, ego_len, *compute_once(ex, ey, ecos, esin), jnp.stack(compute_once(*fields))
-        )
+    else:  # the dense loop and plain autodiff (the reference `benchmarks.costs` times)
+        obstacle = _obstacle_rows(c, ego_len, *compute_once(ex, ey, ecos, esin),
+                                  jnp.stack(compute_once(*fields)))
 
     if config.w_headway > 0.0:
         # Step-major copies computed once (`geometry.compute_once`): otherwise the fused

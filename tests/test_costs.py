@@ -325,12 +325,13 @@ def test_pruned_obstacle_keeps_a_nan_actor_as_the_dense_loop_does():
         assert np.all(np.isnan(got)) and np.all(np.isnan(small))
 
 
+@pytest.mark.parametrize("n", [64, costs._PRUNE_MIN_CANDIDATES])
 @pytest.mark.parametrize("which", ["synthetic", "crowded"])
-def test_pruned_obstacle_gradients_equal_the_reference_vmapped_over_scenes(synth, which):
-    # Reverse mode through the pruned loop (its custom VJP) against the dense reference
-    # `cost_terms_raw`, for the candidates and for every scene array, with the scenes
-    # batched by vmap (so the loop runs as many chunks as the busiest scene needs).
-    n = costs._PRUNE_MIN_CANDIDATES
+def test_pruned_obstacle_gradients_equal_the_reference_vmapped_over_scenes(synth, which, n):
+    # Reverse mode through the pruned loop (its custom VJP; gradients take it at every N)
+    # against the dense reference `cost_terms_raw`, for the candidates and for every scene
+    # array, with the scenes batched by vmap (so the loop runs as many chunks as the
+    # busiest scene needs).
     if which == "synthetic":
         scenes, cands = synth
         cands = [_tiled(c, n // 64) for c in cands]
