@@ -784,8 +784,13 @@ def _pruned_obstacle(
     """
     if ex.shape[-1] >= _PRUNE_MIN_CANDIDATES:
         return _pruned_obstacle_fwd(num_circles, ego_len, ex, ey, ecos, esin, fields, active)[0]
-    # Computed once (`geometry.compute_once`): otherwise the fused (T, AK, N) loop
-    # re-evaluates the transposes and cos/sin per element.
+    return _dense_obstacle(num_circles, ego_len, ex, ey, ecos, esin, fields)
+
+
+def _dense_obstacle(num_circles, ego_len, ex, ey, ecos, esin, fields) -> jnp.ndarray:
+    """`_obstacle_rows` over every row in one pass, its inputs computed once
+    (`geometry.compute_once`): otherwise the fused (T, AK, N) loop re-evaluates the
+    transposes and cos/sin per element."""
     return _obstacle_rows(num_circles, ego_len, *compute_once(ex, ey, ecos, esin),
                           jnp.stack(compute_once(*fields)))
 
@@ -900,8 +905,7 @@ def batched_cost_terms_raw(
             c, ego_len, ex, ey, ecos, esin, jnp.stack(fields), active[..., 0].astype(jnp.float32)
         )  # (N,)
     else:  # the dense loop and plain autodiff (the reference `benchmarks.costs` times)
-        obstacle = _obstacle_rows(c, ego_len, *compute_once(ex, ey, ecos, esin),
-                                  jnp.stack(compute_once(*fields)))
+        obstacle = _dense_obstacle(c, ego_len, ex, ey, ecos, esin, jnp.stack(fields))
 
     if config.w_headway > 0.0:
         # Step-major copies computed once (`geometry.compute_once`): otherwise the fused
