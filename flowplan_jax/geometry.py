@@ -204,20 +204,17 @@ class _Segments:
         self.e_hat = e / jnp.maximum(length, 1e-6)[:, None]  # (S, 2) unit directions
         self.cum = arc_length(centerline, mask)  # (P,)
 
-    def table(self) -> jnp.ndarray:
-        """`(S, 9)`: start x, y; vector x, y; 1/length^2; length; start arc length;
-        unit direction x, y (one row gather per query instead of nine)."""
-        return jnp.concatenate(
-            [
-                self.a,
-                self.e,
-                (1.0 / self.l2)[:, None],
-                self.length[:, None],
-                self.cum[:-1, None],
-                self.e_hat,
-            ],
-            axis=-1,
-        )
+    def vertex_window(self) -> jnp.ndarray:
+        """`(P, 8)`: row j holds vertices j, j + 1 and j + 2 with the arc lengths of the
+        first two (x_j, y_j, s_j, x_j+1, y_j+1, s_j+1, x_j+2, y_j+2; the last rows repeat
+        the final point): the two segments j and j + 1 from one gather of 8 floats. XLA:CPU
+        gathers cost per element gathered, so this is ~1.5x faster than two rows of a
+        9-float segment table; the segments' vectors and lengths are recomputed from it."""
+        pts, cum = self.points, self.cum
+        ahead = lambda v, k: jnp.concatenate([v[k:], jnp.repeat(v[-1:], k, 0)], 0)  # noqa: E731
+        x, y = pts[:, 0], pts[:, 1]
+        return jnp.stack([x, y, cum, ahead(x, 1), ahead(y, 1), ahead(cum, 1), ahead(x, 2),
+                          ahead(y, 2)], axis=-1)
 
 
 class CenterlineLookup:
@@ -306,25 +303,45 @@ def _project(seg: _Segments, points: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndar
     (i,) = compute_once(key[0] & ((1 << bits) - 1))  # (M,) nearest vertex, one pass
     i = jax.lax.stop_gradient(i)
 
-    j0 = jnp.clip(i - 1, 0, seg.last)
-    j1 = jnp.clip(i, 0, seg.last)
-    table = seg.table()
-    s0, d0, q0 = _project_on_segment(p, j0, table[j0], seg.last)
-    s1, d1, q1 = _project_on_segment(p, j1, table[j1], seg.last)
-    take1 = q1 < q0
+    # Segments i - 1 and i, clipped into the valid range: j0 = i - 1 (0 at the first
+    # vertex, last - 1 at the final one, so the pair always holds the nearest vertex's
+    # segments), j1 = j0 + 1 (dropped when it lies past the last valid segment).
+    j0 = jnp.clip(i - 1, 0, jnp.maximum(seg.last - 1, 0))
+    j1 = j0 + 1
+    w = seg.vertex_window()[j0]  # (M, 8)
+    s0, d0, q0 = _project_on_segment(p, j0, w[:, 0], w[:, 1], w[:, 2], w[:, 3], w[:, 4],
+                                     seg.last)
+    s1, d1, q1 = _project_on_segment(p, j1, w[:, 3], w[:, 4], w[:, 5], w[:, 6], w[:, 7],
+                                     seg.last)
+    take1 = (q1 < q0) & (j1 <= seg.last)
     s = jnp.where(take1, s1, s0)
     d = jnp.where(take1, d1, d0)
     return s.reshape(batch), d.reshape(batch)
 
 
 def _project_on_segment(
-    p: jnp.ndarray, j: jnp.ndarray, row: jnp.ndarray, last: jnp.ndarray
+    p: jnp.ndarray,
+    j: jnp.ndarray,
+    ax: jnp.ndarray,
+    ay: jnp.ndarray,
+    cum: jnp.ndarray,
+    bx: jnp.ndarray,
+    by: jnp.ndarray,
+    last: jnp.ndarray,
 ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
-    """Project `p` `(M, 2)` onto segments `j` `(M,)` with table rows `row` `(M, 9)`.
+    """Project `p` `(M, 2)` onto segments `j` `(M,)` from `(ax, ay)` (arc length `cum`)
+    to `(bx, by)`, each `(M,)` (m); the first segment extends backwards, the `last`
+    forwards. Vector, length and direction as `_Segments` computes them.
 
     Returns s, d and the squared distance, each `(M,)`.
     """
-    ax, ay, ex, ey, inv_l2, length, cum, hx, hy = (row[:, k] for k in range(9))
+    ex, ey = bx - ax, by - ay
+    l2 = ex * ex + ey * ey
+    ok_len = l2 > _EPS
+    length = jnp.where(ok_len, jnp.sqrt(jnp.where(ok_len, l2, 1.0)), 0.0)  # safe_norm
+    inv_l2 = 1.0 / jnp.maximum(l2, _EPS)
+    inv_len = 1.0 / jnp.maximum(length, 1e-6)
+    hx, hy = ex * inv_len, ey * inv_len
     wx = p[:, 0] - ax
     wy = p[:, 1] - ay
     t_raw = (wx * ex + wy * ey) * inv_l2

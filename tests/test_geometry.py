@@ -116,6 +116,27 @@ def test_projection_matches_bruteforce_reference():
     np.testing.assert_allclose(np.asarray(d).ravel(), d_ref, atol=2e-3)
 
 
+
+@pytest.mark.parametrize("num_valid", [2, 3, 4, 7])
+def test_projection_short_valid_prefix_matches_bruteforce(num_valid):
+    """The two segments next to the nearest vertex at the first and the last valid vertex
+    (and a single segment) on a padded bent line, against the float64 brute force."""
+    rng = np.random.default_rng(num_valid)
+    bent = np.array([[0, 0], [6, 0], [11, 3], [14, 8], [15, 14], [14, 20], [10, 25]],
+                    np.float32)[:num_valid]
+    padded = np.full((16, 2), [3.0, 4.0], np.float32)  # garbage among the query points
+    padded[:num_valid] = bent
+    mask = np.arange(16) < num_valid
+    pts = rng.uniform(-12.0, 30.0, (400, 2)).astype(np.float32)
+    s, d = project(pts, padded, mask)
+    s_ref, d_ref = _np_project(pts, bent)
+    # Exact within the documented domain: points nearer the line than its bends' radius
+    # (here 6-7 m segments turning by up to ~0.6 rad: within 8 m of the line).
+    near = np.abs(d_ref) < 8.0
+    assert near.sum() > 150
+    np.testing.assert_allclose(np.asarray(d)[near], d_ref[near], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(s)[near], s_ref[near], atol=1e-3)
+
 def test_projection_gradient_matches_finite_differences():
     poly, mask = g.resample_polyline(_arc(25.0, 1.2, 40).astype(np.float64), 64)
     # Inside a segment (foot interior), on the outside of a bend near a vertex, beyond end.
