@@ -18,7 +18,10 @@ measured once (`models` None). `--checkpoint` uses
 trained weights and the first test scene of the data instead of a synthetic scene. Scenes
 and weights are device arrays before timing (host-to-device copies are not planning).
 Each row also times the same plan from `planner.make_planner` (weights compiled into the
-executable, not passed per call), interleaved with the first: `median_ms_weights_compiled_in`.
+executable, not passed per call): `median_ms_weights_compiled_in`. All rows of one (N,
+batch), every sampler and model size, are timed in the same interleaved rounds, so their
+ratios share the machine's state; `over_frenet_random` is a row's `median_ms` over random
+Frenet's at the same (N, batch).
 
 Quality against latency (`--curve NAME=RUN_MODELS,... --data DIR`): for each trained model
 folder, the median ms of one FlowPlan `plan()` call (batch 1) and the mean best-of-N plan
@@ -85,13 +88,10 @@ def profile_params(example: Any, profile: str, flow_overrides: dict | None = Non
                                vae_config=prof.vae.vae_config())
 
 
-def bench_one(params: Any, scenes: Any, sampler: str, n: int, batch: int, repeats: int) -> dict:
-    """One row: median ms per call and FLOPs per call for (sampler, n, batch).
-
-    `median_ms` is `plan()` with the weights as arguments (what `plan_jit` does);
-    `median_ms_weights_compiled_in` is the same plan from `make_planner` (the weights
-    constants of the executable), timed interleaved with it, call for call.
-    """
+def _compiled_plans(params: Any, scenes: Any, sampler: str, n: int, batch: int):
+    """The two executables of one row and their arguments: `plan()` with the weights as
+    arguments (what `plan_jit` does) and the same plan from `make_planner` (the weights
+    constants of the executable)."""
     config = PlannerConfig(sampler=sampler, num_samples=n)
     key = jax.random.key(0)
     # The scene is put on the device once, as a caller's JAX arrays would be: copying a
@@ -109,24 +109,54 @@ def bench_one(params: Any, scenes: Any, sampler: str, n: int, batch: int, repeat
     compiled = fn.lower(*args).compile()
     planner = make_planner(params, config, batched=batch > 1)
     baked = jax.jit(lambda s, k: planner(s, k).cost).lower(scene, key).compile()
-    # Interleaved rounds: the two modes see the same machine state.
-    argument, compiled_in = [], []
+    return (compiled, args), (baked, (scene, key))
+
+
+def bench_group(
+    entries: list[tuple[str, str | None, Any]], scenes: Any, n: int, batch: int, repeats: int
+) -> list[dict]:
+    """One row per `(sampler, models, params)` entry at (n, batch): median ms per call and
+    FLOPs per call.
+
+    Every entry's two executables (`median_ms`: weights as arguments;
+    `median_ms_weights_compiled_in`: from `make_planner`) are timed in the same interleaved
+    rounds, call block for call block, so all of them see the same machine state: on a
+    shared host whose speed drifts over seconds, rows measured one after the other can
+    differ by 2x for reasons unrelated to either sampler. `over_frenet_random` is a row's
+    `median_ms` over random Frenet's from those rounds (None without a Frenet entry).
+    """
+    plans = [_compiled_plans(params, scenes, sampler, n, batch) for sampler, _, params in entries]
+    times: list[tuple[list[float], list[float]]] = [([], []) for _ in entries]
     rounds = max(1, min(repeats, 5))
+    per_round = max(1, repeats // rounds)
     for _ in range(rounds):
-        argument += timings(compiled, *args, repeats=max(1, repeats // rounds), warmup=1)
-        compiled_in += timings(baked, scene, key, repeats=max(1, repeats // rounds), warmup=1)
-    seconds = statistics.median(argument)
-    flops = xla_flops(compiled)
-    return {
-        "sampler": sampler,
-        "n": n,
-        "batch": batch,
-        "median_ms": 1e3 * seconds,
-        "ms_per_scene": 1e3 * seconds / batch,
-        "median_ms_weights_compiled_in": 1e3 * statistics.median(compiled_in),
-        "gflop_per_call": flops / 1e9,
-        "achieved_gflops": flops / 1e9 / seconds,
-    }
+        for ((compiled, args), (baked, baked_args)), (argument, compiled_in) in zip(
+            plans, times, strict=True
+        ):
+            argument += timings(compiled, *args, repeats=per_round, warmup=1)
+            compiled_in += timings(baked, *baked_args, repeats=per_round, warmup=1)
+    rows = []
+    for (sampler, models, _), ((compiled, _), _), (argument, compiled_in) in zip(
+        entries, plans, times, strict=True
+    ):
+        seconds = statistics.median(argument)
+        flops = xla_flops(compiled)
+        rows.append({
+            "models": models,
+            "sampler": sampler,
+            "n": n,
+            "batch": batch,
+            "median_ms": 1e3 * seconds,
+            "ms_per_scene": 1e3 * seconds / batch,
+            "median_ms_weights_compiled_in": 1e3 * statistics.median(compiled_in),
+            "gflop_per_call": flops / 1e9,
+            "achieved_gflops": flops / 1e9 / seconds,
+        })
+    frenet = [r for r in rows if r["sampler"] == "frenet_random"]
+    for row in rows:
+        row["over_frenet_random"] = (row["median_ms"] / frenet[0]["median_ms"]) if frenet \
+            else None
+    return rows
 
 
 def _model_sizes(params: Any) -> tuple[dict, dict]:
@@ -238,25 +268,31 @@ def main(argv: list[str] | None = None) -> int:
                       for name in args.models.split(",")}
 
     matmul = measure_matmul_gflops()
-    rows = []
+    # Every sampler (and model size) of one (n, batch) is timed in the same interleaved
+    # rounds (`bench_group`); the rows are listed sampler by sampler as before.
+    entries = []
     for sampler in samplers:
         sets = model_sets if sampler in LATENT_SAMPLERS else {None: next(iter(model_sets.values()))}
-        for models, params in sets.items():
-            for batch in batches:
-                for n in ns:
-                    # Big batched configurations are slow on a CPU: fewer repeats there.
-                    reps = max(3, args.repeats // (4 if batch * n >= 32 * 1024 else 1))
-                    row = {"models": models} | bench_one(params, scenes, sampler, n, batch, reps)
-                    rows.append(row)
-                    print(
-                        f"{sampler:14s} {models or '':7s} n={n:5d} batch={batch:3d}  "
-                        f"{row['median_ms']:9.2f} ms/call  "
-                        f"({row['median_ms_weights_compiled_in']:7.2f} compiled-in)  "
-                        f"{row['ms_per_scene']:8.2f} ms/scene  "
-                        f"{row['gflop_per_call']:8.3f} GFLOP  "
-                        f"{row['achieved_gflops']:7.2f} GFLOP/s",
-                        flush=True,
-                    )
+        entries += [(sampler, models, params) for models, params in sets.items()]
+    by_entry: dict[int, list[dict]] = {i: [] for i in range(len(entries))}
+    for batch in batches:
+        for n in ns:
+            # Big batched configurations are slow on a CPU: fewer repeats there.
+            reps = max(3, args.repeats // (4 if batch * n >= 32 * 1024 else 1))
+            for i, row in enumerate(bench_group(entries, scenes, n, batch, reps)):
+                by_entry[i].append(row)
+                ratio = row["over_frenet_random"]
+                print(
+                    f"{row['sampler']:14s} {row['models'] or '':7s} n={n:5d} batch={batch:3d}  "
+                    f"{row['median_ms']:9.2f} ms/call  "
+                    f"({row['median_ms_weights_compiled_in']:7.2f} compiled-in)  "
+                    f"{row['ms_per_scene']:8.2f} ms/scene  "
+                    f"{row['gflop_per_call']:8.3f} GFLOP  "
+                    f"{row['achieved_gflops']:7.2f} GFLOP/s"
+                    + (f"  {ratio:5.2f}x Frenet" if ratio is not None else ""),
+                    flush=True,
+                )
+    rows = [row for i in range(len(entries)) for row in by_entry[i]]
     curve = []
     if args.curve:
         if args.data is None:

@@ -206,10 +206,11 @@ class _Segments:
 
     def vertex_window(self) -> jnp.ndarray:
         """`(P, 8)`: row j holds vertices j, j + 1 and j + 2 with the arc lengths of the
-        first two (x_j, y_j, s_j, x_j+1, y_j+1, s_j+1, x_j+2, y_j+2; the last rows repeat
-        the final point): the two segments j and j + 1 from one gather of 8 floats. XLA:CPU
-        gathers cost per element gathered, so this is ~1.5x faster than two rows of a
-        9-float segment table; the segments' vectors and lengths are recomputed from it."""
+        first two (x_j, y_j, s_j, x_j+1, y_j+1, s_j+1, x_j+2, y_j+2; past the array's end
+        its last point repeats): segments j and j + 1 from one gather of 8 floats, their
+        vectors and lengths recomputed from it. XLA:CPU gathers cost per element gathered:
+        projecting 1024 x 21 points onto 3 lanes took 1.2-1.3x less time this way than with
+        two gathered rows of a 9-float segment table."""
         pts, cum = self.points, self.cum
         ahead = lambda v, k: jnp.concatenate([v[k:], jnp.repeat(v[-1:], k, 0)], 0)  # noqa: E731
         x, y = pts[:, 0], pts[:, 1]

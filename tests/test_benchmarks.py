@@ -129,3 +129,27 @@ def test_interleaved_medians_time_every_function_in_rounds():
     assert calls == (["short"] * 3 + ["long"] * 3) * 3
     with pytest.raises(ValueError, match="rounds"):
         interleaved_medians({"short": sleeper("short", 0.0)}, 0, rounds=0)
+
+
+def test_latency_main_writes_every_sampler_row_timed_in_the_same_rounds(tmp_path):
+    """`python -m benchmarks.latency` end to end at its smallest (N = 1, batch 1, one
+    repeat): the documented row layout, a row per sampler, and the Frenet ratio."""
+    import json
+    import math
+
+    from benchmarks.latency import main
+
+    out = tmp_path / "latency.json"
+    assert main(["--json", str(out), "--ns", "1", "--batches", "1", "--models", "fast",
+                 "--repeats", "1"]) == 0
+    payload = json.loads(out.read_text())
+    rows = {(r["sampler"], r["models"]): r for r in payload["rows"]}
+    assert set(rows) == {("flowplan", "fast"), ("frenet_random", None)}
+    for row in rows.values():
+        assert row["n"] == 1 and row["batch"] == 1
+        for key in ("median_ms", "ms_per_scene", "median_ms_weights_compiled_in"):
+            assert math.isfinite(row[key]) and row[key] > 0, key
+    frenet, flow = rows[("frenet_random", None)], rows[("flowplan", "fast")]
+    assert frenet["over_frenet_random"] == 1.0
+    assert flow["over_frenet_random"] == pytest.approx(flow["median_ms"] / frenet["median_ms"])
+    assert payload["matmul_gflops"] > 0 and payload["weights"] == "random"

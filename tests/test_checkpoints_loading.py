@@ -28,7 +28,7 @@ from flowplan_jax.checkpoints import (
 from flowplan_jax.models.flow import save_flow_model
 from flowplan_jax.models.inputs import ObservationSizes
 from flowplan_jax.models.vae import save_vae
-from flowplan_jax.planner import PlannerConfig, plan
+from flowplan_jax.planner import PlannerConfig, plan_jit
 
 TINY = {"hidden": 16, "num_layers": 1, "num_hidden_layers": 1, "num_components": 2,
         "context_dim": 8, "encoder_hidden": 16, "actor_hidden": 8}
@@ -86,8 +86,8 @@ def test_plan_with_loaded_params_equals_before_saving(saved):
     params, run = saved
     obs = _example_observation()
     config = PlannerConfig(sampler="flowplan", num_samples=16)
-    before = plan(params, obs, jax.random.key(5), config)
-    after = plan(load_planner_params(run), obs, jax.random.key(5), config)
+    before = plan_jit(params, obs, jax.random.key(5), config)
+    after = plan_jit(load_planner_params(run), obs, jax.random.key(5), config)
     _assert_same(after, before)
     assert np.isfinite(float(after.cost))
 

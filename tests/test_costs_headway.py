@@ -97,7 +97,8 @@ def test_headway_options_batched_equals_reference(drive_case):  # noqa: F811
     cfg = dataclasses.replace(costs.DRIVING_COST, headway_closing_decel=3.0,
                               headway_adjacent_weight=0.2)
     batched = raw_many(trajs, obs, cfg)
-    ref = jax.vmap(costs.cost_terms_raw, in_axes=(0, None, None))(trajs, obs, cfg)
+    ref = jax.jit(jax.vmap(costs.cost_terms_raw, in_axes=(0, None, None)), static_argnums=2)(
+        trajs, obs, cfg)
     for k in costs.RAW_TERMS:
         np.testing.assert_allclose(batched[k], ref[k], rtol=1e-4, atol=1e-3, err_msg=k)
     assert float(np.max(ref["headway"])) > float(np.max(

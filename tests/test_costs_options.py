@@ -345,7 +345,8 @@ def test_driving_cost_batched_equals_vmap_reference(drive_case):
     for k in ("headway", "bounds", "speed_over", "speed_under", "obstacle"):
         assert float(jnp.max(ref[k])) > 0.0, k  # the case exercises every term
     total_b, terms_b = cost_many(trajs, obs, DRIVE)
-    total_v, terms_v = jax.vmap(costs.planner_cost, in_axes=(0, None, None))(trajs, obs, DRIVE)
+    total_v, terms_v = jax.jit(jax.vmap(costs.planner_cost, in_axes=(0, None, None)),
+                               static_argnums=2)(trajs, obs, DRIVE)
     np.testing.assert_allclose(total_b, total_v, rtol=1e-4, atol=1e-2)
     assert set(terms_b) == set(costs.TERMS)
 

@@ -663,9 +663,9 @@ def test_latent_gate_loss_gradients_reach_the_gate(norm, data):
     x, c = data
     cfg = V.VAEConfig(latent_dim=5, decoder="split", latent_gate=True, **SMALL)
     m = V.init_vae(cfg, norm, key=jax.random.PRNGKey(11))
-    g = jax.grad(lambda p: V.sigma_vae_loss(p, m.batch_stats, norm, jnp.asarray(x[:8]),
-                                            jnp.asarray(c[:8]), cfg,
-                                            key=jax.random.PRNGKey(0))[0])(m.params)
+    g = jax.jit(jax.grad(lambda p: V.sigma_vae_loss(p, m.batch_stats, norm, jnp.asarray(x[:8]),
+                                                    jnp.asarray(c[:8]), cfg,
+                                                    key=jax.random.PRNGKey(0))[0]))(m.params)
     leaves = jax.tree.leaves(g["decoder"]["gate_out"])
     assert all(np.all(np.isfinite(v)) for v in leaves)
     assert np.any(np.abs(np.asarray(g["decoder"]["gate_out"]["kernel"])) > 0)
@@ -711,12 +711,12 @@ def test_prior_match_weight_adds_the_mmd_to_the_loss(norm, data):
     m = V.init_vae(base, norm, key=jax.random.PRNGKey(12))
     key = jax.random.PRNGKey(3)
     args = (m.params, m.batch_stats, norm, jnp.asarray(x[:16]), jnp.asarray(c[:16]))
-    l0, (_, m0) = V.sigma_vae_loss(*args, base, key=key, train=False)
+    l0, (_, m0) = jax.jit(lambda *a: V.sigma_vae_loss(*a, base, key=key, train=False))(*args)
     cfg = V.VAEConfig(latent_dim=5, prior_match_weight=50.0, **SMALL)
-    l1, (_, m1) = V.sigma_vae_loss(*args, cfg, key=key, train=False)
+    l1, (_, m1) = jax.jit(lambda *a: V.sigma_vae_loss(*a, cfg, key=key, train=False))(*args)
     assert float(m0["prior_mmd"]) == 0.0 and float(m1["prior_mmd"]) > 0
     assert float(l1) == pytest.approx(float(l0) + 50.0 * float(m1["prior_mmd"]), rel=1e-5)
-    g = jax.grad(lambda p: V.sigma_vae_loss(p, *args[1:], cfg, key=key)[0])(m.params)
+    g = jax.jit(jax.grad(lambda p: V.sigma_vae_loss(p, *args[1:], cfg, key=key)[0]))(m.params)
     assert all(np.all(np.isfinite(a)) for a in jax.tree.leaves(g))
     with pytest.raises(ValueError, match="prior_match"):
         V.VAEConfig(prior_match_bandwidth=0.0)
@@ -772,7 +772,8 @@ def test_output_match_weight_adds_the_trajectory_mmd_of_decoded_prior_draws(norm
                     * (k(fp[i], fp[j]) + k(fe[i], fe[j]) - k(fp[i], fe[j]) - k(fe[i], fp[j]))
                     for j in range(16) if j != i] for i in range(16)])
     assert float(m1["output_mmd"]) == pytest.approx(ref, rel=1e-3, abs=1e-6)
-    g = jax.grad(lambda p: V.sigma_vae_loss(p, *args[1:], cfg, key=key, state0=s0)[0])(m.params)
+    g = jax.jit(jax.grad(
+        lambda p: V.sigma_vae_loss(p, *args[1:], cfg, key=key, state0=s0)[0]))(m.params)
     assert all(np.all(np.isfinite(a)) for a in jax.tree.leaves(g))
     with pytest.raises(ValueError, match="output_match_weight"):
         V.VAEConfig(output_match_weight=-1.0)
@@ -818,7 +819,7 @@ def test_route_features_reach_encoder_and_decoder_only_when_on(decoder, data, tm
     loss = lambda p, cc: V.sigma_vae_loss(  # noqa: E731
         p, on.batch_stats, on.norm, x, cc, on.config, key=jax.random.PRNGKey(3))[0]
     assert abs(float(loss(on.params, c)) - float(loss(on.params, c_other))) > 1e-4
-    grads = jax.grad(loss)(on.params, c)
+    grads = jax.jit(jax.grad(loss))(on.params, c)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grads))
     # A history-only context is refused by name; the model round-trips through its files.
     with pytest.raises(ValueError, match=r"context: expected shape \(\.\.\., 20, C\) with C >= 13"):

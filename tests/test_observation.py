@@ -26,7 +26,7 @@ from flowplan_jax.data.scenes import (
     track_at,
 )
 from flowplan_jax.observation import _observation
-from flowplan_jax.planner import PlannerConfig, plan
+from flowplan_jax.planner import PlannerConfig, plan_jit
 
 CFG = SceneConfig()
 CASES = (("USA_US101-24_1_T-1.xml", 40), ("USA_Lanker-2_1_T-1.xml", 50))
@@ -293,8 +293,8 @@ def test_plan_reads_make_scene_output():
     hist, route, actors, sizes, d, n, o = _straight_world()
     obs = make_scene(hist, route, actors, sizes, lanes=[route + 3.5 * n], config=CFG)
     obs.validate()
-    result = plan(None, obs, jax.random.key(0), PlannerConfig(sampler="frenet_random",
-                                                              num_samples=32))
+    result = plan_jit(None, obs, jax.random.key(0), PlannerConfig(sampler="frenet_random",
+                                                                  num_samples=32))
     traj = np.asarray(result.trajectory.xy)
     assert np.all(np.isfinite(traj)) and np.isfinite(float(result.cost))
     assert traj[-1, 0] > 5.0  # drives forward along the route (+x in the ego frame)
