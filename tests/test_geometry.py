@@ -137,17 +137,19 @@ def test_projection_short_valid_prefix_matches_bruteforce(num_valid):
     np.testing.assert_allclose(np.asarray(d)[near], d_ref[near], atol=1e-4)
     np.testing.assert_allclose(np.asarray(s)[near], s_ref[near], atol=1e-3)
 
+
 def test_projection_gradient_matches_finite_differences():
     poly, mask = g.resample_polyline(_arc(25.0, 1.2, 40).astype(np.float64), 64)
     # Inside a segment (foot interior), on the outside of a bend near a vertex, beyond end.
     pts = np.array([[6.0, -1.5], [10.0, 3.0], [poly[10, 0], poly[10, 1] - 0.7]], np.float32)
     pts = np.concatenate([pts, (poly[39] + [3.0, 8.0])[None].astype(np.float32)])
 
+    @jax.jit
     def sd(p):
         s, d = g.project_to_centerline(p, poly, mask)
         return jnp.stack([s, d])
 
-    jac = np.asarray(jax.vmap(jax.jacobian(sd))(jnp.asarray(pts)))  # (M, 2, 2)
+    jac = np.asarray(jax.jit(jax.vmap(jax.jacobian(sd)))(jnp.asarray(pts)))  # (M, 2, 2)
     eps = 1e-2
     for m in range(len(pts)):
         for k in range(2):
@@ -166,7 +168,7 @@ def test_projection_gradients_finite_on_the_line_and_degenerate_centerline():
         s, d = g.project_to_centerline(p, poly, mask)
         return jnp.sum(s + d + d**2)
 
-    val, grad = jax.value_and_grad(f)(pts)
+    val, grad = jax.jit(jax.value_and_grad(f))(pts)
     assert np.isfinite(val) and np.all(np.isfinite(grad))
     s, d = project(pts, poly, mask)
     np.testing.assert_allclose(s, [5, 0, 10, 7, 5], atol=1e-5)
