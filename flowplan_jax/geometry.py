@@ -195,11 +195,9 @@ class _Segments:
         self.last = self.num_valid - 2  # index of the last valid segment
         a = centerline[:-1]
         e = centerline[1:] - a
-        l2 = jnp.sum(e * e, axis=-1)
         length = safe_norm(e)
         self.a = a  # (S, 2) segment starts
         self.e = e  # (S, 2) segment vectors
-        self.l2 = jnp.maximum(l2, _EPS)  # (S,)
         self.length = length  # (S,)
         self.e_hat = e / jnp.maximum(length, 1e-6)[:, None]  # (S, 2) unit directions
         self.cum = arc_length(centerline, mask)  # (P,)
