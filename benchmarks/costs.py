@@ -131,11 +131,11 @@ def dense_obstacle(fn: Callable[..., Any]) -> Callable[..., Any]:
     `costs._PRUNE_OBSTACLE_ROWS` is False whenever jit traces it (it is read at trace
     time)."""
     def traced(*args: Any) -> Any:
-        costs._PRUNE_OBSTACLE_ROWS = False
+        before, costs._PRUNE_OBSTACLE_ROWS = costs._PRUNE_OBSTACLE_ROWS, False
         try:
             return fn(*args)
         finally:
-            costs._PRUNE_OBSTACLE_ROWS = True
+            costs._PRUNE_OBSTACLE_ROWS = before
     return jax.jit(traced)
 
 
