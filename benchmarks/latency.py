@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import statistics
 import sys
 from pathlib import Path
@@ -112,8 +113,16 @@ def _compiled_plans(params: Any, scenes: Any, sampler: str, n: int, batch: int):
     return (compiled, args), (baked, (scene, key))
 
 
+ROUNDS = 5
+
+
 def bench_group(
-    entries: list[tuple[str, str | None, Any]], scenes: Any, n: int, batch: int, repeats: int
+    entries: list[tuple[str, str | None, Any]],
+    scenes: Any,
+    n: int,
+    batch: int,
+    repeats: int,
+    min_seconds: float = 0.0,
 ) -> list[dict]:
     """One row per `(sampler, models, params)` entry at (n, batch): median ms per call and
     FLOPs per call.
@@ -124,11 +133,19 @@ def bench_group(
     shared host whose speed drifts over seconds, rows measured one after the other can
     differ by 2x for reasons unrelated to either sampler. `over_frenet_random` is a row's
     `median_ms` over random Frenet's from those rounds (None without a Frenet entry).
+
+    Each executable gets at least `repeats` timed calls, and at least `min_seconds` of
+    them (estimated from the slowest executable's first calls): 10 calls of a 1 ms plan
+    are 10 ms of a host whose speed drifts over seconds, too short a window for a median.
+    The row's `calls` field says how many.
     """
     plans = [_compiled_plans(params, scenes, sampler, n, batch) for sampler, _, params in entries]
     times: list[tuple[list[float], list[float]]] = [([], []) for _ in entries]
-    rounds = max(1, min(repeats, 5))
+    rounds = max(1, min(repeats, ROUNDS))
     per_round = max(1, repeats // rounds)
+    if min_seconds > 0:
+        slowest = max(min(timings(c, *a, repeats=2, warmup=1)) for (c, a), _ in plans)
+        per_round = max(per_round, math.ceil(min_seconds / rounds / max(slowest, 1e-6)))
     for _ in range(rounds):
         for ((compiled, args), (baked, baked_args)), (argument, compiled_in) in zip(
             plans, times, strict=True
@@ -149,6 +166,7 @@ def bench_group(
             "median_ms": 1e3 * seconds,
             "ms_per_scene": 1e3 * seconds / batch,
             "median_ms_weights_compiled_in": 1e3 * statistics.median(compiled_in),
+            "calls": len(argument),
             "gflop_per_call": flops / 1e9,
             "achieved_gflops": flops / 1e9 / seconds,
         })
@@ -233,6 +251,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="profiles whose model sizes the random weights take "
                              "(ignored with --checkpoint)")
     parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--min-seconds", type=float, default=0.5,
+                        help="timed calls per executable and (N, batch): at least this many "
+                             "seconds' worth, and at least --repeats")
     parser.add_argument("--curve", type=str, default=None,
                         help="NAME=MODELS_DIR,...: quality-latency curve (needs --data)")
     parser.add_argument("--curve-ns", type=str, default="16,64,1024")
@@ -279,7 +300,8 @@ def main(argv: list[str] | None = None) -> int:
         for n in ns:
             # Big batched configurations are slow on a CPU: fewer repeats there.
             reps = max(3, args.repeats // (4 if batch * n >= 32 * 1024 else 1))
-            for i, row in enumerate(bench_group(entries, scenes, n, batch, reps)):
+            for i, row in enumerate(bench_group(entries, scenes, n, batch, reps,
+                                                args.min_seconds)):
                 by_entry[i].append(row)
                 ratio = row["over_frenet_random"]
                 print(

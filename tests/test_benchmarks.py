@@ -133,7 +133,8 @@ def test_interleaved_medians_time_every_function_in_rounds():
 
 def test_latency_main_writes_every_sampler_row_timed_in_the_same_rounds(tmp_path):
     """`python -m benchmarks.latency` end to end at its smallest (N = 1, batch 1, one
-    repeat): the documented row layout, a row per sampler, and the Frenet ratio."""
+    repeat, 50 ms of calls): the documented row layout, a row per sampler, the Frenet
+    ratio, and enough calls for `--min-seconds` however few `--repeats` asked for."""
     import json
     import math
 
@@ -141,10 +142,14 @@ def test_latency_main_writes_every_sampler_row_timed_in_the_same_rounds(tmp_path
 
     out = tmp_path / "latency.json"
     assert main(["--json", str(out), "--ns", "1", "--batches", "1", "--models", "fast",
-                 "--repeats", "1"]) == 0
+                 "--repeats", "1", "--min-seconds", "0.05"]) == 0
     payload = json.loads(out.read_text())
     rows = {(r["sampler"], r["models"]): r for r in payload["rows"]}
     assert set(rows) == {("flowplan", "fast"), ("frenet_random", None)}
+    calls = {r["calls"] for r in rows.values()}
+    assert len(calls) == 1 and calls.pop() > 1  # the same rounds for every row
+    slowest = max(r["median_ms"] for r in rows.values()) / 1e3
+    assert rows[("flowplan", "fast")]["calls"] * slowest > 0.25 * 0.05
     for row in rows.values():
         assert row["n"] == 1 and row["batch"] == 1
         for key in ("median_ms", "ms_per_scene", "median_ms_weights_compiled_in"):
