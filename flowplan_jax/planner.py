@@ -156,7 +156,9 @@ def _latent_candidates(
     params: PlannerParams, obs: Observation, key: jax.Array, config: PlannerConfig
 ) -> tuple[list[_Candidates], int]:
     ops = learned.latent_ops(config.sampler, params, obs, config.bicycle)
-    k_init, k_cem = jax.random.split(key)
+    # The split only when CEM needs a second key: each threefry call is a loop of small
+    # kernels on XLA:CPU (a fixed cost per plan, whatever N).
+    k_init, k_cem = jax.random.split(key) if config.cem.iterations else (key, None)
     z, log_q = ops.sample(k_init, config.num_samples)
     controls = ops.decode(z)
     parts = [_Candidates(_roll(obs, controls, config.bicycle), controls, log_q)]
