@@ -3,7 +3,8 @@
     python -m benchmarks.latency --json outputs/bench/latency.json [--checkpoint RUN]
 
 For N in {1, 16, 64, 256, 1024, 4096} samples, one scene and a batch of 32 scenes, after warm-up:
-median milliseconds per call, the FLOPs per call from XLA's cost analysis, the achieved
+median milliseconds per call (over at least `--min-seconds` of calls per executable), the
+FLOPs per call from XLA's cost analysis, the achieved
 GFLOP/s and this machine's float32 matmul GFLOP/s measured in the same run (the ceiling a
 dense workload could reach here). XLA's cost analysis counts the body of a loop once, not
 once per trip, so for the scanned parts (the flow's layers, the bicycle rollout, the
@@ -95,6 +96,9 @@ def _compiled_plans(params: Any, scenes: Any, sampler: str, n: int, batch: int):
     constants of the executable)."""
     config = PlannerConfig(sampler=sampler, num_samples=n)
     key = jax.random.key(0)
+    # Device arrays, as the docstring promises: random-weight params hold a few NumPy
+    # leaves (the sigma-VAE's normalisation), which would be copied in on every call.
+    params = jax.device_put(params)
     # The scene is put on the device once, as a caller's JAX arrays would be: copying a
     # NumPy scene in on every call measured ~0.1 ms at N = 16 that is not planning. What is
     # passed is the Observation, what a car has (a whole Scene would also hand over its
