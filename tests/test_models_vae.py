@@ -828,3 +828,94 @@ def test_route_features_reach_encoder_and_decoder_only_when_on(decoder, data, tm
     loaded = V.load_vae(tmp_path / "m")
     assert loaded.config == on.config
     np.testing.assert_array_equal(V.decode(loaded, z, c[:8]), a)
+
+
+def _hold_reference(controls, current, speed, hold, max_steer, K):
+    """Loop float64 reference of `hold_current_steering` for one sample."""
+    v_hold, v_free = hold
+    a = min(max((v_free - speed) / (v_free - v_hold), 0.0), 1.0)
+    out = np.array(controls, np.float64)
+    d0 = out[0, 1]
+    for t in range(len(out)):
+        ramp = max(1.0 - t / K, 0.0)
+        out[t, 1] = min(max(out[t, 1] + a * (current - d0) * ramp, -max_steer), max_steer)
+    return out
+
+
+@pytest.mark.parametrize("speed, K", [(0.5, 5), (3.0, 20), (5.5, 5), (5.5, 1), (8.0, 5),
+                                      (20.0, 5)])
+def test_hold_current_steering_matches_loop_reference(speed, K):
+    cfg = V.VAEConfig(steer_hold_speeds=(3.0, 8.0), steer_hold_steps=K, max_steer=0.6)
+    rng = np.random.default_rng(7)
+    x = (rng.normal(size=(4, T, 2)) * [1.0, 0.2]).astype(np.float32)
+    c = np.zeros((4, H, 3), np.float32)
+    c[:, -1, 1] = [0.6, -0.6, 0.05, -0.3]  # the current steering, at the bound in two
+    c[:, -1, 2] = speed
+    c[:, :-1, 1] = 0.3  # earlier history rows are not read
+    got = np.asarray(V.hold_current_steering(jnp.asarray(x), jnp.asarray(c), cfg))
+    for i in range(4):
+        want = _hold_reference(x[i], float(c[i, -1, 1]), speed, (3.0, 8.0), 0.6, K)
+        np.testing.assert_allclose(got[i], want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(got[..., 0], x[..., 0])  # acceleration untouched
+    if speed <= 3.0:  # fully held: the plan starts at the current steering
+        np.testing.assert_allclose(got[:, 0, 1], c[:, -1, 1], atol=1e-6)
+    if speed >= 8.0:
+        np.testing.assert_array_equal(got, x)
+    np.testing.assert_array_equal(got[:, K:, 1], np.clip(x[:, K:, 1], -0.6, 0.6))  # ramp over
+    off = V.VAEConfig()
+    assert off.steer_hold_speeds is None
+    np.testing.assert_array_equal(V.hold_current_steering(jnp.asarray(x), jnp.asarray(c), off), x)
+
+
+def test_held_steering_keeps_the_rollout_curvature_continuous_and_cuts_the_twist():
+    """A slow car whose current steering is 0.5 rad and a plan of straight steering: with the
+    hold its first planned curvature equals the current one, and the twist (sum of squared
+    curvature rates) drops from the jump's (tan(0.5) / L / dt)^2 to a ramp's 1/T of it."""
+    from flowplan_jax.dynamics import BicycleConfig, rollout_bicycle
+
+    bic = BicycleConfig()
+    cfg = V.VAEConfig(steer_hold_speeds=(3.0, 8.0), steer_hold_steps=10)
+    x = np.zeros((1, T, 2), np.float32)
+    c = np.zeros((1, H, 3), np.float32)
+    c[:, -1, 1], c[:, -1, 2] = 0.5, 1.5
+    held = V.hold_current_steering(jnp.asarray(x), jnp.asarray(c), cfg)
+    k0 = math.tan(0.5) / bic.wheelbase
+    s0 = jnp.array([[0.0, 0.0, 0.0, 1.5, 0.0, k0]], jnp.float32)
+    twist = {}
+    for name, u in (("raw", jnp.asarray(x)), ("held", held)):
+        kappa = np.asarray(rollout_bicycle(s0, u, bic).curvature[0], np.float64)
+        twist[name] = float(np.sum((np.diff(kappa) / 0.1) ** 2))
+        if name == "held":
+            assert kappa[1] == pytest.approx(k0, rel=1e-5)
+    assert twist["raw"] == pytest.approx((k0 / 0.1) ** 2 + 0.0, rel=0.2)
+    assert twist["held"] < twist["raw"] / 5  # ~1/10 (tan is not linear)
+
+
+def test_steer_hold_speeds_in_decode_loss_and_files(norm, data, tmp_path):
+    _, c = data
+    slow = np.array(c)
+    slow[:, -1, 2] = 1.0  # below v_hold: every decoded plan starts at the current steering
+    cfg = V.VAEConfig(latent_dim=5, steer_hold_speeds=(3.0, 8.0), **SMALL)
+    model = V.init_vae(cfg, norm, key=jax.random.PRNGKey(0))
+    z = jax.random.normal(jax.random.PRNGKey(1), (6, 5))
+    out = V.decode(model, z, jnp.asarray(slow[:6]))
+    np.testing.assert_allclose(out[:, 0, 1], slow[:6, -1, 1], atol=1e-6)
+    np.testing.assert_allclose(V.decode_for_context(model, z, slow[2]),
+                               V.decode(model, z, jnp.broadcast_to(slow[2], (6, H, 3))),
+                               rtol=1e-5, atol=1e-6)
+    # the reconstruction in the loss is the held one: the loss changes with the current steering
+    x = data[0]
+    other = np.array(slow)
+    other[:, -1, 1] += 0.2
+    loss = lambda cc: float(V.sigma_vae_loss(  # noqa: E731
+        model.params, model.batch_stats, model.norm, x, cc, cfg, key=jax.random.PRNGKey(3))[0])
+    assert abs(loss(slow) - loss(other)) > 1e-4
+    V.save_vae(model, tmp_path / "m")
+    loaded = V.load_vae(tmp_path / "m")
+    assert loaded.config.steer_hold_speeds == (3.0, 8.0)
+    np.testing.assert_array_equal(V.decode(loaded, z, jnp.asarray(slow[:6])), out)
+    for bad in ((8.0, 3.0), (-1.0, 2.0), (3.0,)):
+        with pytest.raises(ValueError, match="steer_hold_speeds"):
+            V.VAEConfig(steer_hold_speeds=bad)
+    with pytest.raises(ValueError, match="steer_hold_steps"):
+        V.VAEConfig(steer_hold_steps=0)

@@ -111,8 +111,8 @@ def test_vae_config_takes_every_shared_field():
               & {f.name for f in dataclasses.fields(TV.VAETrainConfig)})
     assert {"latent_dim", "conv_channels", "decoder", "decoder_layers", "kl_weight",
             "steer_target", "position_weight", "latent_gate",
-            "prior_match_weight", "output_match_weight", "route_features"} <= shared and (
-        len(shared) == 19)
+            "prior_match_weight", "output_match_weight", "route_features",
+            "steer_hold_speeds", "steer_hold_steps"} <= shared and len(shared) == 21
     bic = BicycleConfig(max_steer=0.5, wheelbase=3.0)
     cfg = TV.VAETrainConfig(latent_dim=7, conv_channels=[4, 6, 8], kernel_size=5, hidden=16,
                             smoothing_steps=0.0, init_log_std=-1.0, steer_target="angle",
@@ -120,7 +120,8 @@ def test_vae_config_takes_every_shared_field():
                             steer_output="lateral_accel", kl_weight=2.0, decoder="split",
                             decoder_layers=3, latent_gate=True, prior_match_weight=5.0,
                             prior_match_bandwidth=2.0, output_match_weight=9.0,
-                            route_features=False, bicycle=bic)
+                            route_features=False, steer_hold_speeds=(1.0, 2.0),
+                            steer_hold_steps=7, bicycle=bic)
     v = cfg.vae_config()
     for name in shared - {"conv_channels"}:
         assert getattr(v, name) == getattr(cfg, name), name
@@ -140,10 +141,22 @@ def test_vae_config_takes_every_shared_field():
             TV.main(["--out", "unused", "--decoder", "split", "--decoder-layers", "4",
                      "--kl-weight", "3", "--latent-gate", "1",
                      "--prior-match-weight", "7", "--output-match-weight", "11",
-                     "--route-features", "0"])
+                     "--route-features", "0", "--steer-hold-speeds", "2,6",
+                     "--steer-hold-steps", "3"])
     v = seen["cfg"].vae_config()
     assert (v.decoder, v.decoder_layers, v.kl_weight, v.latent_gate, v.prior_match_weight,
             v.output_match_weight, v.route_features) == ("split", 4, 3.0, True, 7.0, 11.0, False)
+    assert (v.steer_hold_speeds, v.steer_hold_steps) == ((2.0, 6.0), 3)
+    # "none" turns the hold off; a bad pair is a one-line usage error
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(TV, "train_vae", fake_train)
+        mp.setattr(TV, "load_cli_dataset", lambda *a: None)
+        with pytest.raises(SystemExit):
+            TV.main(["--out", "unused", "--steer-hold-speeds", "none"])
+    assert seen["cfg"].vae_config().steer_hold_speeds is None
+    with pytest.raises(SystemExit) as err:
+        TV.main(["--out", "unused", "--steer-hold-speeds", "8,3"])
+    assert err.value.code == 2
     assert TV.VAETrainConfig().vae_config().route_features  # the trained default reads it
 
 

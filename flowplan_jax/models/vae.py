@@ -196,6 +196,23 @@ class VAEConfig:
         on train, 0.5 m on val and 3.8 m on test, where the split's Lankershim turns are).
         The route is the map's, chosen from the lanelet graph and the navigation roads
         (`data.routes`), never from the expert's future.
+      steer_hold_speeds: (v_hold, v_free) m/s, or None (the decoder's steering as it is).
+        Below v_hold the decoded steering starts at the current steering angle (the last
+        history control, whose tan / L is the current state's curvature) and its offset to
+        the decoder's first value decays linearly to 0 over `steer_hold_steps`; between
+        v_hold and v_free the correction fades out linearly (`hold_current_steering`).
+        Why: at low
+        speed the recorded steering (recovered from tracked positions) is noise, often at
+        the +-max_steer bound, and the loss does not learn it (`min_steer_speed`, the v^2
+        weight of "lateral_accel"), so decoded plans jumped away from the current
+        curvature, and the twist cost of that jump (which does not shrink with speed)
+        dominated the planner cost of slow scenes; the Frenet sampler starts from the
+        current curvature by construction. Above v_free a steering offset moves the path
+        by ~v^2 and the decoder's own steering is kept.
+      steer_hold_steps: K >= 1, the steps over which that offset decays. A long ramp cuts
+        the twist most (the jump's squared rate spread over K steps) but carries the
+        recorded steering's noise into the path (slow plans then curve where the experts
+        do not); see `VAETrainConfig.steer_hold_speeds` for the val numbers.
     """
 
     latent_dim: int = 5
@@ -225,8 +242,19 @@ class VAEConfig:
     prior_match_bandwidth: float = 3.0
     output_match_weight: float = 0.0
     route_features: bool = False
+    steer_hold_speeds: tuple[float, float] | None = None
+    steer_hold_steps: int = 5
 
     def __post_init__(self) -> None:
+        if self.steer_hold_speeds is not None:
+            hold = tuple(float(v) for v in self.steer_hold_speeds)
+            if len(hold) != 2 or not 0.0 <= hold[0] < hold[1]:
+                raise ValueError("VAEConfig.steer_hold_speeds: expected (v_hold, v_free) with "
+                                 f"0 <= v_hold < v_free (m/s), got {self.steer_hold_speeds!r}")
+            object.__setattr__(self, "steer_hold_speeds", hold)
+        if self.steer_hold_steps < 1:
+            raise ValueError(f"VAEConfig.steer_hold_steps must be >= 1, got "
+                             f"{self.steer_hold_steps}")
         if self.latent_dim < 1:
             raise ValueError(f"VAEConfig.latent_dim must be >= 1, got {self.latent_dim}")
         if len(self.conv_channels) < 1 or min(self.conv_channels) < 1:
@@ -293,12 +321,16 @@ class VAEConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["conv_channels"] = list(self.conv_channels)
+        if self.steer_hold_speeds is not None:
+            d["steer_hold_speeds"] = list(self.steer_hold_speeds)
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> VAEConfig:
         d = dict(d)
         d["conv_channels"] = tuple(d["conv_channels"])
+        if d.get("steer_hold_speeds") is not None:
+            d["steer_hold_speeds"] = tuple(d["steer_hold_speeds"])
         return cls(**d)
 
 
@@ -560,6 +592,26 @@ def squash(u: jnp.ndarray, norm: Normalizer, config: VAEConfig,
     return jnp.stack([out[..., 0], steer], axis=-1)
 
 
+def hold_current_steering(controls: jnp.ndarray, context: jnp.ndarray,
+                          config: VAEConfig) -> jnp.ndarray:
+    """`config.steer_hold_speeds`' correction of decoded controls `(B, T, 2)` (m/s^2, rad)
+    for their raw (unsmoothed) contexts `(B, H, C)`: steering_t += a(v) (delta_0 - steering_0)
+    max(1 - t / K, 0) with K = `steer_hold_steps`, delta_0 the last history steering (context
+    channel 1), v the current speed (channel 2) and a(v) = clip((v_free - v) / (v_free -
+    v_hold), 0, 1); the result is clipped to +-max_steer. Identity when `steer_hold_speeds`
+    is None."""
+    if config.steer_hold_speeds is None:
+        return controls
+    v_hold, v_free = config.steer_hold_speeds
+    current = context[:, -1, 1:2]
+    amp = jnp.clip((v_free - context[:, -1, 2:3]) / (v_free - v_hold), 0.0, 1.0)
+    t = jnp.arange(controls.shape[-2], dtype=jnp.float32)
+    ramp = jnp.maximum(1.0 - t / config.steer_hold_steps, 0.0)
+    steer = controls[..., 1] + amp * (current - controls[..., :1, 1]) * ramp
+    steer = jnp.clip(steer, -config.max_steer, config.max_steer)
+    return jnp.stack([controls[..., 0], steer], axis=-1)
+
+
 def _normalize_x(x: jnp.ndarray, norm: Normalizer) -> jnp.ndarray:
     return (x - norm.x_mean) / norm.x_std
 
@@ -623,10 +675,12 @@ def decode(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray
     bc = tuple(jnp.shape(context)[:-2])  # rows and channels checked by _context_of
     if bz != bc:
         raise ValueError(f"z batch shape {bz} does not match context batch shape {bc}")
-    _, c = _prepare(None, _flat(context, 2), cfg)
+    raw = _flat(context, 2)
+    _, c = _prepare(None, raw, cfg)
     c_n = _normalize_c(c, model.norm)
     u = CVAE(cfg).apply(model.variables, _flat(z, 1), c_n, False, method=CVAE.decode)
-    return squash(u, model.norm, cfg, c[:, -1, 2]).reshape(*bz, cfg.horizon, 2)
+    x = hold_current_steering(squash(u, model.norm, cfg, c[:, -1, 2]), raw, cfg)
+    return x.reshape(*bz, cfg.horizon, 2)
 
 
 def decode_for_context(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray:
@@ -643,7 +697,7 @@ def decode_for_context(model: VAEModel, z: jnp.ndarray, context: jnp.ndarray) ->
     _, c = _prepare(None, context[None], cfg)
     c_n = _normalize_c(c, model.norm)
     u = CVAE(cfg).apply(model.variables, z, c_n, False, method=CVAE.decode)
-    return squash(u, model.norm, cfg, c[:, -1, 2])
+    return hold_current_steering(squash(u, model.norm, cfg, c[:, -1, 2]), context[None], cfg)
 
 
 def reconstruct(model: VAEModel, controls: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray:
@@ -851,7 +905,7 @@ def sigma_vae_loss(
     else:
         u, mean, log_std, z, u_prior = nn.apply(run, module)(variables)
         new_stats = batch_stats
-    x_hat = squash(u, norm, config, c[:, -1, 2])
+    x_hat = hold_current_steering(squash(u, norm, config, c[:, -1, 2]), context, config)
     x_hat_n = _normalize_x(x_hat, norm)
     mse = jnp.mean((x_n - x_hat_n) ** 2)
     s0 = None if state0 is None else jnp.asarray(state0, jnp.float32)
@@ -870,7 +924,8 @@ def sigma_vae_loss(
         if s0 is None:
             raise ValueError("sigma_vae_loss: output_match_weight > 0 needs state0 (B, 6)")
         bicycle = config.bicycle()
-        x_prior = squash(u_prior, norm, config, c[:, -1, 2])
+        x_prior = hold_current_steering(squash(u_prior, norm, config, c[:, -1, 2]), context,
+                                        config)
         expert = jax.lax.stop_gradient(
             output_features(rollout_bicycle(s0, x, bicycle), s0[:, 3]))
         prior_f = output_features(rollout_bicycle(s0, x_prior, bicycle), s0[:, 3])

@@ -70,10 +70,11 @@ class VAETrainConfig:
       latent_dim, conv_channels, kernel_size, hidden, smoothing_steps, init_log_std,
         steer_target, min_steer_speed, per_channel_sigma, position_weight, steer_output,
         kl_weight, decoder, decoder_layers, latent_gate, prior_match_weight,
-        prior_match_bandwidth, output_match_weight: the model's `models.vae.VAEConfig` fields of
-        these names (`vae_config` passes every field the two share, so a field added here
-        reaches the model without more code); the loss fields default to the trained loss,
-        not to `VAEConfig()`'s original one.
+        prior_match_bandwidth, output_match_weight, steer_hold_speeds, steer_hold_steps: the
+        model's `models.vae.VAEConfig` fields of these names (`vae_config` passes every
+        field the two share, so a field added here reaches the model without more code);
+        the loss fields and steer_hold_speeds default to the trained setting, not to
+        `VAEConfig()`'s original one.
       bicycle: dynamics (decoder bounds and validation rollouts).
       eval_batch_size: validation batch; keep_checkpoints: keep the last k epoch
         checkpoints.
@@ -122,6 +123,17 @@ class VAETrainConfig:
     # 1.29-1.88 / 0.78-0.88 / 1.52-1.68, with 1.17-1.43 / 0.87-0.99 / 1.34-1.48; median 2 s
     # error 0.16 -> 0.18-0.21 m. Same commands as above with `--route-features 1`.
     route_features: bool = True
+    # Hold the current steering at low speed (issue 12), chosen on the val split: the fast
+    # profile's VAE and T = 0.25 FlowPlan of a run without it, their decoder post-processed
+    # with each setting (`outputs/s29/ramp_exp*.py`, 256 val scenes, 3 seeds; coverage on
+    # all 756 val snippets). In the 43 scenes below 8 m/s, FlowPlan best-of-16 cost 38.2
+    # without it; with (3, 8) m/s and K = 20 / 10 / 5 steps 19.0 / 20.4 / 22.5 (random
+    # Frenet best-of-1024: 18.6); but the prior's p90 |y_T| / experts' at 3-8 m/s went 1.21
+    # -> 2.49 / 1.67 / 1.19, so K = 5. (2, 5) m/s was worse (22.4 at K = 20), (5, 10) no
+    # better (18.5); the correction at every speed raised the cost above 8 m/s (-13.5 ->
+    # -8.4 in 50 scenes), (3, 8) leaves those scenes untouched.
+    steer_hold_speeds: tuple[float, float] | None = (3.0, 8.0)
+    steer_hold_steps: int = 5
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
     keep_checkpoints: int = 3
@@ -139,6 +151,8 @@ class VAETrainConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["conv_channels"] = list(self.conv_channels)
+        if self.steer_hold_speeds is not None:
+            d["steer_hold_speeds"] = list(self.steer_hold_speeds)
         return d
 
 
@@ -334,6 +348,20 @@ def _summary(history: dict[str, list[Any]], wall: float, latent_dim: int,
     return out
 
 
+def _hold_speeds(text: str) -> tuple[float, float] | None:
+    """argparse type of --steer-hold-speeds: "3,8" -> (3.0, 8.0); "none" -> None."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected V_HOLD,V_FREE (m/s) or 'none', got {text!r}") from None
+    if not 0.0 <= lo < hi:
+        raise argparse.ArgumentTypeError(f"expected 0 <= V_HOLD < V_FREE, got {text!r}")
+    return (lo, hi)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flowplan_jax.train.vae", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -374,6 +402,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--route-features", type=int, default=int(VAETrainConfig.route_features),
                    help="1: condition on the route ahead as well "
                         "(models.vae.VAEConfig.route_features)")
+    p.add_argument("--steer-hold-speeds", type=_hold_speeds,
+                   default=VAETrainConfig.steer_hold_speeds,
+                   help="V_HOLD,V_FREE (m/s) or 'none' (models.vae.VAEConfig.steer_hold_speeds)")
+    p.add_argument("--steer-hold-steps", type=int, default=VAETrainConfig.steer_hold_steps)
     p.add_argument("--max-files", type=int, default=None, help="use only the first N files")
     p.add_argument("--synthetic", action="store_true", help="built-in synthetic scenes")
     p.add_argument("--no-resume", action="store_true", help="start over in --out")
@@ -399,6 +431,8 @@ def main(argv: list[str] | None = None) -> int:
                              prior_match_bandwidth=args.prior_match_bandwidth,
                              output_match_weight=args.output_match_weight,
                              route_features=bool(args.route_features),
+                             steer_hold_speeds=args.steer_hold_speeds,
+                             steer_hold_steps=args.steer_hold_steps,
                              progress=not args.no_progress)
         run_dir = out if args.sweep is None else out / f"D{d}"
         t0 = time.perf_counter()
