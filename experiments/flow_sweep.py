@@ -1,0 +1,200 @@
+"""Choose a FlowPlan setting on the VALIDATION split (issue 12): several trained flows, each
+against the sample-efficiency references of the report (random Frenet's best-of-1024 and
+the sigma-VAE's best-of-64), by the report's protocol on val scenes instead of test ones.
+
+    python -m experiments.flow_sweep --data DIR --vae RUN/models/vae \\
+        --flows T1=FLOW_RUN_1,T0.5=FLOW_RUN_2 [--scenes 256] [--seeds 3] [--ns 1,4,16,64] \\
+        [--references frenet_random=1024,vae=64] [--profile fast] \\
+        [--json outputs/sweep/flow_sweep.json]
+
+The protocol is `experiments.evaluate`'s: a seeded sample of `--scenes` val scenes spread
+over (location, file) (`evaluation.select_scenes`), no fallbacks, the same keys for every
+sampler, `--seeds` seeds averaged per scene, 95 % paired-bootstrap intervals over scenes
+(`evaluation.summarise_protocol`). Per flow it writes the best-of-N curve, the
+`sample_efficiency` entries (paired difference FlowPlan@n minus each reference, and
+whether its interval lies below 0), the density-cost Spearman / slope over the common
+broad proposal (`coverage.density_cost`, at the flow's own training temperature) and the
+per-speed-bin lateral spread of its samples (`coverage.spread_stats`). The test split is
+never read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from experiments import evaluation as ev
+from experiments.evaluate import EVAL_SEED_OFFSET, load_split
+from experiments.profiles import PROFILES
+from flowplan_jax import coverage
+from flowplan_jax.checkpoints import flow_model_folder, load_flow_checkpoint, load_vae_checkpoint
+from flowplan_jax.cli import main_guard
+from flowplan_jax.paths import atomic_write_json
+from flowplan_jax.samplers.learned import SamplerParams
+
+REFERENCES = ev.SAMPLE_EFFICIENCY_REFERENCES  # ("frenet_random", 1024), ("vae", 64)
+REFERENCE_SAMPLERS = ("frenet_random", "frenet_grid", "vae")
+
+
+def parse_references(spec: str) -> tuple[tuple[str, int], ...]:
+    """"SAMPLER=N,..." -> ((sampler, n), ...), samplers of `REFERENCE_SAMPLERS`."""
+    out = []
+    for item in spec.split(","):
+        name, _, n = item.partition("=")
+        if name not in REFERENCE_SAMPLERS or not n.isdigit() or int(n) < 1:
+            raise ValueError(f"--references: expected SAMPLER=N with SAMPLER one of "
+                             f"{REFERENCE_SAMPLERS} and N >= 1, got {item!r}")
+        out.append((name, int(n)))
+    return tuple(out)
+
+
+def parse_flows(spec: str) -> list[tuple[str, Path]]:
+    """"NAME=FLOW_RUN,..." -> [(name, run folder)]; every folder must hold a flow model."""
+    out = []
+    for item in spec.split(","):
+        name, _, folder = item.partition("=")
+        if not name or not folder:
+            raise ValueError(f"--flows: expected NAME=FLOW_RUN, got {item!r}")
+        if not (flow_model_folder(folder) / "flow_config.json").is_file():
+            raise ValueError(f"--flows: {folder} (of {name!r}) holds no flow model "
+                             "(flow_config.json)")
+        out.append((name, Path(folder)))
+    if len({n for n, _ in out}) != len(out):
+        raise ValueError(f"--flows: names must be unique, got {[n for n, _ in out]}")
+    return out
+
+
+def parse_ns(spec: str) -> tuple[int, ...]:
+    """"1,4,16" -> (1, 4, 16): ascending positive sample counts."""
+    try:
+        ns = tuple(int(v) for v in spec.split(","))
+    except ValueError:
+        raise ValueError(f"--ns: expected comma-separated integers, got {spec!r}") from None
+    if not ns or min(ns) < 1 or list(ns) != sorted(set(ns)):
+        raise ValueError(f"--ns: expected ascending distinct counts >= 1, got {spec!r}")
+    return ns
+
+
+def _train_temperature(folder: Path) -> tuple[float, str]:
+    cfg_file = folder / "train_config.json"
+    if cfg_file.is_file():
+        cfg = json.loads(cfg_file.read_text())
+        return float(cfg.get("temperature", 1.0)), str(cfg.get("temperature_mode", "fixed"))
+    return 1.0, "prior_iqr"
+
+
+def sweep(
+    vae_run: Path, flows: list[tuple[str, Path]], data: Path | None, *, num_scenes: int,
+    num_seeds: int, ns: tuple[int, ...], density_scenes: int, spread_samples: int,
+    references: tuple[tuple[str, int], ...] = REFERENCES, profile: str = "fast",
+    seed: int = 0, resamples: int = 2000,
+) -> dict[str, Any]:
+    """The sweep's JSON: {"protocol", "references": {sampler: best-of-N}, "flows": {name:
+    {"best_of_n", "sample_efficiency", "density_cost", "spread", "temperature",
+    "per_scene_cost", ...}}, "per_scene_reference_cost", "scenes"} (the per-scene costs
+    are seeds x scenes x ns, in the order of "scenes")."""
+    dataset, scenes = load_split(data, PROFILES[profile], "val")
+    scenes, meta, chosen = ev.select_scenes(scenes, ev.split_meta(dataset, "val"), num_scenes, seed)
+    keys = ev.seed_keys(jax.random.key(seed + EVAL_SEED_OFFSET), num_seeds)
+    vae = load_vae_checkpoint(vae_run)
+    base = SamplerParams(vae=vae)
+    refs = {s: ev.best_of_n_per_scene(base, scenes, s, (n,), keys=keys) for s, n in references}
+    out: dict[str, Any] = {
+        "protocol": {"split": "val", "num_scenes": ev.num_scenes(scenes), "num_seeds": num_seeds,
+                     "ns": list(ns), "fallbacks": False, "seed": seed, "profile": profile,
+                     "references": [list(r) for r in references]},
+        "references": ev.summarise_protocol({"best_of_n": refs}, num_resamples=resamples,
+                                            seed=seed)["best_of_n"],
+        "per_scene_reference_cost": {s: refs[s]["cost"] for s in refs},
+        "scenes": ev.scene_labels(meta, chosen),
+        "flows": {},
+    }
+    speed = np.asarray(scenes.history.speed)[:, -1]
+    for name, folder in flows:
+        params = SamplerParams(vae=vae, flowplan=load_flow_checkpoint(folder))
+        per = {"best_of_n": {"flowplan": ev.best_of_n_per_scene(params, scenes, "flowplan", ns,
+                                                                keys=keys), **refs}}
+        summary = ev.summarise_protocol(per, num_resamples=resamples, seed=seed)
+        temperature, mode = _train_temperature(folder)
+        sub = jax.tree.map(lambda a: np.asarray(a)[:density_scenes], scenes)
+        dens = coverage.density_cost(params, sub, key=jax.random.key(seed + 1),
+                                     densities=("flowplan",), temperature=temperature,
+                                     temperature_mode=mode)["flowplan"]
+        roll = coverage.sampler_rollouts("flowplan", params, scenes, spread_samples,
+                                         key=jax.random.key(seed + 2))
+        stopping = folder / "stopping.json"
+        out["flows"][name] = {
+            "folder": str(folder), "temperature": temperature, "temperature_mode": mode,
+            "stopping": json.loads(stopping.read_text()) if stopping.is_file() else None,
+            "best_of_n": summary["best_of_n"]["flowplan"],
+            "sample_efficiency": ev._sample_efficiency(per["best_of_n"], summary["best_of_n"],
+                                                       resamples, seed, references),
+            "density_cost": {k: dens[k] for k in ("spearman", "slope")},
+            "spread": coverage.spread_stats(roll["xy_T"], speed) | {
+                "speed_bins": [list(b) for b in coverage.SPEED_BINS]},
+            "per_scene_cost": per["best_of_n"]["flowplan"]["cost"],  # seeds x scenes x ns
+        }
+        _print_flow(name, out["flows"][name])
+    return out
+
+
+def _print_flow(name: str, row: dict[str, Any]) -> None:
+    bon = row["best_of_n"]
+    parts = [f"{name}: T={row['temperature']:g}"]
+    for n, c in zip(bon["requested_n"], bon["cost"], strict=True):
+        parts.append(f"N={n} {c:.2f}")
+    for ref, se in row["sample_efficiency"].items():
+        for n, d, ci in zip(se["flowplan_n"], se["paired_diff"], se["paired_ci95"], strict=True):
+            if n == 16:
+                parts.append(f"@16 - {ref} {d:.2f} [{ci[0]:.2f}, {ci[1]:.2f}]")
+    parts.append(f"spearman {row['density_cost']['spearman']:.3f}")
+    print("  ".join(parts), flush=True)
+
+
+@main_guard
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.flow_sweep",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", type=Path, default=None,
+                   help="NGSIM CommonRoad folder (default: the synthetic scenes)")
+    p.add_argument("--vae", type=Path, required=True, help="sigma-VAE run or model folder")
+    p.add_argument("--flows", required=True, help="NAME=FLOW_RUN,... (flowplan variant)")
+    p.add_argument("--scenes", type=int, default=256)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--ns", default="1,4,16,64")
+    p.add_argument("--references", default=",".join(f"{s}={n}" for s, n in REFERENCES),
+                   help="SAMPLER=N,...: the best-of-N each flow is compared with")
+    p.add_argument("--profile", default="fast", choices=tuple(PROFILES),
+                   help="whose data settings build the val split (synthetic sizes, files)")
+    p.add_argument("--density-scenes", type=int, default=64)
+    p.add_argument("--spread-samples", type=int, default=64)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=Path, default=Path("outputs/sweep/flow_sweep.json"))
+    args = p.parse_args(argv)
+    try:
+        flows = parse_flows(args.flows)
+        ns = parse_ns(args.ns)
+        references = parse_references(args.references)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if 16 not in ns:
+        print("error: --ns must include 16 (the issue's best-of-16)", file=sys.stderr)
+        return 2
+    result = sweep(args.vae, flows, args.data, num_scenes=args.scenes, num_seeds=args.seeds,
+                   ns=ns, density_scenes=args.density_scenes,
+                   spread_samples=args.spread_samples, references=references,
+                   profile=args.profile, seed=args.seed)
+    atomic_write_json(args.json, result)
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,94 @@
+"""experiments.flow_sweep: FlowPlan settings compared on the validation split."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import flow_sweep as FS
+from experiments.evaluate import load_split
+from experiments.evaluation import select_scenes, split_meta
+from experiments.profiles import PROFILES
+from flowplan_jax.checkpoints import init_planner_params
+from flowplan_jax.models import flow as F
+from flowplan_jax.models import vae as V
+
+FLOW = {"hidden": 8, "num_layers": 1, "num_hidden_layers": 1, "num_components": 2,
+        "context_dim": 8, "encoder_hidden": 16, "actor_hidden": 8}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """A tiny random sigma-VAE and two random flows (two keys), saved as run folders; the
+    second flow's train_config.json says temperature 0.25."""
+    root = tmp_path_factory.mktemp("sweep")
+    out = {}
+    for i, name in enumerate(("a", "b")):
+        params = init_planner_params(
+            key=jax.random.key(i), latent_dim=3, flow_config=FLOW,
+            vae_config=V.VAEConfig(latent_dim=3, conv_channels=(4, 4, 4), hidden=16))
+        if i == 0:
+            V.save_vae(params.vae, root / "vae")
+        F.save_flow_model(params.flowplan, root / name / "model")
+        if name == "b":
+            (root / name / "train_config.json").write_text(
+                json.dumps({"temperature": 0.25, "temperature_mode": "prior_iqr"}))
+        out[name] = root / name
+    out["vae"] = root / "vae"
+    return out
+
+
+def test_sweep_compares_each_flow_with_the_references_on_val(runs, tmp_path, capsys):
+    out = tmp_path / "sweep.json"
+    code = FS.main(["--vae", str(runs["vae"]), "--flows", f"a={runs['a']},b={runs['b']}",
+                    "--profile", "quick", "--scenes", "6", "--seeds", "1", "--ns", "1,4,16",
+                    "--references", "frenet_random=32,vae=8", "--density-scenes", "3",
+                    "--spread-samples", "4", "--json", str(out)])
+    assert code == 0
+    rep = json.loads(out.read_text())
+    assert rep["protocol"]["split"] == "val" and rep["protocol"]["num_scenes"] == 6
+    assert set(rep["references"]) == {"frenet_random", "vae"}
+    assert rep["references"]["frenet_random"]["requested_n"] == [32]
+    assert set(rep["flows"]) == {"a", "b"}
+    assert rep["flows"]["a"]["temperature"] == 1.0  # no train_config.json: the default
+    assert rep["flows"]["b"]["temperature"] == 0.25
+    a = rep["flows"]["a"]
+    # best-of-n never rises with n (the first n of one sample set)
+    assert np.all(np.diff(a["best_of_n"]["cost"]) <= 1e-6)
+    for ref in ("frenet_random@32", "vae@8"):
+        se = a["sample_efficiency"][ref]
+        sampler = ref.split("@")[0]
+        # paired mean difference = difference of the two means over the same scenes
+        want = np.asarray(a["best_of_n"]["cost"]) - rep["references"][sampler]["cost"][0]
+        np.testing.assert_allclose(se["paired_diff"], want, rtol=1e-6, atol=1e-6)
+        for (lo, hi), below in zip(se["paired_ci95"], se["paired_below"], strict=True):
+            assert lo <= hi and below == (hi < 0)
+    assert -1.0 <= a["density_cost"]["spearman"] <= 1.0
+    spreads = [s for s in a["spread"]["lateral_spread"] if s is not None]
+    assert spreads and all(s >= 0 for s in spreads)
+    assert "@16 - frenet_random@32" in capsys.readouterr().out
+    # the scenes are the protocol's sample of the VAL split: their current speeds fill the
+    # speed bins that have a spread, and only those
+    dataset, val = load_split(None, PROFILES["quick"], "val")
+    _, _, idx = select_scenes(val, split_meta(dataset, "val"), 6, PROFILES["quick"].seed)
+    bins = FS.coverage.speed_bin_index(np.asarray(val.history.speed)[idx, -1])
+    for b, got in enumerate(a["spread"]["lateral_spread"]):
+        assert (got is None) == (not np.any(bins == b))
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--flows", "a"], "NAME=FLOW_RUN"),
+    (["--flows", "a=/nonexistent/run"], "/nonexistent/run"),
+    (["--flows", "a={a},a={a}"], "unique"),
+    (["--flows", "a={a}", "--ns", "16,4"], "--ns"),
+    (["--flows", "a={a}", "--ns", "1,4"], "16"),
+    (["--flows", "a={a}", "--references", "frenet=1024"], "--references"),
+])
+def test_bad_arguments_are_one_line_errors(runs, argv, needle, capsys):
+    argv = [a.format(a=runs["a"]) for a in argv]
+    assert FS.main(["--vae", str(runs["vae"]), *argv]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
