@@ -143,11 +143,24 @@ PAPER = Profile(
 # -7.42 / -7.37 at N = 1024 (intervals ~11 wide), and plan() at N = 1024 took 19.5 / 11.5
 # ms (machine under load; the DSF layers are most of the sampling pass). The latent sweep
 # is the paper profile's business; here it only re-reports D = 5.
+# FlowPlan's temperature (prior-IQR units), learning rate and epochs (issue 12) were chosen
+# on the val split with `python -m experiments.flow_sweep` (256 val scenes, 3 seeds, no
+# fallbacks; best-of-16 minus random Frenet's best-of-1024, paired 95 % interval):
+# - with the sigma-VAE before its low-speed steering hold, 10 epochs at lr 3e-4 with the
+#   2-epoch plateau stop: T = 1 +2.80 [-0.28, 6.53], T = 0.5 +2.71, T = 0.25 +1.91
+#   [-0.60, 4.83], T = 0.1 +2.22 (the stop came after 3-7 epochs);
+# - with the hold (`VAETrainConfig.steer_hold_speeds`), 10 epochs at lr 1e-3 without the
+#   stop (the val objective still fell at epoch 10): T = 0.5 -0.56 [-1.77, 0.65], T = 0.25
+#   -0.98 [-2.14, 0.17], T = 0.1 -0.65 [-1.83, 0.55]; against sigma-VAE best-of-64 -0.43,
+#   -0.85 [-1.26, -0.50], -0.52;
+# - 20 epochs at T = 0.25: val objective -9.53 -> -10.08, val mean sample cost -11.99 ->
+#   -12.62 (the trainer's own val metrics).
 FAST = dataclasses.replace(
     PAPER,
     name="fast",
     vae=VAETrainConfig(epochs=30, decoder="split"),
-    flowplan=_flow("flowplan", epochs=10, hidden=64, num_components=4),
+    flowplan=_flow("flowplan", epochs=20, hidden=64, num_components=4, temperature=0.25,
+                   learning_rate=1e-3, plateau_patience=0),
     naf=_flow("naf", epochs=10, hidden=64),
     il=_flow("il", epochs=4, hidden=64),
     latent_sweep=(5,),

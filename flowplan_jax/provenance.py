@@ -58,6 +58,9 @@ ADDED_OPTIONS: dict[str, Any] = {
     # costs.CostConfig, nested in the flow configs (issue 13's road term)
     "w_road": 0.0,
     "road_half_width": 1.0,
+    # models.vae.VAEConfig / train.vae.VAETrainConfig: the low-speed steering hold (issue 12)
+    "steer_hold_speeds": None,
+    "steer_hold_steps": 5,
 }
 
 
