@@ -154,7 +154,9 @@ PAPER = Profile(
 #   -0.98 [-2.14, 0.17], T = 0.1 -0.65 [-1.83, 0.55]; against sigma-VAE best-of-64 -0.43,
 #   -0.85 [-1.26, -0.50], -0.52;
 # - 20 epochs at T = 0.25: val objective -9.53 -> -10.08, val mean sample cost -11.99 ->
-#   -12.62 (the trainer's own val metrics).
+#   -12.62 (the trainer's own val metrics), and in the sweep -1.36 [-2.46, -0.22] against
+#   random Frenet's best-of-1024 and -1.23 [-1.65, -0.86] against the sigma-VAE's
+#   best-of-64 (density-cost Spearman 0.81).
 FAST = dataclasses.replace(
     PAPER,
     name="fast",
