@@ -201,14 +201,13 @@ class VAEConfig:
         history control, whose tan / L is the current state's curvature) and its offset to
         the decoder's first value decays linearly to 0 over `steer_hold_steps`; between
         v_hold and v_free the correction fades out linearly (`hold_current_steering`).
-        Why: at low
-        speed the recorded steering (recovered from tracked positions) is noise, often at
-        the +-max_steer bound, and the loss does not learn it (`min_steer_speed`, the v^2
-        weight of "lateral_accel"), so decoded plans jumped away from the current
-        curvature, and the twist cost of that jump (which does not shrink with speed)
-        dominated the planner cost of slow scenes; the Frenet sampler starts from the
-        current curvature by construction. Above v_free a steering offset moves the path
-        by ~v^2 and the decoder's own steering is kept.
+        Why: at low speed the recorded steering (recovered from tracked positions) is
+        noise, often at the +-max_steer bound, and the loss does not learn it
+        (`min_steer_speed`, the v^2 weight of "lateral_accel"), so decoded plans jumped
+        away from the current curvature, and the twist cost of that jump (which does not
+        shrink with speed) dominated the planner cost of slow scenes; the Frenet sampler
+        starts from the current curvature by construction. Above v_free a steering offset
+        moves the path by ~v^2 and the decoder's own steering is kept.
       steer_hold_steps: K >= 1, the steps over which that offset decays. A long ramp cuts
         the twist most (the jump's squared rate spread over K steps) but carries the
         recorded steering's noise into the path (slow plans then curve where the experts
