@@ -14,8 +14,8 @@ sampler, `--seeds` seeds averaged per scene, 95 % paired-bootstrap intervals ove
 `sample_efficiency` entries (paired difference FlowPlan@n minus each reference, and
 whether its interval lies below 0), the density-cost Spearman / slope over the common
 broad proposal (`coverage.density_cost`, at the flow's own training temperature) and the
-per-speed-bin lateral spread of its samples (`coverage.spread_stats`). The test split is
-never read.
+per-speed-bin lateral spread of its samples (`coverage.spread_stats`). Nothing is
+evaluated on the test split.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from flowplan_jax.checkpoints import flow_model_folder, load_flow_checkpoint, lo
 from flowplan_jax.cli import main_guard
 from flowplan_jax.paths import atomic_write_json
 from flowplan_jax.samplers.learned import SamplerParams
+from flowplan_jax.train.flow import FlowTrainConfig
 
 REFERENCES = ev.SAMPLE_EFFICIENCY_REFERENCES  # ("frenet_random", 1024), ("vae", 64)
 REFERENCE_SAMPLERS = ("frenet_random", "frenet_grid", "vae")
@@ -82,11 +83,15 @@ def parse_ns(spec: str) -> tuple[int, ...]:
 
 
 def _train_temperature(folder: Path) -> tuple[float, str]:
+    """(temperature, temperature_mode) a flow run was trained at, from its
+    train_config.json; without the file `FlowTrainConfig`'s defaults, and "fixed" for a
+    config written before temperature modes existed."""
     cfg_file = folder / "train_config.json"
     if cfg_file.is_file():
         cfg = json.loads(cfg_file.read_text())
-        return float(cfg.get("temperature", 1.0)), str(cfg.get("temperature_mode", "fixed"))
-    return 1.0, "prior_iqr"
+        return (float(cfg.get("temperature", FlowTrainConfig.temperature)),
+                str(cfg.get("temperature_mode", "fixed")))
+    return FlowTrainConfig.temperature, FlowTrainConfig.temperature_mode
 
 
 def sweep(
