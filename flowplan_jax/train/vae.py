@@ -125,8 +125,11 @@ class VAETrainConfig:
     route_features: bool = True
     # Hold the current steering at low speed (issue 12), chosen on the val split: the fast
     # profile's VAE and T = 0.25 FlowPlan of a run without it, their decoder post-processed
-    # with each setting (`outputs/s29/ramp_exp*.py`, 256 val scenes, 3 seeds; coverage on
-    # all 756 val snippets). In the 43 scenes below 8 m/s, FlowPlan best-of-16 cost 38.2
+    # with each setting by a throwaway script (not in the repo; 256 val scenes, 3 seeds;
+    # coverage on all 756 val snippets). With the repo's commands: write the setting into a
+    # copy of the VAE folder's vae_config.json, run `experiments.vae_coverage` and
+    # `experiments.flow_sweep` on it, and group the sweep's per-scene costs by the scenes'
+    # current speed. In the 43 scenes below 8 m/s, FlowPlan best-of-16 cost 38.2
     # without it; with (3, 8) m/s and K = 20 / 10 / 5 steps 19.0 / 20.4 / 22.5 (random
     # Frenet best-of-1024: 18.6); but the prior's p90 |y_T| / experts' at 3-8 m/s went 1.21
     # -> 2.49 / 1.67 / 1.19, so K = 5. (2, 5) m/s was worse (22.4 at K = 20), (5, 10) no
