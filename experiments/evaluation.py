@@ -583,7 +583,7 @@ def _groups(meta: list[dict] | None, n: int) -> dict[str, dict[str, np.ndarray]]
 
 def summarise_protocol(
     per: dict[str, Any], meta: list[dict] | None = None, *, num_resamples: int = 2000,
-    seed: int = 0,
+    seed: int = 0, references: tuple[tuple[str, int], ...] = SAMPLE_EFFICIENCY_REFERENCES,
 ) -> dict[str, Any]:
     """results.json's protocol sections from the per-scene values (`table_per_scene`,
     `best_of_n_per_scene` outputs under "table", "table_with_fallbacks", "best_of_n").
@@ -591,7 +591,8 @@ def summarise_protocol(
     Returns "table", "table_with_fallbacks" (rows: means, "ci95" per metric), "best_of_n"
     ({sampler: {"n", "requested_n", "cost", "ci95"}}), "paired_differences" (FlowPlan
     minus each other sampler), "sample_efficiency" (with FlowPlan in best_of_n: its best-of-n
-    against random Frenet's best-of-1024 and sigma-VAE's best-of-64, `_sample_efficiency`)
+    against `references`, by default random Frenet's best-of-1024 and sigma-VAE's best-of-64,
+    `_sample_efficiency`)
     and, with `meta` (the LABELS of the evaluated scenes, in
     order: used for reporting only), "by_location" and "by_lane_change": {group:
     {"num_scenes", "table", "best_of_n"}} over that group's scenes.
@@ -605,7 +606,7 @@ def summarise_protocol(
     out["paired_differences"] = _differences(per, num_resamples, seed)
     if "flowplan" in out.get("best_of_n", {}):
         out["sample_efficiency"] = _sample_efficiency(per["best_of_n"], out["best_of_n"],
-                                                      num_resamples, seed)
+                                                      num_resamples, seed, references)
     first = next(iter(per.get("table", {}).values()), None)
     n = len(first["values"]["cost"][0]) if first else 0
     for name, groups in _groups(meta, n).items():

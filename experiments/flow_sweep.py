@@ -125,7 +125,8 @@ def sweep(
         params = SamplerParams(vae=vae, flowplan=load_flow_checkpoint(folder))
         per = {"best_of_n": {"flowplan": ev.best_of_n_per_scene(params, scenes, "flowplan", ns,
                                                                 keys=keys), **refs}}
-        summary = ev.summarise_protocol(per, num_resamples=resamples, seed=seed)
+        summary = ev.summarise_protocol(per, num_resamples=resamples, seed=seed,
+                                        references=references)
         temperature, mode = _train_temperature(folder)
         sub = jax.tree.map(lambda a: np.asarray(a)[:density_scenes], scenes)
         dens = coverage.density_cost(params, sub, key=jax.random.key(seed + 1),
@@ -138,8 +139,7 @@ def sweep(
             "folder": str(folder), "temperature": temperature, "temperature_mode": mode,
             "stopping": json.loads(stopping.read_text()) if stopping.is_file() else None,
             "best_of_n": summary["best_of_n"]["flowplan"],
-            "sample_efficiency": ev._sample_efficiency(per["best_of_n"], summary["best_of_n"],
-                                                       resamples, seed, references),
+            "sample_efficiency": summary["sample_efficiency"],
             "density_cost": {k: dens[k] for k in ("spearman", "slope")},
             "spread": coverage.spread_stats(roll["xy_T"], speed) | {
                 "speed_bins": [list(b) for b in coverage.SPEED_BINS]},

@@ -887,7 +887,7 @@ def test_held_steering_keeps_the_rollout_curvature_continuous_and_cuts_the_twist
         twist[name] = float(np.sum((np.diff(kappa) / 0.1) ** 2))
         if name == "held":
             assert kappa[1] == pytest.approx(k0, rel=1e-5)
-    assert twist["raw"] == pytest.approx((k0 / 0.1) ** 2 + 0.0, rel=0.2)
+    assert twist["raw"] == pytest.approx((k0 / 0.1) ** 2, rel=1e-4)  # one jump, then straight
     assert twist["held"] < twist["raw"] / 5  # ~1/10 (tan is not linear)
 
 
