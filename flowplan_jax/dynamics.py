@@ -40,6 +40,7 @@ from flowplan_jax.types import DT, Trajectory
 __all__ = [
     "BicycleConfig",
     "InverseConfig",
+    "TRACKED_INVERSE",
     "clip_controls",
     "initial_state_from",
     "invert_bicycle",
@@ -119,6 +120,19 @@ class InverseConfig:
     standstill_weight: float = 1.0
     standstill_speed: float = 1.0
     min_distance: float = 0.05
+
+
+# The inverse for video-tracked states (NGSIM; what `data.scenes`, `observation` and
+# `sim.replay` recover the history and expert controls with). Below a few m/s a 0.1 s step
+# moves the car 0.1-0.3 m, comparable to the tracking noise, and matching the logged
+# heading jitter drives the steering to its bound: with the standstill prior fading out at
+# 1 m/s, 14 % of the 1-3 m/s training snippets started at |delta| = max_steer (p90 |kappa_0|
+# 0.244 1/m in 1-3 m/s, 0.12 in 3-5 m/s), and every planner paid that noise as twist. Fading
+# the prior out at 5 m/s instead gives p90 |kappa_0| 0.012 / 0.038 there, leaves the bins
+# above 5 m/s unchanged, and keeps the re-rolled history within the tracking noise (2 s
+# position error p90 0.13 -> 0.16 m at 1-3 m/s); measured on 3000 train snippets, see
+# `tests/test_dynamics.py::test_tracked_inverse_*` for what it must and must not do.
+TRACKED_INVERSE = InverseConfig(standstill_speed=5.0)
 
 
 def _check_controls(controls: jnp.ndarray, name: str = "controls") -> None:

@@ -361,7 +361,8 @@ def _observation(hist, route, lanes, act, sizes, amask, esize, limit, *, config:
     speed = hist[:, 3]
     zeros = jnp.zeros_like(speed)
     controls = invert_bicycle(
-        Trajectory(xy[:, 0], xy[:, 1], heading, speed, zeros, zeros), config.bicycle
+        Trajectory(xy[:, 0], xy[:, 1], heading, speed, zeros, zeros), config.bicycle,
+        config.inverse,
     )
     accel = jnp.concatenate([controls[:1, 0], controls[:, 0]])
     curv = jnp.tan(jnp.concatenate([controls[:1, 1], controls[:, 1]])) / config.bicycle.wheelbase

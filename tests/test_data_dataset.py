@@ -15,6 +15,7 @@ from flowplan_jax.data.dataset import (
     SPLITS,
     DatasetConfig,
     assign_splits,
+    build_hash,
     data_hash,
     dataset_stats,
     load_dataset,
@@ -167,6 +168,29 @@ def test_data_hash_tracks_bytes(cache_env, data_dir, tmp_path):
     text = copy.read_text().replace("<x>", "<x>1", 1)
     copy.write_text(text)
     assert data_hash([copy]) != first
+
+
+def test_build_hash_tracks_scene_building(sliced):
+    """A model's provenance records `Dataset.data_hash`, the build hash: scenes built with
+    another control inverse (or any other scene setting) are another dataset."""
+    import dataclasses
+
+    from flowplan_jax.data.scene_config import SceneConfig
+    from flowplan_jax.dynamics import InverseConfig
+
+    files = "0123456789abcdef"
+    split_of = dict(sliced.split_of)
+    base = build_hash(files, SLICE, split_of)
+    assert base == build_hash(files, DatasetConfig(max_files=5), dict(split_of))
+    old_inverse = dataclasses.replace(SLICE, scene=SceneConfig(inverse=InverseConfig()))
+    assert build_hash(files, old_inverse, split_of) != base
+    assert build_hash("fedcba9876543210", SLICE, split_of) != base
+    moved = {**split_of, next(iter(split_of)): "test" if next(iter(split_of.values())) != "test"
+             else "train"}
+    assert build_hash(files, SLICE, moved) != base
+    # The loaded slice's hash is this build hash of its files, not the files' hash alone.
+    paths = [sliced.source / n for n in sorted(sliced.split_of)]
+    assert sliced.data_hash != data_hash(paths)
 
 
 def test_bad_folders_and_synthetic_default(tmp_path):

@@ -258,3 +258,43 @@ def test_real_scenes_valid_and_in_ego_frame(real_batch):
     count = batch.actor_mask.sum(1)
     prefix = np.arange(CFG.max_actors)[None] < count[:, None]
     np.testing.assert_array_equal(batch.actor_mask, prefix)
+
+
+def test_history_and_expert_controls_use_the_scene_configs_inverse(data_dir):
+    """`finish_scenes` recovers the controls with `SceneConfig.inverse` (default
+    `dynamics.TRACKED_INVERSE`): its history / expert controls equal a direct
+    `invert_bicycle` of the logged states with that config, and the slow cars of a
+    Lankershim file (queues at signals) start with less steering than with the 1 m/s
+    standstill prior of `InverseConfig()`."""
+    import jax.numpy as jnp
+
+    from flowplan_jax.dynamics import TRACKED_INVERSE, InverseConfig, invert_bicycle
+    from flowplan_jax.types import Trajectory
+
+    assert CFG.inverse == TRACKED_INVERSE
+    prep = prepare_recording(read_recording(data_dir / "USA_Lanker-2_10_T-1.xml"), CFG)
+    raws = []
+    for vid, tr in prep.recording.vehicles.items():
+        for k0 in window_starts(tr.num_steps, CFG, 10):
+            raw, _ = raw_scene(prep, vid, int(tr.time[k0]))
+            if 1.0 <= raw["history_states"][-1, 3] <= 4.0:
+                raws.append(raw)
+        if len(raws) >= 24:
+            break
+    assert len(raws) >= 8
+    old_cfg = dataclasses.replace(CFG, inverse=InverseConfig())
+    new, old = finish_scenes(raws, CFG), finish_scenes(raws, old_cfg)
+    for field, states in (("history_controls", "history_states"),
+                          ("expert_controls", "expert_states")):
+        logged = np.stack([r[states] for r in raws]).astype(np.float32)
+        zeros = np.zeros(logged.shape[:2], np.float32)
+        traj = Trajectory(*(jnp.asarray(logged[..., i]) for i in range(4)), zeros, zeros)
+        direct = np.asarray(invert_bicycle(traj, CFG.bicycle, TRACKED_INVERSE))
+        # (jitted in padded chunks vs one batch: float32 LM paths differ by a few 1e-3)
+        np.testing.assert_allclose(getattr(new, field), direct, atol=1e-2, err_msg=field)
+    steer_new = np.abs(np.asarray(new.history_controls)[:, -1, 1])
+    steer_old = np.abs(np.asarray(old.history_controls)[:, -1, 1])
+    assert np.mean(steer_new) < 0.5 * np.mean(steer_old)
+    np.testing.assert_allclose(new.history.curvature[:, -1],
+                               np.tan(new.history_controls[:, -1, 1]) / CFG.bicycle.wheelbase,
+                               rtol=1e-5, atol=1e-7)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from flowplan_jax.dynamics import (
+    TRACKED_INVERSE,
     BicycleConfig,
     InverseConfig,
     clip_controls,
@@ -305,7 +306,62 @@ def test_inverse_noisy_track_and_stopped_car(invert_jit):
     np.testing.assert_allclose(re_clean.y[1:], clean.y[1:], atol=2e-3)
 
 
-def test_inverse_on_real_ngsim_tracks(data_dir, invert_jit):
+def _tracked(clean: Trajectory, seed: int, sigma_xy: float, sigma_heading: float) -> Trajectory:
+    rng = np.random.default_rng(seed)
+    shape = clean.x.shape
+    return Trajectory(
+        x=clean.x + sigma_xy * rng.normal(size=shape).astype(np.float32),
+        y=clean.y + sigma_xy * rng.normal(size=shape).astype(np.float32),
+        heading=clean.heading + sigma_heading * rng.normal(size=shape).astype(np.float32),
+        speed=jnp.maximum(clean.speed + 0.1 * rng.normal(size=shape), 0.0),
+        acceleration=clean.acceleration,
+        curvature=clean.curvature,
+    )
+
+
+def test_tracked_inverse_does_not_steer_a_slow_straight_car_to_chase_noise(invert_jit):
+    """Slow (1.2-3.5 m/s) straight driving, tracked with 5 cm / 0.03 rad noise: the
+    data-default inverse fades its standstill prior out at 1 m/s and steers to the bound to
+    match the heading jitter; TRACKED_INVERSE keeps the last steering (the planner's
+    initial curvature) near 0 and the re-roll as close to the clean track."""
+    n = 16
+    s0 = np.zeros((n, 6), np.float32)
+    s0[:, 3] = np.linspace(1.2, 3.5, n)
+    clean = rollout_bicycle(s0, np.zeros((n, T, 2), np.float32))
+    noisy = _tracked(clean, 0, 0.05, 0.03)
+    last = {}
+    for name, inverse in (("default", InverseConfig()), ("tracked", TRACKED_INVERSE)):
+        u = np.asarray(invert_jit(noisy, CFG, inverse))
+        assert np.all(np.isfinite(u))
+        last[name] = np.percentile(np.abs(u[:, -1, 1]), 90)
+        re = rollout_bicycle(initial_state_from(noisy, 0), u)
+        err = np.hypot(re.x - clean.x, re.y - clean.y)
+        assert np.sqrt(np.mean(err**2)) < 0.05  # within the 5 cm tracking noise
+    assert last["default"] > 0.3  # the chase this config exists to stop
+    assert last["tracked"] < 0.05
+
+
+def test_tracked_inverse_keeps_a_real_low_speed_turn(invert_jit):
+    """A constant 0.3 rad turn at 2.5-6 m/s (32-76 degrees of heading in 2 s) is motion, not
+    noise: TRACKED_INVERSE still recovers most of the steering and the path."""
+    s0 = np.zeros((4, 6), np.float32)
+    s0[:, 3] = [2.5, 3.5, 4.5, 6.0]
+    u = np.zeros((4, T, 2), np.float32)
+    u[..., 1] = 0.3
+    clean = rollout_bicycle(s0, u)
+    noisy = _tracked(clean, 1, 0.03, 0.01)
+    u_hat = np.asarray(invert_jit(noisy, CFG, TRACKED_INVERSE))
+    re = rollout_bicycle(initial_state_from(noisy, 0), u_hat)
+    end_err = np.hypot(re.x[:, -1] - clean.x[:, -1], re.y[:, -1] - clean.y[:, -1])
+    assert np.all(end_err < 0.15)
+    assert np.all(u_hat[..., 1].mean(axis=1) > 0.22)
+    # Above the prior's 5 m/s fade-out the two inverses agree exactly.
+    u_default = np.asarray(invert_jit(noisy, CFG, InverseConfig()))
+    np.testing.assert_allclose(u_hat[3], u_default[3], atol=1e-6)
+
+
+@pytest.mark.parametrize("inverse", [InverseConfig(), TRACKED_INVERSE], ids=["default", "tracked"])
+def test_inverse_on_real_ngsim_tracks(data_dir, invert_jit, inverse):
     """Re-roll error on logged NGSIM windows (2 s, 1 s stride) of one US-101 and one
     Lankershim file. Logged speeds/positions are noisy and sometimes beyond the bicycle's
     bounds (e.g. +9 m/s^2), so the bound is on the median and the 95th percentile."""
@@ -325,7 +381,7 @@ def test_inverse_on_real_ngsim_tracks(data_dir, invert_jit):
     assert len(wins) >= 100
     zeros = np.zeros(wins.shape[:2], np.float32)
     traj = Trajectory(wins[..., 0], wins[..., 1], wins[..., 2], wins[..., 3], zeros, zeros)
-    u = invert_jit(traj, CFG, InverseConfig())
+    u = invert_jit(traj, CFG, inverse)
     assert np.all(np.isfinite(u))
     re = rollout_bicycle(initial_state_from(traj, 0), u)
     err = np.hypot(re.x - traj.x, re.y - traj.y)

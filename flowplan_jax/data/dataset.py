@@ -17,8 +17,8 @@ and test before val when there are only two), the rest to the split furthest bel
 target file fraction. NGSIM has two Lankershim map ids, so Lankershim is in train (Lanker-2)
 and test (Lanker-1) but not val.
 
-Cache: a compressed `.npz` under `paths.cache_dir()` named by a hash of the source files'
-bytes (`Dataset.data_hash`), the config and `CACHE_VERSION`. It is written through a unique
+Cache: a compressed `.npz` under `paths.cache_dir()` named by `Dataset.data_hash`, a hash of
+the source files' bytes, the config and `CACHE_VERSION`. It is written through a unique
 temporary file and an atomic rename (two processes building it at once both write a whole
 file; the last rename wins); one that cannot be read is reported in one warning line,
 deleted and rebuilt.
@@ -77,6 +77,7 @@ __all__ = [
     "Dataset",
     "DatasetConfig",
     "assign_splits",
+    "build_hash",
     "data_hash",
     "dataset_stats",
     "snippet_metrics",
@@ -85,7 +86,7 @@ __all__ = [
     "select_files",
 ]
 
-CACHE_VERSION = 7  # 7: map-only lanes (current + side lanes), speed limit
+CACHE_VERSION = 8  # 7: map-only lanes (current + side lanes), speed limit; 8: TRACKED_INVERSE
 SPLITS = ("train", "val", "test")
 
 
@@ -132,8 +133,10 @@ class DatasetConfig:
 class Dataset:
     """Train / val / test `SceneBatch`es plus provenance.
 
-    - `data_hash`: sha256 (hex, 16 chars) of the source files' names and bytes
-      ("synthetic-<seed>" for the built-in scenes).
+    - `data_hash`: sha256 (hex, 16 chars) of the source files' names and bytes, the
+      `DatasetConfig` (scene building included), the split map and `CACHE_VERSION`: the
+      identity of the built scenes, so a model trained on scenes built another way is
+      stale in `provenance` ("synthetic-<seed>" for the built-in scenes).
     - `split_of`: file name -> split; `filtered`: filter name -> snippets dropped.
     - `source`: the data folder (None for synthetic); `from_cache`: loaded from the cache;
       `build_seconds`: time spent building (None when loaded from the cache).
@@ -219,6 +222,14 @@ def _file_digest(path: Path, memo: dict[str, Any]) -> str:
     if key not in memo:
         memo[key] = hashlib.sha256(path.read_bytes()).hexdigest()
     return memo[key]
+
+
+def build_hash(files_hash: str, config: DatasetConfig, split_of: dict[str, str]) -> str:
+    """sha256 (16 hex chars) of what the built scenes depend on: the files' `data_hash`, the
+    config (scene building, `SceneConfig.inverse` included), the split map and
+    `CACHE_VERSION`. The cache file's name and the real-data `Dataset.data_hash`."""
+    text = f"{CACHE_VERSION}|{files_hash}|{config!r}|{sorted(split_of.items())}"
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def data_hash(paths: list[Path]) -> str:
@@ -463,10 +474,7 @@ def load_dataset(
     split_of = assign_splits([p.name for p in all_paths], config.split_fractions, config.seed)
     names = select_files(split_of, config)
     paths = [data_dir / n for n in names]
-    digest = data_hash(paths)
-    key = hashlib.sha256(
-        f"{CACHE_VERSION}|{digest}|{config!r}|{sorted(split_of.items())}".encode()
-    ).hexdigest()[:16]
+    key = build_hash(data_hash(paths), config, split_of)
     cache_path = cache_dir() / f"dataset-{key}.npz"
     dataset = None
     if cache and cache_path.is_file():
@@ -495,7 +503,7 @@ def load_dataset(
         bad = {item["file"] for item in skipped}
         dataset = Dataset(
             **splits,
-            data_hash=digest,
+            data_hash=key,
             split_of={n: split_of[n] for n in names if n not in bad},
             filtered=filtered,
             source=data_dir,

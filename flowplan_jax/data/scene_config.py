@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from flowplan_jax.dynamics import BicycleConfig
+from flowplan_jax.dynamics import TRACKED_INVERSE, BicycleConfig, InverseConfig
 from flowplan_jax.types import (
     DT,
     HISTORY_STEPS,
@@ -38,6 +38,9 @@ class SceneConfig:
         0.5 (dist / lane_sigma)^2 + 0.5 (dheading / heading_sigma)^2.
       lane_change_cost, off_map_cost: Viterbi transition costs (successor / stay are 0).
       bicycle: dynamics parameters of the control inverse.
+      inverse: the control inverse of the logged history and expert
+        (`dynamics.TRACKED_INVERSE`: steering of slow cars held near 0, where tracked
+        positions cannot resolve it).
     """
 
     history_steps: int = HISTORY_STEPS
@@ -56,6 +59,7 @@ class SceneConfig:
     lane_change_cost: float = 6.0
     off_map_cost: float = 8.0
     bicycle: BicycleConfig = BicycleConfig()
+    inverse: InverseConfig = TRACKED_INVERSE
 
     def __post_init__(self) -> None:
         for name in ("history_steps", "horizon_steps"):

@@ -5,8 +5,9 @@ position, +x along its logged orientation). Per scene, the **observation** (what
 planner reads) is a function of the map and of the recording up to t0 only:
 
 - **history**: the logged states t0 - H*dt .. t0 (x, y, heading, speed from the log);
-  `history_controls` `(H, 2)` from `dynamics.invert_bicycle`; history acceleration /
-  curvature at step i >= 1 are those controls (step 0 repeats the first control).
+  `history_controls` `(H, 2)` from `dynamics.invert_bicycle` (`SceneConfig.inverse`);
+  history acceleration / curvature at step i >= 1 are those controls (step 0 repeats the
+  first control).
 - **lanes** (`data.routes.lane_options`): the reference line of the lanelet the ego
   occupies at t0 (causal map matching), continued through its successors (at forks: the
   roads the vehicle later drove on, then the straightest), and the same-direction
@@ -304,7 +305,7 @@ def _jitted_inverse(config: SceneConfig):
         zeros = jnp.zeros_like(states[..., 0])
         traj = Trajectory(states[..., 0], states[..., 1], states[..., 2], states[..., 3],
                           zeros, zeros)
-        return invert_bicycle(traj, bic)
+        return invert_bicycle(traj, bic, config.inverse)
 
     return jax.jit(inverse)
 

@@ -117,8 +117,9 @@ class SimConfig:
       max_route_offset: the ego at t0 must be within this distance (m) of its route
         (the dataset's filter).
       inverse_iterations: Levenberg-Marquardt iterations of the dynamics inverse of the
-        logged future (S+T steps need more than the data scenes' 2 s windows; the history
-        uses the data default so that step 0's scene equals the data scene).
+        logged future (S+T steps need more than the data scenes' 2 s windows; otherwise
+        `scene.inverse`). The history uses `scene.inverse` as is, so that step 0's scene
+        equals the data scene.
       reactive: the other vehicles are reactive (`sim.reactive`: each keeps its logged
         path, an IDM sets its pace w.r.t. the vehicle ahead on it, the ego included; it
         replays its log exactly while no leader is closer than in the log). False: every
@@ -263,12 +264,12 @@ PlanFn = Callable[[Scene, jax.Array, jnp.ndarray], Decision]
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted_inverse(bicycle: BicycleConfig, iterations: int):
+def _jitted_inverse(bicycle: BicycleConfig, inverse: InverseConfig):
     def inv(states4: jnp.ndarray) -> jnp.ndarray:
         zeros = jnp.zeros_like(states4[..., 0])
         traj = Trajectory(states4[..., 0], states4[..., 1], states4[..., 2], states4[..., 3],
                           zeros, zeros)
-        return invert_bicycle(traj, bicycle, InverseConfig(num_iterations=iterations))
+        return invert_bicycle(traj, bicycle, inverse)
 
     return jax.jit(inv)
 
@@ -474,8 +475,10 @@ def build_episodes(
     bic = config.scene.bicycle
     hist4 = np.stack([r["hist4"] for r in raws]).astype(np.float32)
     fut4 = np.stack([r["fut4"] for r in raws]).astype(np.float32)
-    hist_u = np.asarray(_jitted_inverse(bic, InverseConfig().num_iterations)(hist4))
-    fut_u = np.asarray(_jitted_inverse(bic, config.inverse_iterations)(fut4))
+    inverse = config.scene.inverse
+    hist_u = np.asarray(_jitted_inverse(bic, inverse)(hist4))
+    fut_inverse = dataclasses.replace(inverse, num_iterations=config.inverse_iterations)
+    fut_u = np.asarray(_jitted_inverse(bic, fut_inverse)(fut4))
     wb = bic.wheelbase
     history_states = np.stack(
         [_with_fields(hist4[i], hist_u[i], hist_u[i, 0], wb) for i in range(len(raws))]
