@@ -157,11 +157,16 @@ PAPER = Profile(
 #   -12.62 (the trainer's own val metrics), and in the sweep -1.36 [-2.46, -0.22] against
 #   random Frenet's best-of-1024 and -1.23 [-1.65, -0.86] against the sigma-VAE's
 #   best-of-64 (density-cost Spearman 0.81).
+# - scenes rebuilt with `dynamics.TRACKED_INVERSE` (a slow car's recovered steering held
+#   near 0), VAE and flow retrained, T = 0.25: 20 epochs -1.60 [-2.64, -0.64] against
+#   random Frenet's best-of-1024 (largest per-scene loss 22 instead of 67), -0.87 against
+#   the sigma-VAE's best-of-64; 40 epochs (val objective -9.47 -> -10.25, flat from epoch
+#   30) -2.11 [-3.09, -1.17] and -1.38 [-1.66, -1.08], Spearman 0.75.
 FAST = dataclasses.replace(
     PAPER,
     name="fast",
     vae=VAETrainConfig(epochs=30, decoder="split"),
-    flowplan=_flow("flowplan", epochs=20, hidden=64, num_components=4, temperature=0.25,
+    flowplan=_flow("flowplan", epochs=40, hidden=64, num_components=4, temperature=0.25,
                    learning_rate=1e-3, plateau_patience=0),
     naf=_flow("naf", epochs=10, hidden=64),
     il=_flow("il", epochs=4, hidden=64),

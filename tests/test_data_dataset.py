@@ -18,6 +18,7 @@ from flowplan_jax.data.dataset import (
     build_hash,
     data_hash,
     dataset_stats,
+    initial_curvature_stats,
     load_dataset,
     select_files,
     snippet_metrics,
@@ -156,7 +157,31 @@ def test_cli_stats_writes_json(sliced, data_dir, tmp_path, capsys):
     assert written == json.loads(capsys.readouterr().out)
     assert written["files"] == 5 and written["snippets"]["train"] == len(sliced.train)
     assert set(written) >= {"files", "snippets", "by_location", "reconstruction_error_m",
-                            "centerline_within_1m"}
+                            "centerline_within_1m", "initial_curvature"}
+    curv = written["initial_curvature"]
+    assert sum(curv["snippets"]) == sum(written["snippets"].values())
+
+
+def test_initial_curvature_stats_hand_example():
+    from flowplan_jax.dynamics import BicycleConfig
+
+    bic = BicycleConfig()
+    bound = np.tan(bic.max_steer) / bic.wheelbase
+    # bin [1, 3): |kappa| = 0.0, 0.1, bound, bound -> p50 (0.1 + bound) / 2, half at the bound
+    speed = np.array([0.5, 1.0, 2.0, 2.5, 2.9, 20.0])
+    curv = np.array([0.3, 0.0, -0.1, bound, -bound, 0.01])
+    out = initial_curvature_stats(speed, curv, bic)
+    assert out["speed_bins"][1] == [1.0, 3.0] and out["speed_bins"][-1] == [15.0, None]
+    assert out["snippets"] == [1, 4, 0, 0, 0, 1]
+    np.testing.assert_allclose(out["abs_p50"][1], (0.1 + bound) / 2)
+    np.testing.assert_allclose(out["abs_p90"][1], bound)
+    assert out["at_steer_bound"][1] == 0.5 and out["at_steer_bound"][0] == 1.0
+    assert out["abs_p50"][2] is None and out["at_steer_bound"][-1] == 0.0
+
+
+def test_cli_standstill_speed_flag(data_dir, capsys):
+    assert main(["stats", "--data", str(data_dir), "--standstill-speed", "0"]) == 2
+    assert "--standstill-speed must be > 0" in capsys.readouterr().err
 
 
 def test_data_hash_tracks_bytes(cache_env, data_dir, tmp_path):

@@ -1,11 +1,15 @@
 """Command line: `python -m flowplan_jax.data stats|plot|scene`.
 
-    python -m flowplan_jax.data stats --data DIR --json OUT.json
+    python -m flowplan_jax.data stats --data DIR --json OUT.json [--standstill-speed 1]
     python -m flowplan_jax.data plot --data DIR --out PNG [--num 6 --seed 0 --split test]
     python -m flowplan_jax.data scene FILE.xml:VEHICLE:T0 --json OUT.json [--data DIR]
 
 `scene` writes one scene as {"observation": {...}, "labels": {...}, "meta": {...}} with the
 Scene's field names (nested ones dotted: "history.x"); FILE is a path, or a name in --data.
+
+`stats` includes the planners' start curvature per speed bin ("initial_curvature");
+`--standstill-speed V` builds the scenes with the control inverse's steering prior acting up
+to V m/s (the default is `dynamics.TRACKED_INVERSE`'s 5 m/s).
 
 `--data` defaults to `paths.default_data_dir()`; `--data synthetic` uses the built-in scenes.
 Works on any folder of CommonRoad 2020a files (the dataset cache is keyed by their bytes).
@@ -17,6 +21,7 @@ and exit 2 (`--debug` shows the traceback).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -26,6 +31,7 @@ import numpy as np
 
 from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.data.dataset import SPLITS, DatasetConfig, dataset_stats, load_dataset
+from flowplan_jax.data.scene_config import SceneConfig
 from flowplan_jax.paths import atomic_write_text, default_data_dir
 
 
@@ -38,7 +44,13 @@ def _data_arg(value: str | None) -> Path | None:
 
 
 def _config(args: argparse.Namespace) -> DatasetConfig:
-    return DatasetConfig(max_files=args.max_files, seed=args.split_seed)
+    scene = SceneConfig()
+    if args.standstill_speed is not None:
+        if not args.standstill_speed > 0:
+            raise ValueError(f"--standstill-speed must be > 0 m/s, got {args.standstill_speed}")
+        inverse = dataclasses.replace(scene.inverse, standstill_speed=args.standstill_speed)
+        scene = dataclasses.replace(scene, inverse=inverse)
+    return DatasetConfig(max_files=args.max_files, seed=args.split_seed, scene=scene)
 
 
 def _load(args: argparse.Namespace):
@@ -111,6 +123,10 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--no-cache", action="store_true")
         p.add_argument("--strict", action="store_true",
                        help="refuse a folder with an unreadable file instead of skipping it")
+        p.add_argument("--standstill-speed", type=float, default=None,
+                       help="speed (m/s) up to which the control inverse's steering prior "
+                            "acts (default: dynamics.TRACKED_INVERSE's 5; 1 = the generic "
+                            "InverseConfig's)")
         if name == "stats":
             p.add_argument("--json", default=None, help="also write the figures here")
         else:

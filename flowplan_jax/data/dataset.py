@@ -77,9 +77,11 @@ __all__ = [
     "Dataset",
     "DatasetConfig",
     "assign_splits",
+    "CURVATURE_SPEED_BINS",
     "build_hash",
     "data_hash",
     "dataset_stats",
+    "initial_curvature_stats",
     "snippet_metrics",
     "load_cli_dataset",
     "load_dataset",
@@ -583,10 +585,13 @@ def dataset_stats(dataset: Dataset, bicycle: BicycleConfig = BicycleConfig()) ->
     `reconstruction_error_m`: median / p95 of `snippet_metrics`' reconstruction error, over
     all splits.
     """
-    errs, offs, lane_offs, locs = [], [], [], []
+    errs, offs, lane_offs, locs, speeds, curvs = [], [], [], [], [], []
     by_location: dict[str, dict[str, Any]] = {}
     for split in SPLITS:
         batch = dataset.split(split)
+        if len(batch):
+            speeds.append(np.asarray(batch.scenes.history.speed)[:, -1])
+            curvs.append(np.asarray(batch.scenes.history.curvature)[:, -1])
         err, off, lane_off = snippet_metrics(batch, bicycle)
         lane_offs.append(lane_off)
         errs.append(err)
@@ -623,7 +628,36 @@ def dataset_stats(dataset: Dataset, bicycle: BicycleConfig = BicycleConfig()) ->
         },
         "centerline_within_1m": float(within.mean()) if within.size else None,
         "lane_option_within_1m": float(within_lane.mean()) if within_lane.size else None,
+        "initial_curvature": initial_curvature_stats(
+            np.concatenate(speeds) if speeds else np.zeros(0),
+            np.concatenate(curvs) if curvs else np.zeros(0), bicycle),
         "filtered": dataset.filtered,
         "skipped": dataset.skipped,
         "data_hash": dataset.data_hash,
     }
+
+
+CURVATURE_SPEED_BINS = ((0.0, 1.0), (1.0, 3.0), (3.0, 5.0), (5.0, 8.0), (8.0, 15.0),
+                        (15.0, None))
+
+
+def initial_curvature_stats(
+    speed: np.ndarray, curvature: np.ndarray, bicycle: BicycleConfig = BicycleConfig()
+) -> dict[str, Any]:
+    """The planners' start curvature (the last history step) per speed bin: speeds `(N,)`
+    (m/s), curvatures `(N,)` (1/m) -> {"speed_bins", "snippets", "abs_p50", "abs_p90"
+    (1/m), "at_steer_bound" (share within 2 % of tan(max_steer) / L)}; None for an empty
+    bin. How much of the recovered steering of slow cars is tracking noise
+    (`SceneConfig.inverse`)."""
+    speed, curvature = np.asarray(speed, np.float64), np.abs(np.asarray(curvature, np.float64))
+    bound = np.tan(bicycle.max_steer) / bicycle.wheelbase
+    out: dict[str, Any] = {"speed_bins": [list(b) for b in CURVATURE_SPEED_BINS],
+                           "snippets": [], "abs_p50": [], "abs_p90": [], "at_steer_bound": []}
+    for lo, hi in CURVATURE_SPEED_BINS:
+        sel = (speed >= lo) & (speed < (np.inf if hi is None else hi))
+        k = curvature[sel]
+        out["snippets"].append(int(sel.sum()))
+        out["abs_p50"].append(float(np.median(k)) if k.size else None)
+        out["abs_p90"].append(float(np.percentile(k, 90)) if k.size else None)
+        out["at_steer_bound"].append(float(np.mean(k >= 0.98 * bound)) if k.size else None)
+    return out
