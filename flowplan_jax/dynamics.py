@@ -125,12 +125,13 @@ class InverseConfig:
 # The inverse for video-tracked states (NGSIM; what `data.scenes`, `observation` and
 # `sim.replay` recover the history and expert controls with). Below a few m/s a 0.1 s step
 # moves the car 0.1-0.3 m, comparable to the tracking noise, and matching the logged
-# heading jitter drives the steering to its bound: with the standstill prior fading out at
-# 1 m/s, 14 % of the 1-3 m/s training snippets started at |delta| = max_steer (p90 |kappa_0|
-# 0.244 1/m in 1-3 m/s, 0.12 in 3-5 m/s), and every planner paid that noise as twist. Fading
-# the prior out at 5 m/s instead gives p90 |kappa_0| 0.012 / 0.038 there, leaves the bins
-# above 5 m/s unchanged, and keeps the re-rolled history within the tracking noise (2 s
-# position error p90 0.13 -> 0.16 m at 1-3 m/s); measured on 3000 train snippets, see
+# heading jitter drives the steering to its bound. `python -m flowplan_jax.data stats`
+# ("initial_curvature", all 12541 NGSIM snippets) with the standstill prior fading out at
+# 1 m/s (`--standstill-speed 1`): p90 |kappa_0| 0.244 1/m at 1-3 m/s (13.6 % of those
+# snippets at the steering bound) and 0.122 at 3-5 m/s, and every planner paid that noise
+# as twist; fading it out at 5 m/s (here): 0.010 and 0.046 (0 % and 0.5 % at the bound),
+# the bins above 5 m/s unchanged, and the expert's 2 s re-roll error ("reconstruction_
+# error_m") median / p95 0.0071 / 0.110 -> 0.0072 / 0.113 m. See
 # `tests/test_dynamics.py::test_tracked_inverse_*` for what it must and must not do.
 TRACKED_INVERSE = InverseConfig(standstill_speed=5.0)
 
