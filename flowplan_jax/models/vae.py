@@ -202,7 +202,9 @@ class VAEConfig:
         the decoder's first value decays linearly to 0 over `steer_hold_steps`; between
         v_hold and v_free the correction fades out linearly (`hold_current_steering`).
         Why: at low speed the recorded steering (recovered from tracked positions) is
-        noise, often at the +-max_steer bound, and the loss does not learn it
+        noise, and was often at the +-max_steer bound before the scenes used
+        `dynamics.TRACKED_INVERSE` (which now keeps it near 0 below 5 m/s, so the hold
+        matters less; it was chosen before that change), and the loss does not learn it
         (`min_steer_speed`, the v^2 weight of "lateral_accel"), so decoded plans jumped
         away from the current curvature, and the twist cost of that jump (which does not
         shrink with speed) dominated the planner cost of slow scenes; the Frenet sampler
