@@ -57,7 +57,7 @@ import numpy as np
 from flowplan_jax import costs
 from flowplan_jax.cli import add_debug_flag, main_guard
 from flowplan_jax.data.commonroad import read_recording, skip_file
-from flowplan_jax.data.dataset import SPLITS, assign_splits
+from flowplan_jax.data.dataset import SPLITS, DatasetConfig, split_folder
 from flowplan_jax.data.scenes import prepare_recording
 from flowplan_jax.fallbacks import FallbackConfig
 from flowplan_jax.paths import default_data_dir
@@ -114,7 +114,7 @@ def select_episodes(
     paths = sorted(data_dir.glob("*.xml"))
     if not paths:
         raise ValueError(f"data folder {data_dir} holds no *.xml CommonRoad files")
-    split_of = assign_splits([p.name for p in paths])
+    split_of = split_folder(paths, DatasetConfig())
     files = [p for p in paths if split_of[p.name] == split]
     if not files:
         raise ValueError(f"split {split!r} has no files in {data_dir}")

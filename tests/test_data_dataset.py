@@ -22,6 +22,9 @@ from flowplan_jax.data.dataset import (
     load_dataset,
     select_files,
     snippet_metrics,
+    split_folder,
+    vehicle_groups,
+    vehicle_ids_of,
 )
 
 SLICE = DatasetConfig(max_files=5)
@@ -75,6 +78,63 @@ def test_assign_splits_hand_example():
     assert {split[n] for n in names if "A-1_" in n} == {"train"}
 
 
+def test_vehicle_groups_hand_example():
+    ids = {"a": frozenset({1, 2}), "b": frozenset({3}), "c": frozenset({2, 4}),
+           "d": frozenset({4}), "e": frozenset()}
+    # a-c share 2, c-d share 4: one chain; b and e alone.
+    assert vehicle_groups(list(ids), ids) == [["a", "c", "d"], ["b"], ["e"]]
+
+
+def test_assign_splits_time_disjoint_val_hand_example():
+    # One location with two map ids: B-1 (6 files) train, B-2 (2 files) test, no val.
+    names = [f"USA_B-1_{k}_T-1.xml" for k in range(1, 7)] + [
+        f"USA_B-2_{k}_T-1.xml" for k in (1, 2)]
+    assert "val" not in assign_splits(names, (0.6, 0.2, 0.2)).values()
+    ids = {n: frozenset() for n in names}
+    # Train vehicle groups: {1, 2, 3} (ids chain 10-11), {4}, {5, 6}.
+    for k, vids in {1: {10}, 2: {10, 11}, 3: {11}, 4: {20}, 5: {30}, 6: {30}}.items():
+        ids[f"USA_B-1_{k}_T-1.xml"] = frozenset(vids)
+    split = assign_splits(names, (0.6, 0.2, 0.2), vehicle_ids=ids)
+    # Val target 0.2 * 8 = 1.6 files: {5, 6} (2 files, off by 0.4) beats {4} (off by 0.6).
+    assert [n for n in names if split[n] == "val"] == ["USA_B-1_5_T-1.xml", "USA_B-1_6_T-1.xml"]
+    assert {split[f"USA_B-1_{k}_T-1.xml"] for k in (1, 2, 3, 4)} == {"train"}
+    assert {split[f"USA_B-2_{k}_T-1.xml"] for k in (1, 2)} == {"test"}
+    # A location whose map ids already fill val is left as the map-id rule has it.
+    many = [f"USA_C-{g}_1_T-1.xml" for g in range(1, 5)]
+    assert assign_splits(many, vehicle_ids={n: frozenset({1}) for n in many}) == \
+        assign_splits(many)
+
+
+def test_vehicle_ids_of_reads_obstacle_ids(data_dir, tmp_path):
+    path = sorted(data_dir.glob("*.xml"))[0]
+    from flowplan_jax.data.commonroad import read_recording
+
+    assert vehicle_ids_of(path) == frozenset(read_recording(path).vehicles)
+    assert vehicle_ids_of(tmp_path / "missing.xml") == frozenset()
+
+
+def test_folder_split_gives_lankershim_a_vehicle_disjoint_val(data_dir):
+    paths = sorted(data_dir.glob("*.xml"))
+    split = split_folder(paths, DatasetConfig())
+    assert split == split_folder(list(reversed(paths)), DatasetConfig())
+    by_loc = {(location_of(n), s) for n, s in split.items()}
+    assert {(loc, s) for loc in ("US101", "Lanker") for s in SPLITS} <= by_loc
+    ids = {p.name: vehicle_ids_of(p) for p in paths}
+    for loc in ("US101", "Lanker"):
+        names = [n for n in split if location_of(n) == loc]
+        seen = {s: set().union(*(ids[n] for n in names if split[n] == s)) for s in SPLITS}
+        if loc == "Lanker":  # carved from train's map id: no recorded vehicle on both sides
+            assert not seen["train"] & seen["val"]
+            val_maps = {map_id_of(n) for n in names if split[n] == "val"}
+            assert val_maps <= {map_id_of(n) for n in names if split[n] == "train"}
+        n_val = sum(split[n] == "val" for n in names)
+        assert 0.1 * len(names) <= n_val <= 0.25 * len(names), (loc, n_val)
+    # Map ids still never straddle train and test.
+    for n, s in split.items():
+        if s == "test":
+            assert all(split[m] == "test" for m in split if map_id_of(m) == map_id_of(n))
+
+
 def test_select_files_interleaves_splits(data_dir):
     split = assign_splits(_names(data_dir))
     picked = select_files(split, SLICE)
@@ -91,8 +151,9 @@ def test_slice_counts_and_no_file_on_two_sides(sliced):
     maps = {s: {m["map_id"] for m in sliced.split(s).meta} for s in SPLITS}
     for a in SPLITS:
         for b in SPLITS:
-            if a < b:
-                assert not files[a] & files[b] and not maps[a] & maps[b]
+            if a < b:  # a map id shared by train and val is the time-disjoint val's
+                assert not files[a] & files[b]
+                assert (a, b) == ("train", "val") or not maps[a] & maps[b]
     for s in SPLITS:
         assert all(sliced.split_of[f] == s for f in files[s])
     assert len(sliced.data_hash) == 16 and not sliced.from_cache

@@ -14,8 +14,13 @@ Split: by whole files, files sharing a map id (`USA_US101-3_1_T-1` -> `US101-3`)
 side. Per location, map ids are taken largest first (ties in a seeded order); the first
 three go to train, test, val (so every split sees every location that has >= 3 map ids,
 and test before val when there are only two), the rest to the split furthest below its
-target file fraction. NGSIM has two Lankershim map ids, so Lankershim is in train (Lanker-2)
-and test (Lanker-1) but not val.
+target file fraction. A location that this leaves without val files (NGSIM's Lankershim:
+two map ids, Lanker-2 train and Lanker-1 test) gets a time-disjoint val instead: its train
+files are grouped by shared vehicle ids (NGSIM keeps a vehicle's id across the files of one
+recording, so files sharing an id overlap or touch in time; union-find makes the groups),
+and the set of whole groups whose file count is closest to the val target moves to val. No
+recorded vehicle is then in both train and val, but they share road geometry, so such a val
+measures new traffic on a known map, not a new map.
 
 Cache: a compressed `.npz` under `paths.cache_dir()` named by `Dataset.data_hash`, a hash of
 the source files' bytes, the config and `CACHE_VERSION`. It is written through a unique
@@ -36,7 +41,9 @@ import dataclasses
 import functools
 import hashlib
 import io
+import itertools
 import json
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -77,6 +84,8 @@ __all__ = [
     "Dataset",
     "DatasetConfig",
     "assign_splits",
+    "vehicle_groups",
+    "vehicle_ids_of",
     "CURVATURE_SPEED_BINS",
     "build_hash",
     "data_hash",
@@ -86,6 +95,7 @@ __all__ = [
     "load_cli_dataset",
     "load_dataset",
     "select_files",
+    "split_folder",
 ]
 
 CACHE_VERSION = 8  # 7: map-only lanes (current + side lanes), speed limit; 8: TRACKED_INVERSE
@@ -167,10 +177,80 @@ def _seeded_key(seed: int, name: str) -> str:
     return hashlib.sha256(f"{seed}:{name}".encode()).hexdigest()
 
 
+_OBSTACLE_ID = re.compile(rb'<dynamicObstacle\s+id="(-?\d+)"')
+
+
+def vehicle_ids_of(path: Path | str) -> frozenset[int]:
+    """The `<dynamicObstacle>` ids of a CommonRoad file, by a byte scan (no XML parse; an
+    unreadable file has none)."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError:
+        return frozenset()
+    return frozenset(int(m) for m in _OBSTACLE_ID.findall(data))
+
+
+def vehicle_groups(names: list[str], vehicle_ids: dict[str, frozenset[int]]) -> list[list[str]]:
+    """`names` partitioned so that files sharing a vehicle id (directly or through a chain)
+    are in one group; groups and their names sorted."""
+    parent = {n: n for n in names}
+
+    def root(n: str) -> str:
+        while parent[n] != n:
+            parent[n] = parent[parent[n]]
+            n = parent[n]
+        return n
+
+    first_file: dict[int, str] = {}
+    for name in sorted(names):
+        for vid in sorted(vehicle_ids.get(name, ())):
+            if vid in first_file:
+                parent[root(name)] = root(first_file[vid])
+            else:
+                first_file[vid] = name
+    groups: dict[str, list[str]] = {}
+    for name in sorted(names):
+        groups.setdefault(root(name), []).append(name)
+    return sorted(groups.values())
+
+
+def _time_disjoint_val(
+    train_names: list[str], vehicle_ids: dict[str, frozenset[int]], target: float, seed: int
+) -> list[str]:
+    """Whole vehicle groups of `train_names` to move to val: the set whose file count is
+    closest to `target` (ties: fewer files, then seeded order), never all of them."""
+    groups = vehicle_groups(train_names, vehicle_ids)
+    if len(groups) < 2 or target <= 0:
+        return []
+    groups.sort(key=lambda g: _seeded_key(seed, g[0]))
+    best: tuple | None = None
+    if len(groups) <= 12:
+        subsets = itertools.chain.from_iterable(
+            itertools.combinations(range(len(groups)), k) for k in range(1, len(groups))
+        )
+    else:  # greedy prefixes of the seeded order
+        subsets = (tuple(range(k)) for k in range(1, len(groups)))
+    for subset in subsets:
+        count = sum(len(groups[i]) for i in subset)
+        score = (abs(count - target), count, subset)
+        if best is None or score < best:
+            best = score
+    assert best is not None
+    return sorted(n for i in best[2] for n in groups[i])
+
+
 def assign_splits(
-    names: list[str], fractions: tuple[float, float, float] = (0.7, 0.15, 0.15), seed: int = 0
+    names: list[str],
+    fractions: tuple[float, float, float] = (0.7, 0.15, 0.15),
+    seed: int = 0,
+    vehicle_ids: dict[str, frozenset[int]] | None = None,
 ) -> dict[str, str]:
-    """Deterministic file -> split map; files sharing a map id always share a split."""
+    """Deterministic file -> split map (see the module docstring).
+
+    Files sharing a map id share a split, except that with `vehicle_ids` (file name -> its
+    `vehicle_ids_of`) a location left without val files gets whole vehicle groups of its
+    train files as val.
+    """
     groups: dict[str, list[str]] = {}
     for name in sorted(names):
         groups.setdefault(map_id_of(name), []).append(name)
@@ -192,7 +272,17 @@ def assign_splits(
             counts[split] += len(groups[gid])
             for name in groups[gid]:
                 out[name] = split
+        if vehicle_ids is not None and target["val"] > 0 and counts["val"] == 0:
+            train_names = [n for g in gids if out[groups[g][0]] == "train" for n in groups[g]]
+            for name in _time_disjoint_val(train_names, vehicle_ids, target["val"] * total, seed):
+                out[name] = "val"
     return out
+
+
+def split_folder(paths: list[Path], config: DatasetConfig) -> dict[str, str]:
+    """`assign_splits` of a folder's files, with their vehicle ids."""
+    ids = {p.name: vehicle_ids_of(p) for p in paths}
+    return assign_splits(sorted(ids), config.split_fractions, config.seed, vehicle_ids=ids)
 
 
 def select_files(split_of: dict[str, str], config: DatasetConfig) -> list[str]:
@@ -206,10 +296,14 @@ def select_files(split_of: dict[str, str], config: DatasetConfig) -> list[str]:
         names = sorted(config.files)
     if config.max_files is None:
         return names
-    queues: dict[tuple[str, str], list[str]] = {}
+    # The time-disjoint val files of a location (a map id also in train) queue last, so that
+    # a small slice still gets the test files of every location first.
+    train_maps = {map_id_of(n) for n in split_of if split_of[n] == "train"}
+    queues: dict[tuple[bool, str, str], list[str]] = {}
     for name in names:
-        queues.setdefault((split_of[name], location_of(name)), []).append(name)
-    order = sorted(queues, key=lambda k: (SPLITS.index(k[0]), k[1]))
+        carved = split_of[name] == "val" and map_id_of(name) in train_maps
+        queues.setdefault((carved, split_of[name], location_of(name)), []).append(name)
+    order = sorted(queues, key=lambda k: (k[0], SPLITS.index(k[1]), k[2]))
     picked: list[str] = []
     while len(picked) < min(config.max_files, len(names)):
         for key in order:
@@ -473,7 +567,7 @@ def load_dataset(
     all_paths = sorted(data_dir.glob("*.xml"))
     if not all_paths:
         raise ValueError(f"data folder {data_dir} holds no *.xml CommonRoad files")
-    split_of = assign_splits([p.name for p in all_paths], config.split_fractions, config.seed)
+    split_of = split_folder(all_paths, config)
     names = select_files(split_of, config)
     paths = [data_dir / n for n in names]
     key = build_hash(data_hash(paths), config, split_of)
