@@ -268,6 +268,10 @@ def test_build_hash_tracks_scene_building(sliced):
     split_of = dict(sliced.split_of)
     base = build_hash(files, SLICE, split_of)
     assert base == build_hash(files, DatasetConfig(max_files=5), dict(split_of))
+    # What only picks files or sizes the synthetic scenes is not part of the build.
+    assert base == build_hash(files, DatasetConfig(max_files=7, synthetic_sizes=(8, 8, 8)),
+                              split_of)
+    assert build_hash(files, DatasetConfig(stride=5), split_of) != base
     old_inverse = dataclasses.replace(SLICE, scene=SceneConfig(inverse=InverseConfig()))
     assert build_hash(files, old_inverse, split_of) != base
     assert build_hash("fedcba9876543210", SLICE, split_of) != base

@@ -323,8 +323,14 @@ def _file_digest(path: Path, memo: dict[str, Any]) -> str:
 def build_hash(files_hash: str, config: DatasetConfig, split_of: dict[str, str]) -> str:
     """sha256 (16 hex chars) of what the built scenes depend on: the files' `data_hash`, the
     config (scene building, `SceneConfig.inverse` included), the split map and
-    `CACHE_VERSION`. The cache file's name and the real-data `Dataset.data_hash`."""
-    text = f"{CACHE_VERSION}|{files_hash}|{config!r}|{sorted(split_of.items())}"
+    `CACHE_VERSION`. The cache file's name and the real-data `Dataset.data_hash`.
+
+    The fields that only pick files (`max_files`, `files`: the files are in `files_hash`)
+    or size the synthetic scenes do not count, so a profile's config and the CLI's default
+    share one cache."""
+    building = dataclasses.replace(config, max_files=None, files=None,
+                                   synthetic_sizes=DatasetConfig.synthetic_sizes)
+    text = f"{CACHE_VERSION}|{files_hash}|{building!r}|{sorted(split_of.items())}"
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
