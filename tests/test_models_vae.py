@@ -867,6 +867,47 @@ def test_hold_current_steering_matches_loop_reference(speed, K):
     np.testing.assert_array_equal(V.hold_current_steering(jnp.asarray(x), jnp.asarray(c), off), x)
 
 
+@pytest.mark.parametrize("speed", [0.0, 0.5, 1.0, 1.8, 3.0, 6.0])
+def test_steer_freeze_matches_loop_reference(speed):
+    """Hold (3, 8) m/s with K = 5, then the freeze (1, 3) m/s: a float64 loop of the hold,
+    then delta_0 + b (steering - delta_0) with b = clip((v - 1) / 2, 0, 1)."""
+    cfg = V.VAEConfig(steer_hold_speeds=(3.0, 8.0), steer_hold_steps=5,
+                      steer_freeze_speeds=(1.0, 3.0), max_steer=0.6)
+    rng = np.random.default_rng(3)
+    x = (rng.normal(size=(3, T, 2)) * [1.0, 0.2]).astype(np.float32)
+    c = np.zeros((3, H, 3), np.float32)
+    c[:, -1, 1] = [0.02, -0.4, 0.0]
+    c[:, -1, 2] = speed
+    got = np.asarray(V.hold_current_steering(jnp.asarray(x), jnp.asarray(c), cfg))
+    b = min(max((speed - 1.0) / 2.0, 0.0), 1.0)
+    for i in range(3):
+        d0 = float(c[i, -1, 1])
+        want = _hold_reference(x[i], d0, speed, (3.0, 8.0), np.inf, 5)  # one clip, last
+        want[:, 1] = np.clip(d0 + b * (want[:, 1] - d0), -0.6, 0.6)
+        np.testing.assert_allclose(got[i], want, rtol=1e-5, atol=1e-6)
+    if speed <= 1.0:  # frozen: a standing car's plan keeps its steering, no twist at all
+        np.testing.assert_allclose(got[..., 1], np.broadcast_to(c[:, -1, 1:2], (3, T)),
+                                   atol=1e-7)
+    if speed >= 3.0:  # thawed: the hold alone
+        hold_only = V.VAEConfig(steer_hold_speeds=(3.0, 8.0), steer_hold_steps=5, max_steer=0.6)
+        np.testing.assert_allclose(
+            got, np.asarray(V.hold_current_steering(jnp.asarray(x), jnp.asarray(c), hold_only)),
+            rtol=0, atol=1e-7)
+    np.testing.assert_array_equal(got[..., 0], x[..., 0])
+
+
+def test_steer_freeze_config_round_trip_and_errors(tmp_path):
+    cfg = V.VAEConfig(steer_freeze_speeds=(1, 3))
+    assert cfg.steer_freeze_speeds == (1.0, 3.0)
+    assert V.VAEConfig.from_dict(cfg.to_dict()) == cfg
+    old = cfg.to_dict()
+    del old["steer_freeze_speeds"]  # a model saved before the field: no freeze
+    assert V.VAEConfig.from_dict(old).steer_freeze_speeds is None
+    for bad in ((3.0, 1.0), (-1.0, 2.0), (1.0,)):
+        with pytest.raises(ValueError, match="steer_freeze_speeds"):
+            V.VAEConfig(steer_freeze_speeds=bad)
+
+
 def test_held_steering_keeps_the_rollout_curvature_continuous_and_cuts_the_twist():
     """A slow car whose current steering is 0.5 rad and a plan of straight steering: with the
     hold its first planned curvature equals the current one, and the twist (sum of squared

@@ -214,6 +214,14 @@ class VAEConfig:
         the twist most (the jump's squared rate spread over K steps) but carries the
         recorded steering's noise into the path (slow plans then curve where the experts
         do not); see `VAETrainConfig.steer_hold_speeds` for the val numbers.
+      steer_freeze_speeds: (v_freeze, v_thaw) m/s, or None. Below v_freeze the decoded
+        steering stays at the current steering angle for the whole plan (after the hold);
+        between v_freeze and v_thaw its deviation from that angle is scaled by
+        (v - v_freeze) / (v_thaw - v_freeze). Why: below ~1 m/s a car moves too little in
+        2 s for steering to shape the path and the loss never sees it (`min_steer_speed`),
+        so the decoder's steering there is untrained; the hold only fixes its first
+        step, and the rest still swings the curvature of a standing car, which the
+        twist cost charges at any speed (`VAETrainConfig.steer_freeze_speeds`).
     """
 
     latent_dim: int = 5
@@ -245,6 +253,7 @@ class VAEConfig:
     route_features: bool = False
     steer_hold_speeds: tuple[float, float] | None = None
     steer_hold_steps: int = 5
+    steer_freeze_speeds: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.steer_hold_speeds is not None:
@@ -253,6 +262,13 @@ class VAEConfig:
                 raise ValueError("VAEConfig.steer_hold_speeds: expected (v_hold, v_free) with "
                                  f"0 <= v_hold < v_free (m/s), got {self.steer_hold_speeds!r}")
             object.__setattr__(self, "steer_hold_speeds", hold)
+        if self.steer_freeze_speeds is not None:
+            freeze = tuple(float(v) for v in self.steer_freeze_speeds)
+            if len(freeze) != 2 or not 0.0 <= freeze[0] < freeze[1]:
+                raise ValueError("VAEConfig.steer_freeze_speeds: expected (v_freeze, v_thaw) "
+                                 f"with 0 <= v_freeze < v_thaw (m/s), got "
+                                 f"{self.steer_freeze_speeds!r}")
+            object.__setattr__(self, "steer_freeze_speeds", freeze)
         if self.steer_hold_steps < 1:
             raise ValueError(f"VAEConfig.steer_hold_steps must be >= 1, got "
                              f"{self.steer_hold_steps}")
@@ -322,16 +338,18 @@ class VAEConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["conv_channels"] = list(self.conv_channels)
-        if self.steer_hold_speeds is not None:
-            d["steer_hold_speeds"] = list(self.steer_hold_speeds)
+        for name in ("steer_hold_speeds", "steer_freeze_speeds"):
+            if d[name] is not None:
+                d[name] = list(d[name])
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> VAEConfig:
         d = dict(d)
         d["conv_channels"] = tuple(d["conv_channels"])
-        if d.get("steer_hold_speeds") is not None:
-            d["steer_hold_speeds"] = tuple(d["steer_hold_speeds"])
+        for name in ("steer_hold_speeds", "steer_freeze_speeds"):
+            if d.get(name) is not None:
+                d[name] = tuple(d[name])
         return cls(**d)
 
 
@@ -599,16 +617,24 @@ def hold_current_steering(controls: jnp.ndarray, context: jnp.ndarray,
     for their raw (unsmoothed) contexts `(B, H, C)`: steering_t += a(v) (delta_0 - steering_0)
     max(1 - t / K, 0) with K = `steer_hold_steps`, delta_0 the last history steering (context
     channel 1), v the current speed (channel 2) and a(v) = clip((v_free - v) / (v_free -
-    v_hold), 0, 1); the result is clipped to +-max_steer. Identity when `steer_hold_speeds`
-    is None."""
-    if config.steer_hold_speeds is None:
+    v_hold), 0, 1). Then `steer_freeze_speeds` (v_freeze, v_thaw): steering_t = delta_0 +
+    b(v) (steering_t - delta_0) with b(v) = clip((v - v_freeze) / (v_thaw - v_freeze), 0, 1).
+    The result is clipped to +-max_steer. Identity when both are None."""
+    if config.steer_hold_speeds is None and config.steer_freeze_speeds is None:
         return controls
-    v_hold, v_free = config.steer_hold_speeds
     current = context[:, -1, 1:2]
-    amp = jnp.clip((v_free - context[:, -1, 2:3]) / (v_free - v_hold), 0.0, 1.0)
-    t = jnp.arange(controls.shape[-2], dtype=jnp.float32)
-    ramp = jnp.maximum(1.0 - t / config.steer_hold_steps, 0.0)
-    steer = controls[..., 1] + amp * (current - controls[..., :1, 1]) * ramp
+    speed = context[:, -1, 2:3]
+    steer = controls[..., 1]
+    if config.steer_hold_speeds is not None:
+        v_hold, v_free = config.steer_hold_speeds
+        amp = jnp.clip((v_free - speed) / (v_free - v_hold), 0.0, 1.0)
+        t = jnp.arange(controls.shape[-2], dtype=jnp.float32)
+        ramp = jnp.maximum(1.0 - t / config.steer_hold_steps, 0.0)
+        steer = steer + amp * (current - steer[..., :1]) * ramp
+    if config.steer_freeze_speeds is not None:
+        v_freeze, v_thaw = config.steer_freeze_speeds
+        thaw = jnp.clip((speed - v_freeze) / (v_thaw - v_freeze), 0.0, 1.0)
+        steer = current + thaw * (steer - current)
     steer = jnp.clip(steer, -config.max_steer, config.max_steer)
     return jnp.stack([controls[..., 0], steer], axis=-1)
 

@@ -70,7 +70,8 @@ class VAETrainConfig:
       latent_dim, conv_channels, kernel_size, hidden, smoothing_steps, init_log_std,
         steer_target, min_steer_speed, per_channel_sigma, position_weight, steer_output,
         kl_weight, decoder, decoder_layers, latent_gate, prior_match_weight,
-        prior_match_bandwidth, output_match_weight, steer_hold_speeds, steer_hold_steps: the
+        prior_match_bandwidth, output_match_weight, steer_hold_speeds, steer_hold_steps,
+        steer_freeze_speeds: the
         model's `models.vae.VAEConfig` fields of these names (`vae_config` passes every
         field the two share, so a field added here reaches the model without more code);
         the loss fields and steer_hold_speeds default to the trained setting, not to
@@ -137,6 +138,14 @@ class VAETrainConfig:
     # -8.4 in 50 scenes), (3, 8) leaves those scenes untouched.
     steer_hold_speeds: tuple[float, float] | None = (3.0, 8.0)
     steer_hold_steps: int = 5
+    # Chosen on val (outputs of `experiments.flow_sweep` with the fast-profile VAE and
+    # FlowPlan, 256 scenes, 3 seeds; the freeze applied at decode time to those models).
+    # FlowPlan best-of-16 - random Frenet best-of-1024, paired: without the freeze -0.37
+    # [-1.21, 0.46] (Lankershim +2.32 [1.51, 3.24], twist +2.70 of its +3.76 below 3 m/s);
+    # (1, 3) m/s -0.93 [-1.70, -0.14] (Lankershim +1.23); (0, 3) and (2, 5) the same within
+    # 0.02; a freeze from the hold's (3, 8) m/s -1.03 but the prior's p90 |y_T| / experts'
+    # at 3-8 m/s 0.91 -> 1.30 (outside the 25 % target), (1, 3) leaves it at 0.91.
+    steer_freeze_speeds: tuple[float, float] | None = (1.0, 3.0)
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
     keep_checkpoints: int = 3
@@ -154,8 +163,9 @@ class VAETrainConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["conv_channels"] = list(self.conv_channels)
-        if self.steer_hold_speeds is not None:
-            d["steer_hold_speeds"] = list(self.steer_hold_speeds)
+        for name in ("steer_hold_speeds", "steer_freeze_speeds"):
+            if d[name] is not None:
+                d[name] = list(d[name])
         return d
 
 
@@ -409,6 +419,10 @@ def main(argv: list[str] | None = None) -> int:
                    default=VAETrainConfig.steer_hold_speeds,
                    help="V_HOLD,V_FREE (m/s) or 'none' (models.vae.VAEConfig.steer_hold_speeds)")
     p.add_argument("--steer-hold-steps", type=int, default=VAETrainConfig.steer_hold_steps)
+    p.add_argument("--steer-freeze-speeds", type=_hold_speeds,
+                   default=VAETrainConfig.steer_freeze_speeds,
+                   help="V_FREEZE,V_THAW (m/s) or 'none' "
+                        "(models.vae.VAEConfig.steer_freeze_speeds)")
     p.add_argument("--max-files", type=int, default=None, help="use only the first N files")
     p.add_argument("--synthetic", action="store_true", help="built-in synthetic scenes")
     p.add_argument("--no-resume", action="store_true", help="start over in --out")
@@ -436,6 +450,7 @@ def main(argv: list[str] | None = None) -> int:
                              route_features=bool(args.route_features),
                              steer_hold_speeds=args.steer_hold_speeds,
                              steer_hold_steps=args.steer_hold_steps,
+                             steer_freeze_speeds=args.steer_freeze_speeds,
                              progress=not args.no_progress)
         run_dir = out if args.sweep is None else out / f"D{d}"
         t0 = time.perf_counter()
