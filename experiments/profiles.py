@@ -162,6 +162,12 @@ PAPER = Profile(
 #   random Frenet's best-of-1024 (largest per-scene loss 22 instead of 67), -0.87 against
 #   the sigma-VAE's best-of-64; 40 epochs (val objective -9.47 -> -10.25, flat from epoch
 #   30) -2.11 [-3.09, -1.17] and -1.38 [-1.66, -1.08], Spearman 0.75.
+# - those val scenes were all US-101 (the map-id split left Lankershim out of val). With
+#   the time-disjoint Lankershim val (`data.dataset.assign_splits`), VAE and flow
+#   retrained, 40 epochs at T = 0.25: -0.37 [-1.21, 0.46] (US-101 -3.07, Lankershim +2.32
+#   [1.51, 3.24]), -1.99 [-2.44, -1.55] against the sigma-VAE, Spearman 0.77; with the
+#   sigma-VAE's steering freeze below 1 m/s applied to those models at decode time
+#   (`VAETrainConfig.steer_freeze_speeds`) -0.93 [-1.70, -0.14].
 FAST = dataclasses.replace(
     PAPER,
     name="fast",
