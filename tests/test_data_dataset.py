@@ -23,6 +23,7 @@ from flowplan_jax.data.dataset import (
     select_files,
     snippet_metrics,
     split_folder,
+    synthetic_hash,
     vehicle_groups,
     vehicle_ids_of,
 )
@@ -290,6 +291,18 @@ def test_bad_folders_and_synthetic_default(tmp_path):
         load_dataset(tmp_path, progress=False)
     ds = load_dataset(None, DatasetConfig(synthetic_sizes=(6, 3, 3)))
     assert [len(ds.split(s)) for s in SPLITS] == [6, 3, 3]
-    assert ds.data_hash == "synthetic-0" and ds.source is None
+    assert ds.data_hash.startswith("synthetic-0-") and ds.source is None
+    # The built-in scenes' hash follows what builds them, as the real-data build hash does.
+    import dataclasses
+
+    from flowplan_jax.data.scene_config import SceneConfig
+    from flowplan_jax.dynamics import InverseConfig
+
+    cfg = DatasetConfig(synthetic_sizes=(6, 3, 3))
+    assert synthetic_hash(cfg) == ds.data_hash
+    assert synthetic_hash(dataclasses.replace(cfg, synthetic_sizes=(6, 3, 4))) != ds.data_hash
+    assert synthetic_hash(dataclasses.replace(cfg, scene=SceneConfig(inverse=InverseConfig()))
+                          ) != ds.data_hash
+    assert synthetic_hash(dataclasses.replace(cfg, seed=1)).startswith("synthetic-1-")
     with pytest.raises(ValueError, match="split_fractions"):
         DatasetConfig(split_fractions=(0.5, 0.5, 0.5))

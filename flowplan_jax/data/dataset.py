@@ -96,6 +96,7 @@ __all__ = [
     "load_dataset",
     "select_files",
     "split_folder",
+    "synthetic_hash",
 ]
 
 CACHE_VERSION = 8  # 7: map-only lanes (current + side lanes), speed limit; 8: TRACKED_INVERSE
@@ -148,7 +149,7 @@ class Dataset:
     - `data_hash`: sha256 (hex, 16 chars) of the source files' names and bytes, the
       `DatasetConfig` (scene building included), the split map and `CACHE_VERSION`: the
       identity of the built scenes, so a model trained on scenes built another way is
-      stale in `provenance` ("synthetic-<seed>" for the built-in scenes).
+      stale in `provenance` (`synthetic_hash` for the built-in scenes).
     - `split_of`: file name -> split; `filtered`: filter name -> snippets dropped.
     - `source`: the data folder (None for synthetic); `from_cache`: loaded from the cache;
       `build_seconds`: time spent building (None when loaded from the cache).
@@ -524,6 +525,13 @@ def _build(
     return out, filtered, headings
 
 
+def synthetic_hash(config: DatasetConfig) -> str:
+    """`Dataset.data_hash` of the built-in scenes: "synthetic-<seed>-" and 8 hex chars of
+    what they are built from (the scene config and the split sizes)."""
+    text = f"{CACHE_VERSION}|{config.scene!r}|{tuple(config.synthetic_sizes)}"
+    return f"synthetic-{config.seed}-{hashlib.sha256(text.encode()).hexdigest()[:8]}"
+
+
 def _synthetic(config: DatasetConfig) -> Dataset:
     from flowplan_jax.data.synthetic import synthetic_scenes
 
@@ -533,7 +541,7 @@ def _synthetic(config: DatasetConfig) -> Dataset:
     }
     return Dataset(
         **batches,
-        data_hash=f"synthetic-{config.seed}",
+        data_hash=synthetic_hash(config),
         split_of={},
         filtered={},
         source=None,
