@@ -34,7 +34,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from flowplan_jax.geometry import wrap_angle
+from flowplan_jax.geometry import safe_sinc, wrap_angle
 from flowplan_jax.types import DT, Trajectory
 
 __all__ = [
@@ -180,7 +180,7 @@ def _step(
     decel = jnp.where(stops, -a, 1.0)
     ds = jnp.where(stops, v * v / (2.0 * decel), 0.5 * (v + v_next) * dt)
     dtheta = kappa * ds
-    chord = ds * jnp.sinc(dtheta / (2.0 * jnp.pi))  # jnp.sinc(u) = sin(pi u) / (pi u)
+    chord = ds * safe_sinc(dtheta / (2.0 * jnp.pi))  # safe_sinc(u) = sin(pi u) / (pi u)
     mid = theta + 0.5 * dtheta
     return x + chord * jnp.cos(mid), y + chord * jnp.sin(mid), theta + dtheta, v_next
 
@@ -292,7 +292,7 @@ def _initial_guess(
     chord = pos[1:] - pos[:-1]
     chord_len = jnp.sqrt(jnp.sum(chord * chord, axis=-1) + 1e-12)
     dtheta = wrap_angle(theta[1:] - theta[:-1])
-    ds = chord_len / jnp.sinc(dtheta / (2.0 * jnp.pi))
+    ds = chord_len / safe_sinc(dtheta / (2.0 * jnp.pi))
     kappa = dtheta * ds / (ds * ds + inv.min_distance**2)
     steer = jnp.arctan(kappa * bic.wheelbase)
     v = jnp.maximum(speed, 0.0)

@@ -93,6 +93,24 @@ _SIN_POLY = (-1.9515295891e-4, 8.3321608736e-3, -1.6666654611e-1)
 _COS_POLY = (2.443315711809948e-5, -1.388731625493765e-3, 4.166664568298827e-2)
 
 
+def safe_sinc(u: jnp.ndarray) -> jnp.ndarray:
+    """`sin(pi u) / (pi u)` (1 at 0), like `jnp.sinc`, with a derivative that is right near 0.
+
+    `jnp.sinc`'s float32 derivative is exact only at u = 0: for 0 < |u| < ~1e-6 it is
+    computed as (cos(pi u) pi u - sin(pi u)) / (pi u^2) and comes out 0, 1e5 or -inf (at
+    1e-21) where the true value is -pi^2 u / 3, and up to |u| ~ 1e-2 the cancellation
+    still costs percents. Below |u| = 0.05 this takes the Taylor series 1 - x / 6 + x^2 /
+    120 - x^3 / 5040 in x = (pi u)^2 (next term (pi u)^8 / 362880 < 1e-12); the division
+    runs on a placeholder there (double where), so both branches stay finite.
+    """
+    u = jnp.asarray(u)
+    small = jnp.abs(u) < 0.05
+    safe = jnp.where(small, 1.0, u)
+    x = (jnp.pi * u) ** 2
+    series = 1.0 - x / 6.0 * (1.0 - x / 20.0 * (1.0 - x / 42.0))
+    return jnp.where(small, series, jnp.sin(jnp.pi * safe) / (jnp.pi * safe))
+
+
 def sincos(angle: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     """`(sin(angle), cos(angle))` (float32) from one shared range reduction.
 

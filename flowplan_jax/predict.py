@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from flowplan_jax.geometry import wrap_angle
+from flowplan_jax.geometry import safe_sinc, wrap_angle
 from flowplan_jax.types import DT, HORIZON_STEPS
 
 __all__ = [
@@ -143,7 +143,7 @@ def predict_actors(
     omega = jnp.clip(omega, -limit, limit)
     dth = omega * t  # (A, T)
     # x displacement = v t sinc(dth/2) cos(th0 + dth/2): the chord of the arc.
-    chord = dist_cv * jnp.sinc(dth / (2.0 * jnp.pi))
+    chord = dist_cv * safe_sinc(dth / (2.0 * jnp.pi))
     mid = th0 + 0.5 * dth
     ct = jnp.stack([x0 + chord * jnp.cos(mid), y0 + chord * jnp.sin(mid), th0 + dth], -1)
 

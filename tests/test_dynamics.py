@@ -388,3 +388,29 @@ def test_inverse_on_real_ngsim_tracks(data_dir, invert_jit, inverse):
     assert np.median(err[:, -1]) < 0.05  # m, after 2 s
     assert np.percentile(err[:, -1], 95) < 0.4
     assert np.sqrt(np.mean(err**2)) < 0.15
+
+
+def test_rollout_gradient_finite_for_a_standing_car_with_near_zero_steering():
+    """A standing car whose plan brakes, then pulls away, with a steering of 6.7e-20 rad (what
+    a frozen decoder steering of a car whose recovered steering is ~0 gives): jnp.sinc's
+    derivative at the resulting tiny heading change was -inf, and the rollout's gradient NaN
+    (the sigma-VAE's position loss then skipped its steps). The gradient must be finite and
+    agree with central differences of the acceleration controls in float64 terms."""
+    accel = np.array([-0.1028, -0.2262, -0.198, 0.4699, 0.3542, 1.2475, -0.6972, 0.45],
+                     np.float32)
+    controls = np.stack([accel, np.full_like(accel, 6.667908e-20)], -1)[None]
+    s0 = jnp.zeros((1, 6), jnp.float32)
+
+    def end_x(u):
+        tr = rollout_bicycle(s0, u)
+        return jnp.sum(tr.x) + jnp.sum(tr.y) + jnp.sum(tr.heading) + jnp.sum(tr.speed)
+
+    grad = np.asarray(jax.grad(end_x)(jnp.asarray(controls)))
+    assert np.all(np.isfinite(grad))
+    eps = 1e-2
+    for t in (3, 5, 7):  # moving steps: central differences of the acceleration
+        up, dn = controls.copy(), controls.copy()
+        up[0, t, 0] += eps
+        dn[0, t, 0] -= eps
+        fd = (float(end_x(jnp.asarray(up))) - float(end_x(jnp.asarray(dn)))) / (2 * eps)
+        assert grad[0, t, 0] == pytest.approx(fd, rel=2e-2, abs=1e-4)

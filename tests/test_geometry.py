@@ -393,3 +393,27 @@ def test_sincos_matches_float64_and_its_derivatives():
     dc = jax.jit(jax.vmap(jax.grad(lambda a: g.sincos(a)[1])))(x)
     np.testing.assert_allclose(ds, np.cos(x.astype(np.float64)), atol=1e-6)
     np.testing.assert_allclose(dc, -np.sin(x.astype(np.float64)), atol=1e-6)
+
+
+def _sinc_and_derivative_f64(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float64 sin(pi u) / (pi u) and its derivative (cos(x) x - sin(x)) / (x^2) * pi, x = pi
+    u, by the series below 1e-4 where float64 cancellation would start to show."""
+    x = np.pi * u.astype(np.float64)
+    small = np.abs(x) < 1e-4
+    xs = np.where(small, 1.0, x)
+    val = np.where(small, 1 - x**2 / 6, np.sin(xs) / xs)
+    der = np.where(small, -x / 3 + x**3 / 30, (np.cos(xs) * xs - np.sin(xs)) / xs**2) * np.pi
+    return val, der
+
+
+def test_safe_sinc_values_and_gradient_match_float64_near_zero():
+    u = np.array([0.0, 1e-21, -1e-19, 1e-12, 3e-7, -1e-4, 1e-3, 1.2e-3, 0.0499, 0.05, -0.3,
+                  0.5, 2.5], np.float32)
+    want, dwant = _sinc_and_derivative_f64(u)
+    got = np.asarray(g.safe_sinc(jnp.asarray(u)))
+    dgot = np.asarray(jax.vmap(jax.grad(g.safe_sinc))(jnp.asarray(u)))
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-7)
+    np.testing.assert_allclose(dgot, dwant, rtol=1e-5, atol=1e-7)
+    # jnp.sinc itself gets these derivatives wrong (why safe_sinc exists).
+    d_jnp = np.asarray(jax.vmap(jax.grad(jnp.sinc))(jnp.asarray(u[:4])))
+    assert not np.allclose(d_jnp, dwant[:4], rtol=1e-5, atol=1e-7)
