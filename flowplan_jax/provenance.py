@@ -61,6 +61,8 @@ ADDED_OPTIONS: dict[str, Any] = {
     # models.vae.VAEConfig / train.vae.VAETrainConfig: the low-speed steering hold (issue 12)
     "steer_hold_speeds": None,
     "steer_hold_steps": 5,
+    # the low-speed steering freeze (issue 12)
+    "steer_freeze_speeds": None,
 }
 
 

@@ -100,6 +100,10 @@ def test_assign_splits_time_disjoint_val_hand_example():
     assert [n for n in names if split[n] == "val"] == ["USA_B-1_5_T-1.xml", "USA_B-1_6_T-1.xml"]
     assert {split[f"USA_B-1_{k}_T-1.xml"] for k in (1, 2, 3, 4)} == {"train"}
     assert {split[f"USA_B-2_{k}_T-1.xml"] for k in (1, 2)} == {"test"}
+    # A file whose vehicle ids could not be read is not moved: {4} is then the best set.
+    blind = {**ids, "USA_B-1_5_T-1.xml": frozenset(), "USA_B-1_6_T-1.xml": frozenset()}
+    split = assign_splits(names, (0.6, 0.2, 0.2), vehicle_ids=blind)
+    assert [n for n in names if split[n] == "val"] == ["USA_B-1_4_T-1.xml"]
     # A location whose map ids already fill val is left as the map-id rule has it.
     many = [f"USA_C-{g}_1_T-1.xml" for g in range(1, 5)]
     assert assign_splits(many, vehicle_ids={n: frozenset({1}) for n in many}) == \

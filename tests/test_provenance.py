@@ -46,14 +46,14 @@ def test_options_added_later_keep_old_hashes_at_their_old_value():
     # now sets them (300, True): at their ADDED_OPTIONS values (0, False) the hash is the
     # old one, at the trained values a new model.
     old_vae = dataclasses.replace(FAST.vae, output_match_weight=0.0, route_features=False,
-                                  steer_hold_speeds=None)
+                                  steer_hold_speeds=None, steer_freeze_speeds=None)
     assert prov.config_hash(old_vae) == "c7fdc8083031275e"
     assert prov.config_hash(FAST.vae) != "c7fdc8083031275e"
     assert prov.config_hash(dataclasses.replace(old_vae, route_features=True)) != (
         "c7fdc8083031275e")
     for name in ("latent_gate", "prior_match_weight", "prior_match_bandwidth",
                  "output_match_weight", "route_features", "steer_hold_speeds",
-                 "steer_hold_steps"):
+                 "steer_hold_steps", "steer_freeze_speeds"):
         assert getattr(old_vae, name) == prov.ADDED_OPTIONS[name]
     # nested: the flows' cost config gained the road term (w_road = 0 in the paper's cost)
     assert prov.config_hash(FAST.naf) == "6dc25c9c5107ab90"

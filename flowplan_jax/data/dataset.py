@@ -219,9 +219,14 @@ def _time_disjoint_val(
     train_names: list[str], vehicle_ids: dict[str, frozenset[int]], target: float, seed: int
 ) -> list[str]:
     """Whole vehicle groups of `train_names` to move to val: the set whose file count is
-    closest to `target` (ties: fewer files, then seeded order), never all of them."""
-    groups = vehicle_groups(train_names, vehicle_ids)
-    if len(groups) < 2 or target <= 0:
+    closest to `target` (ties: fewer files, then seeded order), never all of them. A file
+    with no vehicle id read (unreadable, or no vehicles) is not known to be time-disjoint
+    and stays in train."""
+    if target <= 0:
+        return []
+    groups = [g for g in vehicle_groups(train_names, vehicle_ids)
+              if any(vehicle_ids.get(n) for n in g)]
+    if len(groups) < 2:  # train keeps at least one group of readable files
         return []
     groups.sort(key=lambda g: _seeded_key(seed, g[0]))
     best: tuple | None = None
