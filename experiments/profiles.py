@@ -167,7 +167,9 @@ PAPER = Profile(
 #   retrained, 40 epochs at T = 0.25: -0.37 [-1.21, 0.46] (US-101 -3.07, Lankershim +2.32
 #   [1.51, 3.24]), -1.99 [-2.44, -1.55] against the sigma-VAE, Spearman 0.77; with the
 #   sigma-VAE's steering freeze below 1 m/s applied to those models at decode time
-#   (`VAETrainConfig.steer_freeze_speeds`) -0.93 [-1.70, -0.14].
+#   (`VAETrainConfig.steer_freeze_speeds`) -0.93 [-1.70, -0.14]; both retrained with the
+#   freeze -0.38 [-1.18, 0.39] (Lankershim +1.39, US-101 -2.16), -1.13 against the
+#   sigma-VAE, Spearman 0.74: the val target is not met.
 FAST = dataclasses.replace(
     PAPER,
     name="fast",

@@ -145,6 +145,10 @@ class VAETrainConfig:
     # (1, 3) m/s -0.93 [-1.70, -0.14] (Lankershim +1.23); (0, 3) and (2, 5) the same within
     # 0.02; a freeze from the hold's (3, 8) m/s -1.03 but the prior's p90 |y_T| / experts'
     # at 3-8 m/s 0.91 -> 1.30 (outside the 25 % target), (1, 3) leaves it at 0.91.
+    # With VAE and FlowPlan retrained with the freeze (fast profile, outputs/fast_run7's
+    # models, the same sweep): -0.38 [-1.18, 0.39] (Lankershim +1.39 [0.83, 1.98], US-101
+    # -2.16), against the sigma-VAE best-of-64 -1.13 (was -1.99): the decode-time gain did
+    # not carry over to the retrained pair as a whole (one training seed each).
     steer_freeze_speeds: tuple[float, float] | None = (1.0, 3.0)
     bicycle: BicycleConfig = BicycleConfig()
     eval_batch_size: int = 1024
