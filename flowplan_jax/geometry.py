@@ -96,12 +96,12 @@ _COS_POLY = (2.443315711809948e-5, -1.388731625493765e-3, 4.166664568298827e-2)
 def safe_sinc(u: jnp.ndarray) -> jnp.ndarray:
     """`sin(pi u) / (pi u)` (1 at 0), like `jnp.sinc`, with a derivative that is right near 0.
 
-    `jnp.sinc`'s float32 derivative is exact only at u = 0: for 0 < |u| < ~1e-6 it is
-    computed as (cos(pi u) pi u - sin(pi u)) / (pi u^2) and comes out 0, 1e5 or -inf (at
-    1e-21) where the true value is -pi^2 u / 3, and up to |u| ~ 1e-2 the cancellation
-    still costs percents. Below |u| = 0.05 this takes the Taylor series 1 - x / 6 + x^2 /
-    120 - x^3 / 5040 in x = (pi u)^2 (next term (pi u)^8 / 362880 < 1e-12); the division
-    runs on a placeholder there (double where), so both branches stay finite.
+    `jnp.sinc`'s float32 derivative is exact only at u = 0: near it the quotient rule's
+    cancellation gives -inf at u = 1e-21 (and NaN through a rollout), about 8e4 at 7.5e-16
+    and 2 % off at 1e-3, where the true value is about -pi^2 u / 3. Below |u| = 0.05 this
+    takes the Taylor series 1 - x / 6 + x^2 / 120 - x^3 / 5040 in x = (pi u)^2 (next term
+    (pi u)^8 / 362880 < 1e-12); the division runs on a placeholder there (double where), so
+    both branches stay finite.
     """
     u = jnp.asarray(u)
     small = jnp.abs(u) < 0.05
