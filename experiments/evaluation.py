@@ -595,7 +595,8 @@ def summarise_protocol(
     `_sample_efficiency`)
     and, with `meta` (the LABELS of the evaluated scenes, in
     order: used for reporting only), "by_location" and "by_lane_change": {group:
-    {"num_scenes", "table", "best_of_n"}} over that group's scenes.
+    {"num_scenes", "table", "best_of_n", "sample_efficiency" (with FlowPlan)}} over that
+    group's scenes.
     """
     out: dict[str, Any] = {}
     for section in ("table", "table_with_fallbacks"):
@@ -609,14 +610,22 @@ def summarise_protocol(
                                                       num_resamples, seed, references)
     first = next(iter(per.get("table", {}).values()), None)
     n = len(first["values"]["cost"][0]) if first else 0
+    if not n and per.get("best_of_n"):
+        n = np.asarray(next(iter(per["best_of_n"].values()))["cost"]).shape[1]
     for name, groups in _groups(meta, n).items():
         out[name] = {}
         for group, idx in groups.items():
+            curves = _curves(per.get("best_of_n", {}), idx, num_resamples, seed)
             out[name][group] = {
                 "num_scenes": len(idx),
                 "table": _table(per.get("table", {}), idx, num_resamples, seed),
-                "best_of_n": _curves(per.get("best_of_n", {}), idx, num_resamples, seed),
+                "best_of_n": curves,
             }
+            if "flowplan" in curves:
+                sub = {k: v | {"cost": np.asarray(v["cost"], np.float64)[:, idx]}
+                       for k, v in per["best_of_n"].items()}
+                out[name][group]["sample_efficiency"] = _sample_efficiency(
+                    sub, curves, num_resamples, seed, references)
     return out
 
 

@@ -5,7 +5,7 @@ the sigma-VAE's best-of-64), by the report's protocol on val scenes instead of t
     python -m experiments.flow_sweep --data DIR --vae RUN/models/vae \\
         --flows T1=FLOW_RUN_1,T0.5=FLOW_RUN_2 [--scenes 256] [--seeds 3] [--ns 1,4,16,64] \\
         [--references frenet_random=1024,vae=64] [--profile fast] \\
-        [--json outputs/sweep/flow_sweep.json]
+        [--vae-decode steer_freeze_speeds=1,3] [--json outputs/sweep/flow_sweep.json]
 
 The protocol is `experiments.evaluate`'s: a seeded sample of `--scenes` val scenes spread
 over (location, file) (`evaluation.select_scenes`), no fallbacks, the same keys for every
@@ -21,6 +21,7 @@ evaluated on the test split.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -35,6 +36,7 @@ from experiments.profiles import PROFILES
 from flowplan_jax import coverage
 from flowplan_jax.checkpoints import flow_model_folder, load_flow_checkpoint, load_vae_checkpoint
 from flowplan_jax.cli import main_guard
+from flowplan_jax.models.vae import VAEConfig
 from flowplan_jax.paths import atomic_write_json
 from flowplan_jax.samplers.learned import SamplerParams
 from flowplan_jax.train.flow import FlowTrainConfig
@@ -71,6 +73,33 @@ def parse_flows(spec: str) -> list[tuple[str, Path]]:
     return out
 
 
+# VAEConfig fields that act only when decoding (training never reads them back), so a
+# trained sigma-VAE can be evaluated with another setting
+VAE_DECODE_FIELDS = ("steer_hold_speeds", "steer_freeze_speeds")
+
+
+def parse_vae_decode(specs: list[str]) -> dict[str, tuple[float, float] | None]:
+    """["steer_freeze_speeds=1,3", "steer_hold_speeds=none"] -> {field: (lo, hi) or None}
+    for fields of `VAE_DECODE_FIELDS`; the values are checked by `VAEConfig`."""
+    out: dict[str, tuple[float, float] | None] = {}
+    for spec in specs:
+        name, _, value = spec.partition("=")
+        if name not in VAE_DECODE_FIELDS or not value:
+            raise ValueError(f"--vae-decode: expected FIELD=LO,HI or FIELD=none with FIELD "
+                             f"one of {VAE_DECODE_FIELDS}, got {spec!r}")
+        if value.lower() == "none":
+            out[name] = None
+            continue
+        try:
+            lo, hi = (float(v) for v in value.split(","))
+        except ValueError:
+            raise ValueError(f"--vae-decode: {name} expects two speeds LO,HI (m/s) or none, "
+                             f"got {value!r}") from None
+        out[name] = (lo, hi)
+    VAEConfig(**out)  # raises ValueError naming the field for an invalid pair
+    return out
+
+
 def parse_ns(spec: str) -> tuple[int, ...]:
     """"1,4,16" -> (1, 4, 16): ascending positive sample counts."""
     try:
@@ -82,38 +111,46 @@ def parse_ns(spec: str) -> tuple[int, ...]:
     return ns
 
 
-def _train_temperature(folder: Path) -> tuple[float, str]:
-    """(temperature, temperature_mode) a flow run was trained at, from its
+def _train_temperature(folder: Path) -> tuple[float, str, float]:
+    """(temperature, temperature_mode, min_cost_spread) a flow run was trained at, from its
     train_config.json; without the file `FlowTrainConfig`'s defaults, and "fixed" for a
     config written before temperature modes existed."""
     cfg_file = folder / "train_config.json"
+    floor = FlowTrainConfig.min_cost_spread
     if cfg_file.is_file():
         cfg = json.loads(cfg_file.read_text())
         return (float(cfg.get("temperature", FlowTrainConfig.temperature)),
-                str(cfg.get("temperature_mode", "fixed")))
-    return FlowTrainConfig.temperature, FlowTrainConfig.temperature_mode
+                str(cfg.get("temperature_mode", "fixed")),
+                float(cfg.get("min_cost_spread", floor)))
+    return FlowTrainConfig.temperature, FlowTrainConfig.temperature_mode, floor
 
 
 def sweep(
     vae_run: Path, flows: list[tuple[str, Path]], data: Path | None, *, num_scenes: int,
     num_seeds: int, ns: tuple[int, ...], density_scenes: int, spread_samples: int,
     references: tuple[tuple[str, int], ...] = REFERENCES, profile: str = "fast",
-    seed: int = 0, resamples: int = 2000,
+    seed: int = 0, resamples: int = 2000, vae_decode: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The sweep's JSON: {"protocol", "references": {sampler: best-of-N}, "flows": {name:
     {"best_of_n", "sample_efficiency", "density_cost", "spread", "temperature",
-    "per_scene_cost", ...}}, "per_scene_reference_cost", "scenes"} (the per-scene costs
-    are seeds x scenes x ns, in the order of "scenes")."""
+    "per_scene_cost", "by_location", ...}}, "per_scene_reference_cost", "scenes"} (the
+    per-scene costs are seeds x scenes x ns, in the order of "scenes"). `vae_decode`
+    (`parse_vae_decode`) replaces decode-time fields of the sigma-VAE's config for every
+    sampler of the sweep (the references' sigma-VAE and every flow's decoder)."""
     dataset, scenes = load_split(data, PROFILES[profile], "val")
     scenes, meta, chosen = ev.select_scenes(scenes, ev.split_meta(dataset, "val"), num_scenes, seed)
     keys = ev.seed_keys(jax.random.key(seed + EVAL_SEED_OFFSET), num_seeds)
     vae = load_vae_checkpoint(vae_run)
+    if vae_decode:
+        vae = vae.replace(config=dataclasses.replace(vae.config, **vae_decode))
     base = SamplerParams(vae=vae)
     refs = {s: ev.best_of_n_per_scene(base, scenes, s, (n,), keys=keys) for s, n in references}
     out: dict[str, Any] = {
         "protocol": {"split": "val", "num_scenes": ev.num_scenes(scenes), "num_seeds": num_seeds,
                      "ns": list(ns), "fallbacks": False, "seed": seed, "profile": profile,
-                     "references": [list(r) for r in references]},
+                     "references": [list(r) for r in references],
+                     "vae_decode": {k: (list(v) if v is not None else None)
+                                    for k, v in (vae_decode or {}).items()}},
         "references": ev.summarise_protocol({"best_of_n": refs}, num_resamples=resamples,
                                             seed=seed)["best_of_n"],
         "per_scene_reference_cost": {s: refs[s]["cost"] for s in refs},
@@ -125,21 +162,26 @@ def sweep(
         params = SamplerParams(vae=vae, flowplan=load_flow_checkpoint(folder))
         per = {"best_of_n": {"flowplan": ev.best_of_n_per_scene(params, scenes, "flowplan", ns,
                                                                 keys=keys), **refs}}
-        summary = ev.summarise_protocol(per, num_resamples=resamples, seed=seed,
+        summary = ev.summarise_protocol(per, meta, num_resamples=resamples, seed=seed,
                                         references=references)
-        temperature, mode = _train_temperature(folder)
+        temperature, mode, floor = _train_temperature(folder)
         sub = jax.tree.map(lambda a: np.asarray(a)[:density_scenes], scenes)
         dens = coverage.density_cost(params, sub, key=jax.random.key(seed + 1),
                                      densities=("flowplan",), temperature=temperature,
-                                     temperature_mode=mode)["flowplan"]
+                                     temperature_mode=mode,
+                                     min_cost_spread=floor)["flowplan"]
         roll = coverage.sampler_rollouts("flowplan", params, scenes, spread_samples,
                                          key=jax.random.key(seed + 2))
         stopping = folder / "stopping.json"
         out["flows"][name] = {
             "folder": str(folder), "temperature": temperature, "temperature_mode": mode,
+            "min_cost_spread": floor,
             "stopping": json.loads(stopping.read_text()) if stopping.is_file() else None,
             "best_of_n": summary["best_of_n"]["flowplan"],
             "sample_efficiency": summary["sample_efficiency"],
+            "by_location": {loc: {"num_scenes": g["num_scenes"],
+                                  "sample_efficiency": g["sample_efficiency"]}
+                            for loc, g in summary.get("by_location", {}).items()},
             "density_cost": {k: dens[k] for k in ("spearman", "slope")},
             "spread": coverage.spread_stats(roll["xy_T"], speed) | {
                 "speed_bins": [list(b) for b in coverage.SPEED_BINS]},
@@ -180,12 +222,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--density-scenes", type=int, default=64)
     p.add_argument("--spread-samples", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--vae-decode", action="append", default=[], metavar="FIELD=LO,HI|none",
+                   help=f"evaluate the sigma-VAE with another decode-time setting, one of "
+                        f"{VAE_DECODE_FIELDS} (repeatable)")
     p.add_argument("--json", type=Path, default=Path("outputs/sweep/flow_sweep.json"))
     args = p.parse_args(argv)
     try:
         flows = parse_flows(args.flows)
         ns = parse_ns(args.ns)
         references = parse_references(args.references)
+        vae_decode = parse_vae_decode(args.vae_decode)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -195,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     result = sweep(args.vae, flows, args.data, num_scenes=args.scenes, num_seeds=args.seeds,
                    ns=ns, density_scenes=args.density_scenes,
                    spread_samples=args.spread_samples, references=references,
-                   profile=args.profile, seed=args.seed)
+                   profile=args.profile, seed=args.seed, vae_decode=vae_decode)
     atomic_write_json(args.json, result)
     print(f"wrote {args.json}")
     return 0

@@ -255,6 +255,7 @@ def run(
         num_samples=profile.table_samples, density_scenes=min(64, profile.eval_scenes),
         temperature=profile.flowplan.temperature,
         temperature_mode=profile.flowplan.temperature_mode,
+        min_cost_spread=profile.flowplan.min_cost_spread,
         cem_iterations=profile.cem_density_iterations, cem_samples=profile.cem_samples,
         cem_elites=profile.cem_elites))
     stages.timing["evaluate"] = round(time.perf_counter() - eval_start, 1)

@@ -304,6 +304,7 @@ def density_cost(
     num_frenet: int = 32,
     temperature: float = 1.0,
     temperature_mode: str = "fixed",
+    min_cost_spread: float = 0.1,
     cem_iterations: int = 5,
     cem_samples: int = 64,
     cem_elites: int = 8,
@@ -321,7 +322,8 @@ def density_cost(
     The proposal per scene: `num_prior` z ~ N(0, I) and `num_frenet` random Frenet
     trajectories mapped to z = encoder mean of their bicycle-inverse controls; all costed
     as decode(z) rolled out (what the density is a density of). The energy is
-    `candidates.normalised_energy(cost, prior costs, temperature, temperature_mode)`.
+    `candidates.normalised_energy(cost, prior costs, temperature, temperature_mode,
+    min_cost_spread)`: pass the flow's training settings.
     """
     from flowplan_jax.candidates import normalised_energy, scene_costs
     from flowplan_jax.cem import CEMConfig, run_cem
@@ -349,7 +351,8 @@ def density_cost(
             return scene_costs(controls, scene, bicycle, cost)[0]
 
         c = decode_cost(z)
-        energy = normalised_energy(c, c[:num_prior], temperature, temperature_mode)
+        energy = normalised_energy(c, c[:num_prior], temperature, temperature_mode,
+                                   min_cost_spread)
         out = {"cost": c, "energy": energy}
         for j, name in enumerate(densities):
             log_q = _density_fn(name, params, scene)
@@ -367,7 +370,8 @@ def density_cost(
     result: dict[str, Any] = {"proposal": {"num_prior": num_prior, "num_frenet": num_frenet,
                                            "num_scenes": int(res["cost"].shape[0]),
                                            "temperature": temperature,
-                                           "temperature_mode": temperature_mode}}
+                                           "temperature_mode": temperature_mode,
+                                           "min_cost_spread": min_cost_spread}}
     for name in densities:
         lq = res[f"log_q_{name}"]
         rho = spearman(lq, -res["cost"])
@@ -454,6 +458,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--density-scenes", type=int, default=64)
     p.add_argument("--temperature", type=float, default=1.0)
     p.add_argument("--temperature-mode", default="prior_iqr")
+    p.add_argument("--min-cost-spread", type=float, default=0.1,
+                   help="the flow's training floor of the prior cost spread (cost units)")
     p.add_argument("--out", default=None, help="write the JSON here")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
@@ -486,7 +492,8 @@ def main(argv: list[str] | None = None) -> int:
         out["density_cost"] = density_cost(params, sub, key=jax.random.fold_in(key, 1),
                                            densities=(*flows, "vae"),
                                            temperature=args.temperature,
-                                           temperature_mode=args.temperature_mode)
+                                           temperature_mode=args.temperature_mode,
+                                           min_cost_spread=args.min_cost_spread)
     out["split"] = args.split
     out["num_scenes"] = int(scenes.actor_mask.shape[0])
     out["time_s"] = round(time.perf_counter() - t0, 1)

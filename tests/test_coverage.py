@@ -137,6 +137,23 @@ def test_density_cost_prior_density_against_direct_computation(tiny):
     assert float(standard_normal_log_prob(np.zeros((1, 3)))[0]) >= dens[-1]
 
 
+def test_density_cost_slope_follows_the_spread_floor(tiny):
+    """With the floor above every scene's prior cost IQR the energy is (cost - median) /
+    (T * floor): a 10 times larger floor shrinks it 10 times, so the calibration slope of
+    log q against -energy grows exactly 10 times; the Spearman (no energy) is unchanged."""
+    from flowplan_jax.samplers.learned import SamplerParams
+
+    vae, scenes = tiny
+    sub = jax.tree.map(lambda a: a[:2], scenes)
+    outs = [cv.density_cost(SamplerParams(vae=vae), sub, key=jax.random.PRNGKey(1),
+                            densities=("vae",), num_prior=8, num_frenet=4, cem_iterations=1,
+                            cem_samples=8, cem_elites=2, chunk=2, temperature_mode="prior_iqr",
+                            min_cost_spread=floor) for floor in (1e5, 1e6)]
+    assert outs[1]["proposal"]["min_cost_spread"] == 1e6
+    assert outs[1]["vae"]["slope"] == pytest.approx(10.0 * outs[0]["vae"]["slope"], rel=1e-3)
+    assert outs[1]["vae"]["spearman"] == pytest.approx(outs[0]["vae"]["spearman"])
+
+
 def test_results_sections_with_a_flow_gives_both_keys(tiny):
     from flowplan_jax.samplers.learned import SamplerParams
     from flowplan_jax.train import flow as TF

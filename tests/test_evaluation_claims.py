@@ -143,3 +143,22 @@ def test_report_states_both_criteria_and_nothing_more():
     assert ("FlowPlan's interval is not below it at any N up to 4 (paired difference not "
             "below 0 at any N up to 4)." in text)
     assert "from N =" not in text.split("Sample efficiency", 1)[1]
+
+
+def test_sample_efficiency_per_location_uses_only_that_groups_scenes():
+    """FlowPlan wins by 5 on location A's 30 scenes and loses by 5 on B's 10: each group's
+    paired difference is the hand mean over its own scenes, and only A's lies below 0."""
+    per = _per([0.0, -5.0], [1, 16], noise=0.5)
+    fp = np.asarray(per["best_of_n"]["flowplan"]["cost"], np.float64)
+    fp[:, 30:, :] += 10.0
+    per["best_of_n"]["flowplan"]["cost"] = fp.tolist()
+    meta = [{"location": "A" if i < 30 else "B"} for i in range(SCENES)]
+    out = summarise_protocol(per, meta, num_resamples=RESAMPLES)["by_location"]
+    ref = _seed_mean(per["best_of_n"]["frenet_random"], -1)
+    for loc, sl, below in (("A", slice(0, 30), True), ("B", slice(30, None), False)):
+        e = out[loc]["sample_efficiency"]["frenet_random@1024"]
+        d = _seed_mean(per["best_of_n"]["flowplan"], 1)[sl] - ref[sl]
+        assert e["paired_diff"][1] == pytest.approx(d.mean(), abs=1e-12)
+        assert e["reference"]["cost"] == pytest.approx(ref[sl].mean())
+        assert e["paired_below"][1] is below
+        assert out[loc]["num_scenes"] == len(d)

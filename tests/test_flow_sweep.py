@@ -70,6 +70,12 @@ def test_sweep_compares_each_flow_with_the_references_on_val(runs, tmp_path, cap
     spreads = [s for s in a["spread"]["lateral_spread"] if s is not None]
     assert spreads and all(s >= 0 for s in spreads)
     assert "@16 - frenet_random@32" in capsys.readouterr().out
+    locs = [sc["location"] for sc in rep["scenes"]]
+    assert set(a["by_location"]) == set(locs)
+    for loc, g in a["by_location"].items():
+        assert g["num_scenes"] == locs.count(loc)
+        assert len(g["sample_efficiency"]["frenet_random@32"]["paired_diff"]) == 3
+    assert rep["protocol"]["vae_decode"] == {}
     # the scenes are the protocol's sample of the VAL split: their current speeds fill the
     # speed bins that have a spread, and only those
     dataset, val = load_split(None, PROFILES["quick"], "val")
@@ -79,6 +85,33 @@ def test_sweep_compares_each_flow_with_the_references_on_val(runs, tmp_path, cap
         assert (got is None) == (not np.any(bins == b))
 
 
+def test_vae_decode_override_reaches_every_sampler(runs, tmp_path):
+    """Freezing the steering at every speed (0-100 m/s) changes the sigma-VAE reference and
+    the flow's decoded plans, and the protocol records it."""
+    reps = {}
+    for name, extra in (("plain", []),
+                        ("frozen", ["--vae-decode", "steer_freeze_speeds=99,100"])):
+        out = tmp_path / f"{name}.json"
+        assert FS.main(["--vae", str(runs["vae"]), "--flows", f"a={runs['a']}",
+                        "--profile", "quick", "--scenes", "4", "--seeds", "1",
+                        "--ns", "1,16", "--references", "vae=8", "--density-scenes", "2",
+                        "--spread-samples", "4", "--json", str(out), *extra]) == 0
+        reps[name] = json.loads(out.read_text())
+    assert reps["frozen"]["protocol"]["vae_decode"] == {"steer_freeze_speeds": [99.0, 100.0]}
+    for get in (lambda r: r["references"]["vae"]["cost"],
+                lambda r: r["flows"]["a"]["best_of_n"]["cost"]):
+        assert not np.allclose(get(reps["plain"]), get(reps["frozen"]))
+
+
+def test_parse_vae_decode():
+    assert FS.parse_vae_decode(["steer_freeze_speeds=1,3", "steer_hold_speeds=none"]) == {
+        "steer_freeze_speeds": (1.0, 3.0), "steer_hold_speeds": None}
+    for bad, needle in ((["latent_dim=3"], "FIELD"), (["steer_freeze_speeds=3,1"],
+                        "steer_freeze_speeds"), (["steer_hold_speeds=1"], "LO,HI")):
+        with pytest.raises(ValueError, match=needle):
+            FS.parse_vae_decode(bad)
+
+
 @pytest.mark.parametrize("argv, needle", [
     (["--flows", "a"], "NAME=FLOW_RUN"),
     (["--flows", "a=/nonexistent/run"], "/nonexistent/run"),
@@ -86,6 +119,7 @@ def test_sweep_compares_each_flow_with_the_references_on_val(runs, tmp_path, cap
     (["--flows", "a={a}", "--ns", "16,4"], "--ns"),
     (["--flows", "a={a}", "--ns", "1,4"], "16"),
     (["--flows", "a={a}", "--references", "frenet=1024"], "--references"),
+    (["--flows", "a={a}", "--vae-decode", "steer_freeze_speeds=3,1"], "steer_freeze_speeds"),
 ])
 def test_bad_arguments_are_one_line_errors(runs, argv, needle, capsys):
     argv = [a.format(a=runs["a"]) for a in argv]

@@ -219,6 +219,8 @@ def test_config_rejects_vae_variant_and_bad_temperature():
         TF.FlowTrainConfig(variant="vae")
     with pytest.raises(ValueError, match="temperature"):
         TF.FlowTrainConfig(temperature=0.0)
+    with pytest.raises(ValueError, match="min_cost_spread"):
+        TF.FlowTrainConfig(min_cost_spread=0.0)
     with pytest.raises(ValueError, match="needs a sigma-VAE"):
         TF.flow_dim("flowplan", None, 20)
 

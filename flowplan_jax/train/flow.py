@@ -198,6 +198,9 @@ class FlowTrainConfig(FlowArchitecture):
         if self.temperature_mode not in TEMPERATURE_MODES:
             raise ValueError(f"FlowTrainConfig.temperature_mode: must be one of "
                              f"{TEMPERATURE_MODES}, got {self.temperature_mode!r}")
+        if not self.min_cost_spread > 0:
+            raise ValueError("FlowTrainConfig.min_cost_spread: must be > 0, got "
+                             f"{self.min_cost_spread}")
         if self.temperature_mode != "fixed" and self.temperature_samples < 2:
             raise ValueError("FlowTrainConfig.temperature_samples must be >= 2 for a "
                              "normalised temperature_mode")
@@ -553,6 +556,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--temperature", type=float, default=FlowTrainConfig.temperature)
     p.add_argument("--temperature-mode", default=FlowTrainConfig.temperature_mode,
                    choices=TEMPERATURE_MODES)
+    p.add_argument("--min-cost-spread", type=float, default=FlowTrainConfig.min_cost_spread,
+                   help="floor of a scene's prior cost spread in the normalised energy "
+                        "(cost units)")
     p.add_argument("--plateau-patience", type=int, default=FlowTrainConfig.plateau_patience,
                    help="stop after this many epochs without a relative improvement of "
                         "--plateau-min-rel of the val objective (0: run all --epochs)")
@@ -591,6 +597,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = FlowTrainConfig(variant=args.variant, epochs=args.epochs, batch_size=args.batch_size,
                           num_samples=args.num_samples, temperature=args.temperature,
                           temperature_mode=args.temperature_mode,
+                          min_cost_spread=args.min_cost_spread,
                           plateau_patience=args.plateau_patience,
                           plateau_min_rel=args.plateau_min_rel,
                           eval_scenes=args.train_eval_scenes, learning_rate=args.lr,
