@@ -158,6 +158,18 @@ def sweep(
         "flows": {},
     }
     speed = np.asarray(scenes.history.speed)[:, -1]
+    locations = np.array([str(m.get("location", "?")) for m in meta] if meta else
+                         ["?"] * len(speed))
+    iqr = coverage.prior_cost_spread(vae, scenes, key=jax.random.key(seed + 3))
+    out["prior_cost_spread"] = {
+        "statistic": "IQR of the costs of 16 decoded N(0, I) samples per scene",
+        "speed_bins": [list(b) for b in coverage.SPEED_BINS],
+        "all": coverage.binned_percentiles(iqr, speed, qs=(10, 50, 90)),
+        "by_location": {loc: coverage.binned_percentiles(iqr[locations == loc],
+                                                         speed[locations == loc],
+                                                         qs=(10, 50, 90))
+                        for loc in sorted(set(locations))},
+    }
     for name, folder in flows:
         params = SamplerParams(vae=vae, flowplan=load_flow_checkpoint(folder))
         per = {"best_of_n": {"flowplan": ev.best_of_n_per_scene(params, scenes, "flowplan", ns,
@@ -176,6 +188,7 @@ def sweep(
         out["flows"][name] = {
             "folder": str(folder), "temperature": temperature, "temperature_mode": mode,
             "min_cost_spread": floor,
+            "prior_spread_below_floor": float(np.mean(iqr < floor)),
             "stopping": json.loads(stopping.read_text()) if stopping.is_file() else None,
             "best_of_n": summary["best_of_n"]["flowplan"],
             "sample_efficiency": summary["sample_efficiency"],

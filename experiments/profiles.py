@@ -170,12 +170,22 @@ PAPER = Profile(
 #   (`VAETrainConfig.steer_freeze_speeds`) -0.93 [-1.70, -0.14]; both retrained with the
 #   freeze -0.38 [-1.18, 0.39] (Lankershim +1.39, US-101 -2.16), -1.13 against the
 #   sigma-VAE, Spearman 0.74: the val target is not met.
+# - the freeze shrinks a standing car's prior cost spread, the unit of the normalised energy
+#   (`flow_sweep`'s "prior_cost_spread", IQR of 16 prior sample costs: Lankershim below
+#   3 m/s median 0.51 and p10 0.11, against medians 3.2-5.1 in the
+#   moving bins), so those scenes ran at a much lower effective temperature and larger
+#   gradients (train grad norm ~60 against ~10, clipped at 10). `min_cost_spread` 0.1 -> 1.0
+#   (floors 16 % of the val scenes), retrained on the same VAE: -0.50 [-1.27, 0.26] against
+#   random Frenet's best-of-1024 (Lankershim +1.33, US-101 -2.33), -1.25 [-1.74, -0.81]
+#   against the sigma-VAE, Spearman 0.74; the floor-0.1 flow with another training seed
+#   gave -0.27 [-1.09, 0.53], so the gain (0.12-0.23) is within the seed-to-seed spread
+#   (0.11). Kept as the val-best, and because it removes the gradient imbalance.
 FAST = dataclasses.replace(
     PAPER,
     name="fast",
     vae=VAETrainConfig(epochs=30, decoder="split"),
     flowplan=_flow("flowplan", epochs=40, hidden=64, num_components=4, temperature=0.25,
-                   learning_rate=1e-3, plateau_patience=0),
+                   min_cost_spread=1.0, learning_rate=1e-3, plateau_patience=0),
     naf=_flow("naf", epochs=10, hidden=64),
     il=_flow("il", epochs=4, hidden=64),
     latent_sweep=(5,),

@@ -156,6 +156,28 @@ def sampler_rollouts(name: str, params: Any, scenes: Scene, n: int, *, key: jax.
     return _chunked(jax.jit(jax.vmap(one)), scenes, key, chunk)
 
 
+def prior_cost_spread(vae: vae_lib.VAEModel, scenes: Scene, *, key: jax.Array,
+                      num_samples: int = 16, bicycle: BicycleConfig = BicycleConfig(),
+                      cost: CostConfig = CostConfig(), chunk: int = 16) -> np.ndarray:
+    """`(N,)` the IQR (p75 - p25, cost units) of the planner costs of `num_samples` decoded
+    N(0, I) sigma-VAE samples per scene: the spread `candidates.normalised_energy` divides
+    by in the "prior_iqr" mode (the flow trainer draws its own samples, so this is the same
+    statistic, not the same draw)."""
+    from flowplan_jax.candidates import scene_costs
+    from flowplan_jax.samplers import learned
+
+    params = learned.SamplerParams(vae=vae)
+
+    def one(scene: Scene, k: jax.Array) -> jnp.ndarray:
+        ops = learned.latent_ops("vae", params, scene, bicycle)
+        c, _ = scene_costs(ops.decode(jax.random.normal(k, (num_samples, ops.dim))), scene,
+                           bicycle, cost)
+        q75, q25 = jnp.percentile(c, jnp.array([75.0, 25.0]))
+        return q75 - q25
+
+    return _chunked(jax.jit(jax.vmap(one)), scenes, key, chunk)
+
+
 def _current_speed(scenes: Scene) -> np.ndarray:
     return np.asarray(scenes.history.speed)[:, -1]
 

@@ -154,6 +154,29 @@ def test_density_cost_slope_follows_the_spread_floor(tiny):
     assert outs[1]["vae"]["spearman"] == pytest.approx(outs[0]["vae"]["spearman"])
 
 
+def test_prior_cost_spread_matches_a_per_scene_loop(tiny):
+    """Against a loop over scenes: decode the same N(0, I) draws, cost them, np.percentile."""
+    from flowplan_jax.candidates import scene_costs
+    from flowplan_jax.costs import CostConfig
+    from flowplan_jax.dynamics import BicycleConfig
+    from flowplan_jax.models import vae as V
+
+    vae, scenes = tiny
+    sub = jax.tree.map(lambda a: a[:3], scenes)
+    key = jax.random.PRNGKey(4)
+    got = cv.prior_cost_spread(vae, sub, key=key, num_samples=8, chunk=2)
+    assert got.shape == (3,)
+    for i in range(3):
+        scene = jax.tree.map(lambda a, i=i: a[i], sub)
+        z = jax.random.normal(jax.random.fold_in(key, i), (8, vae.config.latent_dim))
+        ctx = V.vae_context(scene)
+        controls = V.decode(vae, z, np.broadcast_to(ctx, (8, *ctx.shape)))
+        c = np.asarray(scene_costs(controls, scene, BicycleConfig(), CostConfig())[0],
+                       np.float64)
+        want = np.percentile(c, 75) - np.percentile(c, 25)
+        assert got[i] == pytest.approx(want, rel=1e-4, abs=1e-4)
+
+
 def test_results_sections_with_a_flow_gives_both_keys(tiny):
     from flowplan_jax.samplers.learned import SamplerParams
     from flowplan_jax.train import flow as TF

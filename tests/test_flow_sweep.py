@@ -76,6 +76,12 @@ def test_sweep_compares_each_flow_with_the_references_on_val(runs, tmp_path, cap
         assert g["num_scenes"] == locs.count(loc)
         assert len(g["sample_efficiency"]["frenet_random@32"]["paired_diff"]) == 3
     assert rep["protocol"]["vae_decode"] == {}
+    spread = rep["prior_cost_spread"]
+    assert sum(spread["all"]["count"]) == 6
+    assert sum(sum(g["count"]) for g in spread["by_location"].values()) == 6
+    got = [v for v in spread["all"]["p50"] if v is not None]
+    assert got and all(v >= 0 for v in got)
+    assert 0.0 <= a["prior_spread_below_floor"] <= 1.0
     # the scenes are the protocol's sample of the VAL split: their current speeds fill the
     # speed bins that have a spread, and only those
     dataset, val = load_split(None, PROFILES["quick"], "val")
