@@ -5,7 +5,8 @@ the sigma-VAE's best-of-64), by the report's protocol on val scenes instead of t
     python -m experiments.flow_sweep --data DIR --vae RUN/models/vae \\
         --flows T1=FLOW_RUN_1,T0.5=FLOW_RUN_2 [--scenes 256] [--seeds 3] [--ns 1,4,16,64] \\
         [--references frenet_random=1024,vae=64] [--profile fast] \\
-        [--vae-decode steer_freeze_speeds=1,3] [--json outputs/sweep/flow_sweep.json]
+        [--vae-decode steer_freeze_speeds=1,3] [--oracle-samples 4096 \\
+        --oracle-accel-offsets 0,2] [--json outputs/sweep/flow_sweep.json]
 
 The protocol is `experiments.evaluate`'s: a seeded sample of `--scenes` val scenes spread
 over (location, file) (`evaluation.select_scenes`), no fallbacks, the same keys for every
@@ -33,7 +34,7 @@ import numpy as np
 from experiments import evaluation as ev
 from experiments.evaluate import EVAL_SEED_OFFSET, load_split
 from experiments.profiles import PROFILES
-from flowplan_jax import coverage
+from flowplan_jax import coverage, stats
 from flowplan_jax.checkpoints import flow_model_folder, load_flow_checkpoint, load_vae_checkpoint
 from flowplan_jax.cli import main_guard
 from flowplan_jax.models.vae import VAEConfig
@@ -100,6 +101,18 @@ def parse_vae_decode(specs: list[str]) -> dict[str, tuple[float, float] | None]:
     return out
 
 
+def parse_offsets(spec: str) -> tuple[float, ...]:
+    """"0,2" -> (0.0, 2.0): distinct accel offset ranges >= 0 (m/s^2)."""
+    try:
+        offs = tuple(float(v) for v in spec.split(","))
+    except ValueError:
+        raise ValueError(f"--oracle-accel-offsets: expected comma-separated numbers, got "
+                         f"{spec!r}") from None
+    if min(offs) < 0 or len(set(offs)) != len(offs):
+        raise ValueError(f"--oracle-accel-offsets: expected distinct values >= 0, got {spec!r}")
+    return offs
+
+
 def parse_ns(spec: str) -> tuple[int, ...]:
     """"1,4,16" -> (1, 4, 16): ascending positive sample counts."""
     try:
@@ -130,13 +143,16 @@ def sweep(
     num_seeds: int, ns: tuple[int, ...], density_scenes: int, spread_samples: int,
     references: tuple[tuple[str, int], ...] = REFERENCES, profile: str = "fast",
     seed: int = 0, resamples: int = 2000, vae_decode: dict[str, Any] | None = None,
+    oracle_samples: int = 0, oracle_offsets: tuple[float, ...] = (0.0,),
 ) -> dict[str, Any]:
     """The sweep's JSON: {"protocol", "references": {sampler: best-of-N}, "flows": {name:
     {"best_of_n", "sample_efficiency", "density_cost", "spread", "temperature",
     "per_scene_cost", "by_location", ...}}, "per_scene_reference_cost", "scenes"} (the
     per-scene costs are seeds x scenes x ns, in the order of "scenes"). `vae_decode`
     (`parse_vae_decode`) replaces decode-time fields of the sigma-VAE's config for every
-    sampler of the sweep (the references' sigma-VAE and every flow's decoder)."""
+    sampler of the sweep (the references' sigma-VAE and every flow's decoder). With
+    `oracle_samples` > 0, "latent_oracle" (`_oracle_section`) and each flow's
+    "minus_oracle" (its best-of-16 minus the first oracle, all scenes and per location)."""
     dataset, scenes = load_split(data, PROFILES[profile], "val")
     scenes, meta, chosen = ev.select_scenes(scenes, ev.split_meta(dataset, "val"), num_scenes, seed)
     keys = ev.seed_keys(jax.random.key(seed + EVAL_SEED_OFFSET), num_seeds)
@@ -170,6 +186,9 @@ def sweep(
                                                          qs=(10, 50, 90))
                         for loc in sorted(set(locations))},
     }
+    if oracle_samples > 0:
+        out["latent_oracle"] = _oracle_section(vae, scenes, locations, refs, oracle_samples,
+                                               oracle_offsets, seed, resamples)
     for name, folder in flows:
         params = SamplerParams(vae=vae, flowplan=load_flow_checkpoint(folder))
         per = {"best_of_n": {"flowplan": ev.best_of_n_per_scene(params, scenes, "flowplan", ns,
@@ -200,8 +219,48 @@ def sweep(
                 "speed_bins": [list(b) for b in coverage.SPEED_BINS]},
             "per_scene_cost": per["best_of_n"]["flowplan"]["cost"],  # seeds x scenes x ns
         }
+        if "latent_oracle" in out:
+            best16 = np.asarray(per["best_of_n"]["flowplan"]["cost"], np.float64).mean(0)[
+                :, list(ns).index(16)]
+            oracle = np.asarray(out["latent_oracle"]["per_scene_cost"][0], np.float64)
+            out["flows"][name]["minus_oracle"] = _by_location_diff(
+                best16, oracle, locations, resamples, seed)
         _print_flow(name, out["flows"][name])
     return out
+
+
+def _by_location_diff(a: np.ndarray, b: np.ndarray, locations: np.ndarray, resamples: int,
+                      seed: int) -> dict[str, Any]:
+    """Mean of the per-scene a - b `(N,)` with its paired 95 % interval, over all scenes and
+    per location."""
+    out = {}
+    for loc in ["all", *sorted(set(locations))]:
+        m = np.ones(len(a), bool) if loc == "all" else locations == loc
+        out[loc] = {"num_scenes": int(m.sum()), "diff": float(np.mean(a[m] - b[m])),
+                    "ci95": stats.paired_difference_ci(a[m], b[m], resamples, seed).tolist()}
+    return out
+
+
+def _oracle_section(vae, scenes, locations: np.ndarray, refs: dict[str, Any], num: int,
+                    offsets: tuple[float, ...], seed: int, resamples: int) -> dict[str, Any]:
+    """`coverage.latent_oracle` per scene (one per accel offset) and its difference from
+    each reference's best-of-N (seed means), all scenes and per location."""
+    sec: dict[str, Any] = {"num_samples": num, "box": 3.0, "accel_offsets": list(offsets),
+                           "per_scene_cost": [], "minus_reference": []}
+    for j, off in enumerate(offsets):
+        c = coverage.latent_oracle(vae, scenes, key=jax.random.key(seed + 4 + j),
+                                   num_samples=num, accel_offset=off)
+        sec["per_scene_cost"].append(c.astype(float).tolist())
+        sec["minus_reference"].append({
+            s: _by_location_diff(c, np.asarray(r["cost"], np.float64).mean(0)[:, -1],
+                                 locations, resamples, seed)
+            for s, r in refs.items()})
+    for off, row in zip(offsets, sec["minus_reference"], strict=True):
+        for ref, d in row.items():
+            print(f"latent oracle (accel offset {off:g}) - {ref}: " + "  ".join(
+                f"{loc} {v['diff']:.2f} [{v['ci95'][0]:.2f}, {v['ci95'][1]:.2f}]"
+                for loc, v in d.items()), flush=True)
+    return sec
 
 
 def _print_flow(name: str, row: dict[str, Any]) -> None:
@@ -238,6 +297,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vae-decode", action="append", default=[], metavar="FIELD=LO,HI|none",
                    help=f"evaluate the sigma-VAE with another decode-time setting, one of "
                         f"{VAE_DECODE_FIELDS} (repeatable)")
+    p.add_argument("--oracle-samples", type=int, default=0,
+                   help="> 0: the latent oracle, the best of this many decoded latents in "
+                        "the |z| <= 3 box per scene (coverage.latent_oracle)")
+    p.add_argument("--oracle-accel-offsets", default="0",
+                   help="comma-separated accel offset ranges (m/s^2) of the oracle, 0 = none")
     p.add_argument("--json", type=Path, default=Path("outputs/sweep/flow_sweep.json"))
     args = p.parse_args(argv)
     try:
@@ -245,6 +309,9 @@ def main(argv: list[str] | None = None) -> int:
         ns = parse_ns(args.ns)
         references = parse_references(args.references)
         vae_decode = parse_vae_decode(args.vae_decode)
+        offsets = parse_offsets(args.oracle_accel_offsets)
+        if args.oracle_samples < 0:
+            raise ValueError(f"--oracle-samples: must be >= 0, got {args.oracle_samples}")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -254,7 +321,8 @@ def main(argv: list[str] | None = None) -> int:
     result = sweep(args.vae, flows, args.data, num_scenes=args.scenes, num_seeds=args.seeds,
                    ns=ns, density_scenes=args.density_scenes,
                    spread_samples=args.spread_samples, references=references,
-                   profile=args.profile, seed=args.seed, vae_decode=vae_decode)
+                   profile=args.profile, seed=args.seed, vae_decode=vae_decode,
+                   oracle_samples=args.oracle_samples, oracle_offsets=offsets)
     atomic_write_json(args.json, result)
     print(f"wrote {args.json}")
     return 0

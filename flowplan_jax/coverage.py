@@ -178,6 +178,37 @@ def prior_cost_spread(vae: vae_lib.VAEModel, scenes: Scene, *, key: jax.Array,
     return _chunked(jax.jit(jax.vmap(one)), scenes, key, chunk)
 
 
+def latent_oracle(vae: vae_lib.VAEModel, scenes: Scene, *, key: jax.Array,
+                  num_samples: int = 4096, box: float = 3.0, accel_offset: float = 0.0,
+                  bicycle: BicycleConfig = BicycleConfig(), cost: CostConfig = CostConfig(),
+                  chunk: int = 16) -> np.ndarray:
+    """`(N,)` the lowest planner cost over `num_samples` sigma-VAE latents drawn uniformly in
+    the box |z_d| <= `box` per scene and decoded: what any sampler in that region of the
+    latent (a flow under the trainer's boundary penalty) can reach at best, so best-of-N
+    minus this is the flow's shortfall and this minus a baseline the latent's. With
+    `accel_offset` > 0 a constant a ~ U(-accel_offset, accel_offset) m/s^2 is added to
+    every decoded acceleration (clipped to the bicycle bounds): the same oracle for a
+    latent with one more, longitudinal, coordinate."""
+    from flowplan_jax.candidates import scene_costs
+    from flowplan_jax.samplers import learned
+
+    params = learned.SamplerParams(vae=vae)
+
+    def one(scene: Scene, k: jax.Array) -> jnp.ndarray:
+        ops = learned.latent_ops("vae", params, scene, bicycle)
+        k_z, k_a = jax.random.split(k)
+        z = jax.random.uniform(k_z, (num_samples, ops.dim), minval=-box, maxval=box)
+        controls = ops.decode(z)
+        if accel_offset > 0:
+            a = jax.random.uniform(k_a, (num_samples, 1), minval=-accel_offset,
+                                   maxval=accel_offset)
+            controls = controls.at[..., 0].set(
+                jnp.clip(controls[..., 0] + a, bicycle.min_accel, bicycle.max_accel))
+        return jnp.min(scene_costs(controls, scene, bicycle, cost)[0])
+
+    return _chunked(jax.jit(jax.vmap(one)), scenes, key, chunk)
+
+
 def _current_speed(scenes: Scene) -> np.ndarray:
     return np.asarray(scenes.history.speed)[:, -1]
 

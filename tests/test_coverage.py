@@ -177,6 +177,35 @@ def test_prior_cost_spread_matches_a_per_scene_loop(tiny):
         assert got[i] == pytest.approx(want, rel=1e-4, abs=1e-4)
 
 
+@pytest.mark.parametrize("offset", [0.0, 1.5])
+def test_latent_oracle_matches_a_per_scene_loop(tiny, offset):
+    """Against a loop: the same uniform box draws (and offsets), decoded, costed, min."""
+    from flowplan_jax.candidates import scene_costs
+    from flowplan_jax.costs import CostConfig
+    from flowplan_jax.dynamics import BicycleConfig
+    from flowplan_jax.models import vae as V
+
+    vae, scenes = tiny
+    sub = jax.tree.map(lambda a: a[:3], scenes)
+    key = jax.random.PRNGKey(5)
+    got = cv.latent_oracle(vae, sub, key=key, num_samples=16, box=2.0, accel_offset=offset,
+                           chunk=2)
+    bic = BicycleConfig()
+    for i in range(3):
+        scene = jax.tree.map(lambda a, i=i: a[i], sub)
+        k_z, k_a = jax.random.split(jax.random.fold_in(key, i))
+        z = np.asarray(jax.random.uniform(k_z, (16, vae.config.latent_dim), minval=-2.0,
+                                          maxval=2.0))
+        assert np.abs(z).max() <= 2.0
+        ctx = V.vae_context(scene)
+        u = np.array(V.decode(vae, z, np.broadcast_to(ctx, (16, *ctx.shape))))
+        if offset:
+            a = np.asarray(jax.random.uniform(k_a, (16, 1), minval=-offset, maxval=offset))
+            u[..., 0] = np.clip(u[..., 0] + a, bic.min_accel, bic.max_accel)
+        c = np.asarray(scene_costs(u, scene, bic, CostConfig())[0], np.float64)
+        assert got[i] == pytest.approx(c.min(), rel=1e-4, abs=1e-4)
+
+
 def test_results_sections_with_a_flow_gives_both_keys(tiny):
     from flowplan_jax.samplers.learned import SamplerParams
     from flowplan_jax.train import flow as TF

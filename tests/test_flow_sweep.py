@@ -46,7 +46,8 @@ def test_sweep_compares_each_flow_with_the_references_on_val(runs, tmp_path, cap
     code = FS.main(["--vae", str(runs["vae"]), "--flows", f"a={runs['a']},b={runs['b']}",
                     "--profile", "quick", "--scenes", "6", "--seeds", "1", "--ns", "1,4,16",
                     "--references", "frenet_random=32,vae=8", "--density-scenes", "3",
-                    "--spread-samples", "4", "--json", str(out)])
+                    "--spread-samples", "4", "--oracle-samples", "8",
+                    "--oracle-accel-offsets", "0,1", "--json", str(out)])
     assert code == 0
     rep = json.loads(out.read_text())
     assert rep["protocol"]["split"] == "val" and rep["protocol"]["num_scenes"] == 6
@@ -82,6 +83,15 @@ def test_sweep_compares_each_flow_with_the_references_on_val(runs, tmp_path, cap
     got = [v for v in spread["all"]["p50"] if v is not None]
     assert got and all(v >= 0 for v in got)
     assert 0.0 <= a["prior_spread_below_floor"] <= 1.0
+    oracle = rep["latent_oracle"]
+    assert oracle["accel_offsets"] == [0.0, 1.0] and len(oracle["per_scene_cost"]) == 2
+    o = np.asarray(oracle["per_scene_cost"][0])
+    fr = np.asarray(rep["per_scene_reference_cost"]["frenet_random"]).mean(0)[:, -1]
+    d = oracle["minus_reference"][0]["frenet_random"]
+    assert d["all"]["diff"] == pytest.approx(np.mean(o - fr), abs=1e-9)
+    assert sum(d[loc]["num_scenes"] for loc in set(locs)) == 6
+    fp16 = np.asarray(a["per_scene_cost"]).mean(0)[:, 2]
+    assert a["minus_oracle"]["all"]["diff"] == pytest.approx(np.mean(fp16 - o), abs=1e-9)
     # the scenes are the protocol's sample of the VAL split: their current speeds fill the
     # speed bins that have a spread, and only those
     dataset, val = load_split(None, PROFILES["quick"], "val")
@@ -126,6 +136,8 @@ def test_parse_vae_decode():
     (["--flows", "a={a}", "--ns", "1,4"], "16"),
     (["--flows", "a={a}", "--references", "frenet=1024"], "--references"),
     (["--flows", "a={a}", "--vae-decode", "steer_freeze_speeds=3,1"], "steer_freeze_speeds"),
+    (["--flows", "a={a}", "--oracle-accel-offsets", "0,-1"], "--oracle-accel-offsets"),
+    (["--flows", "a={a}", "--oracle-samples", "-1"], "--oracle-samples"),
 ])
 def test_bad_arguments_are_one_line_errors(runs, argv, needle, capsys):
     argv = [a.format(a=runs["a"]) for a in argv]
