@@ -218,7 +218,8 @@ def init_planner_params(
 
     A random network costs the same FLOPs as a trained one. The VAE gets identity
     normalisation statistics; `flow_config` overrides `models.flow_setup.FlowArchitecture`
-    fields (the architecture fields of the trainer's `FlowTrainConfig`); `vae_config` is the
+    fields (the architecture fields of the trainer's `FlowTrainConfig`; `accel_offset` goes
+    to FlowPlan only); `vae_config` is the
     sigma-VAE's config (default `VAEConfig(latent_dim=latent_dim)`; its horizon and history
     are set to the observation's, and its `latent_dim` wins over `latent_dim`). The
     observation sizes come from `example_scene` (one unbatched Scene or Observation) or `sizes`
@@ -242,7 +243,10 @@ def init_planner_params(
     vae = vae_lib.init_vae(vae_cfg, norm, key=k_vae)
     models = {}
     for variant, k in (("flowplan", k_fp), ("naf", k_naf), ("il", k_il)):
-        arch = FlowArchitecture.from_overrides(variant, flow_config)
-        dim = flow_dim(variant, vae, sizes.horizon_steps)
+        overrides = dict(flow_config or {})
+        if variant != "flowplan":  # the acceleration offset is FlowPlan's alone
+            overrides.pop("accel_offset", None)
+        arch = FlowArchitecture.from_overrides(variant, overrides)
+        dim = flow_dim(variant, vae, sizes.horizon_steps, arch.accel_offset)
         models[variant] = build_model(init_params(arch, dim, example, key=k), arch, dim, sizes)
     return SamplerParams(vae=vae, **models)

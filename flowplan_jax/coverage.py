@@ -376,43 +376,62 @@ def density_cost(
     trajectories mapped to z = encoder mean of their bicycle-inverse controls; all costed
     as decode(z) rolled out (what the density is a density of). The energy is
     `candidates.normalised_energy(cost, prior costs, temperature, temperature_mode,
-    min_cost_spread)`: pass the flow's training settings.
+    min_cost_spread)`: pass the flow's training settings. A FlowPlan with an acceleration
+    offset (`FlowConfig.accel_offset`) moves the proposal to its variable (the latent plus
+    the offset coordinate: N(0, I) draws there, Frenet plans at offset 0); "vae" is then
+    the N(0, I) of that variable and "il" reads the latent coordinates.
     """
     from flowplan_jax.candidates import normalised_energy, scene_costs
     from flowplan_jax.cem import CEMConfig, run_cem
     from flowplan_jax.samplers.frenet import frenet_random
+    from flowplan_jax.samplers.learned import with_accel_offset
 
     vae = params.vae
     cem = CEMConfig(iterations=cem_iterations, num_samples=cem_samples, num_elites=cem_elites,
                     alpha=0.8)
     dim = vae.config.latent_dim
+    # a FlowPlan with an acceleration offset lives in the latent plus one coordinate: the
+    # proposal is then built there (prior draws with their N(0, 1) offset, Frenet plans
+    # encoded with offset 0) and a density of the plain latent reads its first `dim`
+    flowplan = getattr(params, "flowplan", None)
+    offset = 0.0 if flowplan is None else float(flowplan.flow_config.accel_offset)
+    full = dim + (1 if offset > 0 else 0)
+
+    def own_dim(name: str) -> int:
+        return full if name in ("vae", "flowplan") else dim
 
     def one(scene: Scene, k: jax.Array):
         k_prior, k_frenet, k_cem = jax.random.split(k, 3)
         ctx = vae_lib.vae_context(scene)
-        z_prior = jax.random.normal(k_prior, (num_prior, dim), jnp.float32)
+        z_prior = jax.random.normal(k_prior, (num_prior, full), jnp.float32)
         zs = [z_prior]
         if num_frenet > 0:
             traj = frenet_random(scene, num_frenet, key=k_frenet)
             u = invert_bicycle(traj, bicycle)
             z_fr, _ = vae_lib.encode(vae, u, jnp.broadcast_to(ctx, (num_frenet, *ctx.shape)))
-            zs.append(z_fr)
+            zs.append(jnp.pad(z_fr, ((0, 0), (0, full - dim))))
         z = jnp.concatenate(zs, 0)
 
         def decode_cost(zz):
-            controls = vae_lib.decode(vae, zz, jnp.broadcast_to(ctx, (zz.shape[0], *ctx.shape)))
+            zz = jnp.pad(zz, ((0, 0), (0, full - zz.shape[-1])))
+            controls = vae_lib.decode(vae, zz[:, :dim],
+                                      jnp.broadcast_to(ctx, (zz.shape[0], *ctx.shape)))
+            if offset > 0:
+                controls = with_accel_offset(controls, offset * zz[:, dim], bicycle)
             return scene_costs(controls, scene, bicycle, cost)[0]
 
         c = decode_cost(z)
-        energy = normalised_energy(c, c[:num_prior], temperature, temperature_mode,
-                                   min_cost_spread)
+        # the energy's unit is the sigma-VAE prior's cost spread, as in training
+        c0 = c[:num_prior] if offset == 0 else decode_cost(z_prior[:, :dim])
+        energy = normalised_energy(c, c0, temperature, temperature_mode, min_cost_spread)
         out = {"cost": c, "energy": energy}
         for j, name in enumerate(densities):
             log_q = _density_fn(name, params, scene)
-            out[f"log_q_{name}"] = log_q(z)
-            res = run_cem(lambda zz, f=log_q: -f(zz), jnp.zeros(dim), jnp.ones(dim), cem,
+            d = own_dim(name)
+            out[f"log_q_{name}"] = log_q(z[:, :d])
+            res = run_cem(lambda zz, f=log_q: -f(zz), jnp.zeros(d), jnp.ones(d), cem,
                           key=jax.random.fold_in(k_cem, j))
-            z0 = jax.random.normal(jax.random.fold_in(k_cem, 100 + j), (cem_samples, dim))
+            z0 = jax.random.normal(jax.random.fold_in(k_cem, 100 + j), (cem_samples, d))
             sets = jnp.concatenate([z0[None], res.samples], 0)
             out[f"cem_cost_{name}"] = jax.vmap(decode_cost)(sets).mean(-1)
             out[f"cem_dens_{name}"] = jnp.concatenate(
@@ -424,7 +443,8 @@ def density_cost(
                                            "num_scenes": int(res["cost"].shape[0]),
                                            "temperature": temperature,
                                            "temperature_mode": temperature_mode,
-                                           "min_cost_spread": min_cost_spread}}
+                                           "min_cost_spread": min_cost_spread,
+                                           "accel_offset": offset}}
     for name in densities:
         lq = res[f"log_q_{name}"]
         rho = spearman(lq, -res["cost"])

@@ -57,6 +57,8 @@ ADDED_OPTIONS: dict[str, Any] = {
     "route_features": False,
     # costs.CostConfig, nested in the flow configs (issue 13's road term)
     "w_road": 0.0,
+    # models.flow_setup.FlowArchitecture (issue 12: a longitudinal latent coordinate)
+    "accel_offset": 0.0,
     "road_half_width": 1.0,
     # models.vae.VAEConfig / train.vae.VAETrainConfig: the low-speed steering hold (issue 12)
     "steer_hold_speeds": None,

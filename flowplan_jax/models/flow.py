@@ -83,6 +83,9 @@ class FlowConfig:
     - `delta`: the squeeze of the reference implementation (see module docstring).
     - `bound`: B, the bisection interval [-B, B] of the inverse.
     - `bisection_steps`: bisection halvings per autoregressive sweep (interval width 2B / 2^n).
+    - `accel_offset`: m/s^2 per unit of the variable's last coordinate, which is then a
+      constant acceleration offset added to the decoded plan ("flowplan" only, 0 = none;
+      see `samplers.learned.latent_ops`). Recorded here so a saved model decodes the same.
     """
 
     dim: int = 5
@@ -94,6 +97,7 @@ class FlowConfig:
     delta: float = 1e-6
     bound: float = 16.0
     bisection_steps: int = 40
+    accel_offset: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("dim", "num_layers", "hidden", "num_hidden_layers", "num_components"):
@@ -105,6 +109,9 @@ class FlowConfig:
             raise ValueError(f"FlowConfig.delta: must be in [0, 1), got {self.delta}")
         if self.bound <= 0:
             raise ValueError(f"FlowConfig.bound: must be positive, got {self.bound}")
+        if not self.accel_offset >= 0:
+            raise ValueError(f"FlowConfig.accel_offset: must be >= 0 m/s^2, got "
+                             f"{self.accel_offset}")
         if self.bisection_steps < 1:
             raise ValueError(
                 f"FlowConfig.bisection_steps: must be >= 1, got {self.bisection_steps}"

@@ -4,7 +4,8 @@ Shared by the trainer (`train.flow`, which imports these back), `checkpoints`
 (random weights for benchmarks, templates for loading) and tests, so that inference code
 never imports `train/`.
 
-- `flow_dim`: D of a variant's flow variable (the VAE latent, or 2T controls for "naf").
+- `flow_dim`: D of a variant's flow variable (the VAE latent, one more coordinate with an
+  acceleration offset, or 2T controls for "naf").
 - `FlowArchitecture`: the network sizes (flow + scene encoder) of a flow model; the
   trainer's `FlowTrainConfig` derives from it (its fields and methods, plus the training
   ones).
@@ -40,7 +41,9 @@ class FlowArchitecture:
     """Network sizes of one flow model (see `models.flow.FlowConfig`, `EncoderConfig`).
 
     `variant` is one of `FLOW_VARIANTS`. The trainer's `FlowTrainConfig` is a subclass:
-    these fields (and defaults) are its architecture fields.
+    these fields (and defaults) are its architecture fields. `accel_offset` > 0 ("flowplan"
+    only) adds one coordinate to the flow variable: a constant acceleration offset of
+    `accel_offset` m/s^2 per unit added to the decoded plan (`FlowConfig.accel_offset`).
     """
 
     variant: str = "flowplan"
@@ -51,12 +54,19 @@ class FlowArchitecture:
     context_dim: int = 64
     encoder_hidden: int = 128
     actor_hidden: int = 64
+    accel_offset: float = 0.0
 
     def __post_init__(self) -> None:
         if self.variant not in FLOW_VARIANTS:
             raise ValueError(
                 f"FlowArchitecture.variant: expected one of {FLOW_VARIANTS}, got {self.variant!r}"
             )
+        if not self.accel_offset >= 0:
+            raise ValueError(f"FlowArchitecture.accel_offset: must be >= 0 m/s^2, got "
+                             f"{self.accel_offset}")
+        if self.accel_offset > 0 and self.variant != "flowplan":
+            raise ValueError(f"FlowArchitecture.accel_offset: only the \"flowplan\" variant "
+                             f"takes an acceleration offset, got variant {self.variant!r}")
 
     @classmethod
     def from_overrides(cls, variant: str, overrides: dict | None = None) -> FlowArchitecture:
@@ -81,16 +91,18 @@ class FlowArchitecture:
         return flow_lib.FlowConfig(dim=dim, num_layers=self.num_layers, hidden=self.hidden,
                                    num_hidden_layers=self.num_hidden_layers,
                                    num_components=self.num_components,
-                                   context_dim=self.context_dim)
+                                   context_dim=self.context_dim,
+                                   accel_offset=self.accel_offset)
 
 
-def flow_dim(variant: str, vae: Any, horizon: int) -> int:
-    """D of the flow variable: the VAE latent size, or 2T for "naf"."""
+def flow_dim(variant: str, vae: Any, horizon: int, accel_offset: float = 0.0) -> int:
+    """D of the flow variable: the VAE latent size (+ 1 with an `accel_offset`), or 2T for
+    "naf"."""
     if variant == "naf":
         return 2 * horizon
     if vae is None:
         raise ValueError(f"variant {variant!r} needs a sigma-VAE (--vae-checkpoint)")
-    return vae.config.latent_dim
+    return vae.config.latent_dim + (1 if accel_offset > 0 else 0)
 
 
 def direction_of(variant: str) -> str:

@@ -9,7 +9,9 @@ Each variant gives, for one scene, three pure functions over its latent space:
 Variants (paper, table "Motion Planning Metrics"):
 
 - "flowplan": the scene-conditioned DSF flow in the sigma-VAE latent, trained by reverse KL
-  to exp(-cost / temperature); IAF direction, one parallel pass.
+  to exp(-cost / temperature); IAF direction, one parallel pass. With
+  `FlowConfig.accel_offset` > 0 its variable has one coordinate more, a constant
+  acceleration offset (`with_accel_offset`).
 - "vae": z ~ N(0, I) decoded by the sigma-VAE (no flow).
 - "naf": the flow directly over the 2T-dimensional control space, no VAE; z is squashed
   into the control bounds by `controls_from_unbounded`.
@@ -70,6 +72,14 @@ def controls_from_unbounded(u: jnp.ndarray, bicycle: BicycleConfig) -> jnp.ndarr
     return jnp.stack([accel, steer], axis=-1)
 
 
+def with_accel_offset(controls: jnp.ndarray, offset: jnp.ndarray,
+                      bicycle: BicycleConfig) -> jnp.ndarray:
+    """Controls `(n, T, 2)` with `offset` `(n,)` m/s^2 added to every acceleration, clipped
+    to the bicycle's acceleration bounds; steering unchanged."""
+    accel = jnp.clip(controls[..., 0] + offset[:, None], bicycle.min_accel, bicycle.max_accel)
+    return jnp.stack([accel, controls[..., 1]], axis=-1)
+
+
 def _require(value: Any, name: str, sampler: str) -> Any:
     if value is None:
         raise ValueError(f"sampler {sampler!r} needs SamplerParams.{name}, which is None")
@@ -115,6 +125,19 @@ def latent_ops(
 
     model = _require(getattr(params, sampler), sampler, sampler)
     context = model.context(scene)
+    latent = vae.config.latent_dim
+    offset = float(getattr(model.flow_config, "accel_offset", 0.0))
+    want = latent + (1 if offset > 0 else 0)
+    if model.flow_config.dim != want:
+        raise ValueError(f"sampler {sampler!r}: its flow's variable has {model.flow_config.dim} "
+                         f"dimensions, the sigma-VAE latent {latent} (accel_offset {offset}): "
+                         f"expected {want}")
+    if offset > 0:
+        def decode_with_offset(z: jnp.ndarray) -> jnp.ndarray:
+            return with_accel_offset(vae_lib.decode_for_context(vae, z[:, :latent], vctx),
+                                     offset * z[:, latent], bicycle)
+
+        decode = decode_with_offset
     if sampler == "flowplan":
         sample = lambda key, n: model.sample(context, key=key, n=n)  # noqa: E731
     else:  # "il": trained zN -> z0 by maximum likelihood, sampled through the inverse

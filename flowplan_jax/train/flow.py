@@ -252,7 +252,7 @@ def _energy_prior(ops, scene: Scene, config: FlowTrainConfig, vae) -> learned.La
     NAF's own "prior" (N(0, I) over 2T squashed controls) is no plan distribution: its
     cost spread is in the thousands, and normalising by it left NAF's target nearly flat
     (its paper-profile table cost was ~4000)."""
-    if vae is None or config.variant in ("flowplan", "vae"):
+    if vae is None or config.variant == "vae":
         return ops
     return learned.latent_ops("vae", learned.SamplerParams(vae=vae), scene, config.bicycle)
 
@@ -339,7 +339,7 @@ def train_flow(
     train = _scenes_of(dataset.train, "dataset.train")
     val = _take(_scenes_of(dataset.val, "dataset.val"), config.eval_scenes)
     horizon = train.expert_controls.shape[-2]
-    dim = flow_dim(config.variant, vae, horizon)
+    dim = flow_dim(config.variant, vae, horizon, config.accel_offset)
     key_init, key_state = jax.random.split(jax.random.PRNGKey(config.seed))
     params0 = init_params(config, dim, _first(train), key=key_init)
     n = train.actor_mask.shape[0]
@@ -425,9 +425,17 @@ def _reference_log_z(batch: dict, config: FlowTrainConfig, dim: int, vae) -> jnp
         if config.variant == "naf":  # N(0, I) over the 2T unbounded controls
             def decode(z):
                 return learned.controls_from_unbounded(z, config.bicycle)
-        else:  # the VAE prior
-            decode = learned.latent_ops("vae", learned.SamplerParams(vae=vae), scene,
-                                        config.bicycle).decode
+        else:  # the VAE prior (with FlowPlan's offset coordinate, if it has one)
+            vae_decode = learned.latent_ops("vae", learned.SamplerParams(vae=vae), scene,
+                                            config.bicycle).decode
+            latent = vae.config.latent_dim
+
+            def decode(z):
+                if dim == latent:
+                    return vae_decode(z)
+                return learned.with_accel_offset(vae_decode(z[:, :latent]),
+                                                 config.accel_offset * z[:, latent],
+                                                 config.bicycle)
         ops = learned.LatentOps(dim, None, decode, flow_lib.standard_normal_log_prob)
         z0 = jax.random.normal(jax.random.fold_in(key, 2), (config.reference_samples, dim))
         c0, _ = scene_costs(ops.decode(z0), scene, config.bicycle, config.cost)
@@ -556,6 +564,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--temperature", type=float, default=FlowTrainConfig.temperature)
     p.add_argument("--temperature-mode", default=FlowTrainConfig.temperature_mode,
                    choices=TEMPERATURE_MODES)
+    p.add_argument("--accel-offset", type=float, default=FlowTrainConfig.accel_offset,
+                   help="flowplan: m/s^2 per unit of an extra latent coordinate added to "
+                        "every decoded acceleration (0 = none)")
     p.add_argument("--min-cost-spread", type=float, default=FlowTrainConfig.min_cost_spread,
                    help="floor of a scene's prior cost spread in the normalised energy "
                         "(cost units)")
@@ -598,6 +609,7 @@ def main(argv: list[str] | None = None) -> int:
                           num_samples=args.num_samples, temperature=args.temperature,
                           temperature_mode=args.temperature_mode,
                           min_cost_spread=args.min_cost_spread,
+                          accel_offset=args.accel_offset,
                           plateau_patience=args.plateau_patience,
                           plateau_min_rel=args.plateau_min_rel,
                           eval_scenes=args.train_eval_scenes, learning_rate=args.lr,
