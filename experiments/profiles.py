@@ -180,12 +180,26 @@ PAPER = Profile(
 #   against the sigma-VAE, Spearman 0.74; the floor-0.1 flow with another training seed
 #   gave -0.27 [-1.09, 0.53], so the gain (0.12-0.23) is within the seed-to-seed spread
 #   (0.11). Kept as the val-best, and because it removes the gradient imbalance.
+# - what remains on Lankershim is the latent's, not the flow's: `flow_sweep --oracle-samples
+#   4096 --oracle-accel-offsets 0,2` (the best of 4096 decoded latents of the |z| <= 3 box
+#   per scene) minus random Frenet's best-of-1024 is +0.82 [0.41, 1.26] on Lankershim
+#   (-3.35 on US-101): no sampler in this latent beats Frenet there, whose best plans
+#   accelerate harder than the sigma-VAE's decoder ever does (the per-term gap at 8-15 m/s
+#   is progress). With a constant acceleration offset in U(-2, 2) m/s^2 added to each
+#   decoded plan the same oracle gives -0.66 [-1.20, -0.11]. Hence `accel_offset`: one more
+#   flow coordinate, times 1 m/s^2, added to every decoded acceleration
+#   (`FlowArchitecture.accel_offset`). Retrained on the same VAE with the same settings:
+#   -1.92 [-2.74, -1.15] against random Frenet's best-of-1024 (Lankershim -0.59 [-1.26,
+#   0.08], US-101 -3.25), paired interval below 0 from N = 4; -2.67 [-3.34, -2.02] against
+#   the sigma-VAE's best-of-64 (which has no offset coordinate); Spearman 0.78; lateral
+#   spread per speed bin 0.19 / 0.35 / 0.55 m above 3 m/s (0.15 / 0.32 / 0.54 without).
 FAST = dataclasses.replace(
     PAPER,
     name="fast",
     vae=VAETrainConfig(epochs=30, decoder="split"),
     flowplan=_flow("flowplan", epochs=40, hidden=64, num_components=4, temperature=0.25,
-                   min_cost_spread=1.0, learning_rate=1e-3, plateau_patience=0),
+                   min_cost_spread=1.0, accel_offset=1.0, learning_rate=1e-3,
+                   plateau_patience=0),
     naf=_flow("naf", epochs=10, hidden=64),
     il=_flow("il", epochs=4, hidden=64),
     latent_sweep=(5,),
