@@ -188,6 +188,15 @@ def evaluate_models(
             f"best_of_n/{sampler}", ev.best_of_n_per_scene, params, scenes, sampler,
             profile.best_of_ns, keys=keys, base=base,
         )
+    offset = flowplan_accel_offset(params)
+    if offset > 0 and "vae" in rows.values():
+        # the ablation of FlowPlan's offset coordinate: the sigma-VAE prior in the flow's
+        # variable (latent + offset coordinate, same scale), sampled without the flow
+        per["best_of_n"]["vae_offset"] = timed(
+            "best_of_n/vae_offset", ev.best_of_n_per_scene, params, scenes, "vae",
+            profile.best_of_ns, keys=keys,
+            base=dataclasses.replace(base, sampler="vae", prior_accel_offset=offset),
+        )
     results |= ev.summarise_protocol(per, meta, num_resamples=profile.bootstrap_resamples,
                                      seed=profile.seed)
     results["num_seeds"] = profile.num_seeds
@@ -221,6 +230,13 @@ def evaluate_models(
     if sections_dir is not None:
         results["resumed_sections"] = sections.reused
     return results
+
+
+def flowplan_accel_offset(params: Any) -> float:
+    """FlowPlan's acceleration-offset scale (`FlowConfig.accel_offset`, m/s^2 per unit), 0
+    without a FlowPlan or without the coordinate."""
+    config = getattr(getattr(params, "flowplan", None), "flow_config", None)
+    return float(getattr(config, "accel_offset", 0.0) or 0.0)
 
 
 def sweep_cost(

@@ -501,8 +501,10 @@ def _differences(per: dict[str, Any], resamples: int, seed: int) -> dict[str, An
     return out
 
 
-# the sample-efficiency references (issue 12): FlowPlan's best-of-n against these best-of-n_ref
-SAMPLE_EFFICIENCY_REFERENCES = (("frenet_random", 1024), ("vae", 64))
+# the sample-efficiency references (issue 12): FlowPlan's best-of-n against these best-of-n_ref;
+# "vae_offset" (the sigma-VAE prior with FlowPlan's offset coordinate, the ablation of that
+# coordinate) is present only when FlowPlan has one (`evaluate.evaluate_models`)
+SAMPLE_EFFICIENCY_REFERENCES = (("frenet_random", 1024), ("vae", 64), ("vae_offset", 64))
 
 
 def smallest_from(ns: list[int], holds: list[bool]) -> int | None:

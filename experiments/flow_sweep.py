@@ -6,7 +6,8 @@ the sigma-VAE's best-of-64), by the report's protocol on val scenes instead of t
         --flows T1=FLOW_RUN_1,T0.5=FLOW_RUN_2 [--scenes 256] [--seeds 3] [--ns 1,4,16,64] \\
         [--references frenet_random=1024,vae=64] [--profile fast] \\
         [--vae-decode steer_freeze_speeds=1,3] [--oracle-samples 4096 \\
-        --oracle-accel-offsets 0,2] [--json outputs/sweep/flow_sweep.json]
+        --oracle-accel-offsets 0,2] [--references frenet_random=1024,vae=64,vae_offset=64 \\
+        --prior-accel-offset 1] [--json outputs/sweep/flow_sweep.json]
 
 The protocol is `experiments.evaluate`'s: a seeded sample of `--scenes` val scenes spread
 over (location, file) (`evaluation.select_scenes`), no fallbacks, the same keys for every
@@ -39,11 +40,14 @@ from flowplan_jax.checkpoints import flow_model_folder, load_flow_checkpoint, lo
 from flowplan_jax.cli import main_guard
 from flowplan_jax.models.vae import VAEConfig
 from flowplan_jax.paths import atomic_write_json
+from flowplan_jax.planner import PlannerConfig
 from flowplan_jax.samplers.learned import SamplerParams
 from flowplan_jax.train.flow import FlowTrainConfig
 
-REFERENCES = ev.SAMPLE_EFFICIENCY_REFERENCES  # ("frenet_random", 1024), ("vae", 64)
-REFERENCE_SAMPLERS = ("frenet_random", "frenet_grid", "vae")
+REFERENCES = (("frenet_random", 1024), ("vae", 64))  # add vae_offset=64 for the ablation
+# "vae_offset": the sigma-VAE prior with FlowPlan's acceleration-offset coordinate
+# (`PlannerConfig.prior_accel_offset`, scale `--prior-accel-offset`), the offset's ablation
+REFERENCE_SAMPLERS = ("frenet_random", "frenet_grid", "vae", "vae_offset")
 
 
 def parse_references(spec: str) -> tuple[tuple[str, int], ...]:
@@ -144,6 +148,7 @@ def sweep(
     references: tuple[tuple[str, int], ...] = REFERENCES, profile: str = "fast",
     seed: int = 0, resamples: int = 2000, vae_decode: dict[str, Any] | None = None,
     oracle_samples: int = 0, oracle_offsets: tuple[float, ...] = (0.0,),
+    prior_accel_offset: float = 0.0,
 ) -> dict[str, Any]:
     """The sweep's JSON: {"protocol", "references": {sampler: best-of-N}, "flows": {name:
     {"best_of_n", "sample_efficiency", "density_cost", "spread", "temperature",
@@ -152,7 +157,13 @@ def sweep(
     (`parse_vae_decode`) replaces decode-time fields of the sigma-VAE's config for every
     sampler of the sweep (the references' sigma-VAE and every flow's decoder). With
     `oracle_samples` > 0, "latent_oracle" (`_oracle_section`) and each flow's
-    "minus_oracle" (its best-of-16 minus the first oracle, all scenes and per location)."""
+    "minus_oracle" (its best-of-16 minus the first oracle, all scenes and per location).
+    A "vae_offset" reference is the sigma-VAE prior drawn in FlowPlan's variable (latent
+    plus the offset coordinate at `prior_accel_offset` m/s^2 per unit, > 0 required)."""
+    names = [s for s, _ in references]
+    if "vae_offset" in names and prior_accel_offset <= 0:
+        raise ValueError("--references: 'vae_offset' needs --prior-accel-offset > 0 (m/s^2 "
+                         f"per unit of the offset coordinate), got {prior_accel_offset}")
     dataset, scenes = load_split(data, PROFILES[profile], "val")
     scenes, meta, chosen = ev.select_scenes(scenes, ev.split_meta(dataset, "val"), num_scenes, seed)
     keys = ev.seed_keys(jax.random.key(seed + EVAL_SEED_OFFSET), num_seeds)
@@ -160,11 +171,13 @@ def sweep(
     if vae_decode:
         vae = vae.replace(config=dataclasses.replace(vae.config, **vae_decode))
     base = SamplerParams(vae=vae)
-    refs = {s: ev.best_of_n_per_scene(base, scenes, s, (n,), keys=keys) for s, n in references}
+    refs = {s: _reference_best_of_n(base, scenes, s, n, keys, prior_accel_offset)
+            for s, n in references}
     out: dict[str, Any] = {
         "protocol": {"split": "val", "num_scenes": ev.num_scenes(scenes), "num_seeds": num_seeds,
                      "ns": list(ns), "fallbacks": False, "seed": seed, "profile": profile,
                      "references": [list(r) for r in references],
+                     "prior_accel_offset": prior_accel_offset,
                      "vae_decode": {k: (list(v) if v is not None else None)
                                     for k, v in (vae_decode or {}).items()}},
         "references": ev.summarise_protocol({"best_of_n": refs}, num_resamples=resamples,
@@ -227,6 +240,17 @@ def sweep(
                 best16, oracle, locations, resamples, seed)
         _print_flow(name, out["flows"][name])
     return out
+
+
+def _reference_best_of_n(params: SamplerParams, scenes, sampler: str, n: int, keys,
+                         prior_accel_offset: float) -> dict[str, Any]:
+    """`evaluation.best_of_n_per_scene` of one reference; "vae_offset" is sampler "vae"
+    with `PlannerConfig.prior_accel_offset`."""
+    if sampler == "vae_offset":
+        return ev.best_of_n_per_scene(params, scenes, "vae", (n,), keys=keys,
+                                      base=PlannerConfig(sampler="vae",
+                                                        prior_accel_offset=prior_accel_offset))
+    return ev.best_of_n_per_scene(params, scenes, sampler, (n,), keys=keys)
 
 
 def _by_location_diff(a: np.ndarray, b: np.ndarray, locations: np.ndarray, resamples: int,
@@ -302,6 +326,9 @@ def main(argv: list[str] | None = None) -> int:
                         "the |z| <= 3 box per scene (coverage.latent_oracle)")
     p.add_argument("--oracle-accel-offsets", default="0",
                    help="comma-separated accel offset ranges (m/s^2) of the oracle, 0 = none")
+    p.add_argument("--prior-accel-offset", type=float, default=0.0,
+                   help="m/s^2 per unit of the 'vae_offset' reference's offset coordinate "
+                        "(use the flows' --accel-offset)")
     p.add_argument("--json", type=Path, default=Path("outputs/sweep/flow_sweep.json"))
     args = p.parse_args(argv)
     try:
@@ -310,6 +337,12 @@ def main(argv: list[str] | None = None) -> int:
         references = parse_references(args.references)
         vae_decode = parse_vae_decode(args.vae_decode)
         offsets = parse_offsets(args.oracle_accel_offsets)
+        if args.prior_accel_offset < 0:
+            raise ValueError(f"--prior-accel-offset: must be >= 0, got "
+                             f"{args.prior_accel_offset}")
+        if ("vae_offset" in {s for s, _ in references}) != (args.prior_accel_offset > 0):
+            raise ValueError("--references 'vae_offset' and --prior-accel-offset > 0 go "
+                             "together (the offset coordinate's scale, m/s^2)")
         if args.oracle_samples < 0:
             raise ValueError(f"--oracle-samples: must be >= 0, got {args.oracle_samples}")
     except ValueError as e:
@@ -322,7 +355,8 @@ def main(argv: list[str] | None = None) -> int:
                    ns=ns, density_scenes=args.density_scenes,
                    spread_samples=args.spread_samples, references=references,
                    profile=args.profile, seed=args.seed, vae_decode=vae_decode,
-                   oracle_samples=args.oracle_samples, oracle_offsets=offsets)
+                   oracle_samples=args.oracle_samples, oracle_offsets=offsets,
+                   prior_accel_offset=args.prior_accel_offset)
     atomic_write_json(args.json, result)
     print(f"wrote {args.json}")
     return 0

@@ -25,6 +25,7 @@ PAPER_TABLE = {
 SAMPLER_LABELS = {
     "flowplan": "FlowPlan",
     "vae": "sigma-VAE",
+    "vae_offset": "sigma-VAE + offset coordinate (ablation)",
     "naf": "NAF",
     "il": "IL",
     "frenet_random": "Polynomial Frenet (random)",

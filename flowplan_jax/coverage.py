@@ -192,19 +192,17 @@ def latent_oracle(vae: vae_lib.VAEModel, scenes: Scene, *, key: jax.Array,
     from flowplan_jax.candidates import scene_costs
     from flowplan_jax.samplers import learned
 
-    params = learned.SamplerParams(vae=vae)
+    dim = vae.config.latent_dim
 
     def one(scene: Scene, k: jax.Array) -> jnp.ndarray:
-        ops = learned.latent_ops("vae", params, scene, bicycle)
+        decode = learned.flow_variable_decoder(vae, vae_lib.vae_context(scene), bicycle,
+                                               accel_offset)
         k_z, k_a = jax.random.split(k)
-        z = jax.random.uniform(k_z, (num_samples, ops.dim), minval=-box, maxval=box)
-        controls = ops.decode(z)
-        if accel_offset > 0:
-            a = jax.random.uniform(k_a, (num_samples, 1), minval=-accel_offset,
-                                   maxval=accel_offset)
-            controls = controls.at[..., 0].set(
-                jnp.clip(controls[..., 0] + a, bicycle.min_accel, bicycle.max_accel))
-        return jnp.min(scene_costs(controls, scene, bicycle, cost)[0])
+        z = jax.random.uniform(k_z, (num_samples, dim), minval=-box, maxval=box)
+        if accel_offset > 0:  # the offset coordinate uniform in [-1, 1]: a in +-accel_offset
+            z = jnp.concatenate(
+                [z, jax.random.uniform(k_a, (num_samples, 1), minval=-1.0, maxval=1.0)], 1)
+        return jnp.min(scene_costs(decode(z), scene, bicycle, cost)[0])
 
     return _chunked(jax.jit(jax.vmap(one)), scenes, key, chunk)
 
@@ -384,7 +382,7 @@ def density_cost(
     from flowplan_jax.candidates import normalised_energy, scene_costs
     from flowplan_jax.cem import CEMConfig, run_cem
     from flowplan_jax.samplers.frenet import frenet_random
-    from flowplan_jax.samplers.learned import with_accel_offset
+    from flowplan_jax.samplers.learned import flow_variable_decoder
 
     vae = params.vae
     cem = CEMConfig(iterations=cem_iterations, num_samples=cem_samples, num_elites=cem_elites,
@@ -412,13 +410,11 @@ def density_cost(
             zs.append(jnp.pad(z_fr, ((0, 0), (0, full - dim))))
         z = jnp.concatenate(zs, 0)
 
+        decode = flow_variable_decoder(vae, ctx, bicycle, offset)
+
         def decode_cost(zz):
             zz = jnp.pad(zz, ((0, 0), (0, full - zz.shape[-1])))
-            controls = vae_lib.decode(vae, zz[:, :dim],
-                                      jnp.broadcast_to(ctx, (zz.shape[0], *ctx.shape)))
-            if offset > 0:
-                controls = with_accel_offset(controls, offset * zz[:, dim], bicycle)
-            return scene_costs(controls, scene, bicycle, cost)[0]
+            return scene_costs(decode(zz), scene, bicycle, cost)[0]
 
         c = decode_cost(z)
         # the energy's unit is the sigma-VAE prior's cost spread, as in training

@@ -78,6 +78,9 @@ class PlannerConfig:
         For closed loop: the executed controls stay the candidate's own. CEM's "cost"
         objective refines on the plan's cost without the tail; its samples are then ranked
         with it like every candidate.
+      prior_accel_offset: sampler "vae" only: > 0 draws the sigma-VAE prior with
+        FlowPlan's acceleration-offset coordinate (that many m/s^2 per unit; see
+        `samplers.learned.latent_ops`), the ablation of the coordinate; 0 (default) off.
       cost, bicycle, frenet, fallback: configs of the parts.
     """
 
@@ -94,6 +97,7 @@ class PlannerConfig:
     frenet: FrenetConfig = FrenetConfig()
     fallback: fb.FallbackConfig = fb.FallbackConfig()
     tail: TailConfig = TailConfig()
+    prior_accel_offset: float = 0.0
 
     def __post_init__(self) -> None:
         if self.sampler not in SAMPLERS:
@@ -122,6 +126,12 @@ class PlannerConfig:
             raise ValueError(
                 "PlannerConfig: tail and refine cannot be combined (refinement descends the "
                 "plan's cost without the tail)"
+            )
+        if self.prior_accel_offset < 0 or (self.prior_accel_offset > 0
+                                           and self.sampler != "vae"):
+            raise ValueError(
+                f"PlannerConfig.prior_accel_offset: must be >= 0 and is for sampler 'vae' "
+                f"only, got {self.prior_accel_offset} with sampler {self.sampler!r}"
             )
         if self.sampler == "fallback" and not self.include_fallbacks:
             raise ValueError("PlannerConfig: sampler 'fallback' needs include_fallbacks=True")
@@ -155,7 +165,8 @@ def _roll(obs: Observation, controls: jnp.ndarray, bicycle: BicycleConfig) -> Tr
 def _latent_candidates(
     params: PlannerParams, obs: Observation, key: jax.Array, config: PlannerConfig
 ) -> tuple[list[_Candidates], int]:
-    ops = learned.latent_ops(config.sampler, params, obs, config.bicycle)
+    ops = learned.latent_ops(config.sampler, params, obs, config.bicycle,
+                             prior_accel_offset=config.prior_accel_offset)
     # The split only when CEM needs a second key: each threefry call is a loop of small
     # kernels on XLA:CPU (a fixed cost per plan, whatever N).
     k_init, k_cem = jax.random.split(key) if config.cem.iterations else (key, None)

@@ -118,3 +118,35 @@ def test_damaged_section_file_is_recomputed(fakes, scenes_api, tmp_path, capsys)
     E.evaluate_models(params, scenes, PROFILES["quick"], progress=False, sections_dir=folder)
     assert calls == ["table_per_scene"]
     assert "table.json" in capsys.readouterr().err
+
+
+def test_an_offset_flowplan_adds_the_prior_offset_ablation(fakes, scenes_api, monkeypatch):
+    """With FlowPlan's offset coordinate (FlowConfig.accel_offset > 0) the evaluation adds
+    "vae_offset": sampler "vae" with PlannerConfig.prior_accel_offset at the same scale;
+    without it, no such row."""
+    bases = {}
+    orig = ev.best_of_n_per_scene
+
+    def spy(*args, **kwargs):
+        out = orig(*args, **kwargs)
+        bases.setdefault(args[2], []).append(kwargs["base"].prior_accel_offset)
+        return out
+
+    monkeypatch.setattr(ev, "best_of_n_per_scene", spy)
+    captured = {}
+    monkeypatch.setattr(ev, "summarise_protocol",
+                        lambda per, meta, **kw: captured.update(per) or {})
+    _, scenes = _inputs()
+    flow = type("Flow", (), {"flow_config": type("Cfg", (), {"accel_offset": 1.5})()})()
+    params = SamplerParams(vae=np.ones(3, np.float32), flowplan=flow)
+    E.evaluate_models(params, scenes, PROFILES["quick"], progress=False)
+    assert bases["vae"] == [0.0, 1.5]
+    assert "vae_offset" in captured["best_of_n"] and "vae" in captured["best_of_n"]
+    assert E.flowplan_accel_offset(params) == 1.5
+
+    bases.clear()
+    captured.clear()
+    plain, _ = _inputs()
+    E.evaluate_models(plain, scenes, PROFILES["quick"], progress=False)
+    assert bases["vae"] == [0.0] and "vae_offset" not in captured["best_of_n"]
+    assert E.flowplan_accel_offset(plain) == 0.0

@@ -119,6 +119,28 @@ def test_vae_decode_override_reaches_every_sampler(runs, tmp_path):
         assert not np.allclose(get(reps["plain"]), get(reps["frozen"]))
 
 
+def test_vae_offset_reference_is_the_prior_in_the_flow_variable(runs, tmp_path):
+    """The offset ablation: "vae_offset" draws the sigma-VAE prior with the offset
+    coordinate; with a 3 m/s^2 scale its plans differ from the plain prior's, and each
+    flow is compared with it like with any reference."""
+    out = tmp_path / "offset.json"
+    assert FS.main(["--vae", str(runs["vae"]), "--flows", f"a={runs['a']}",
+                    "--profile", "quick", "--scenes", "4", "--seeds", "1", "--ns", "1,16",
+                    "--references", "vae=8,vae_offset=8", "--prior-accel-offset", "3",
+                    "--density-scenes", "2", "--spread-samples", "4",
+                    "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["protocol"]["prior_accel_offset"] == 3.0
+    plain = np.asarray(rep["references"]["vae"]["cost"])
+    offset = np.asarray(rep["references"]["vae_offset"]["cost"])
+    assert not np.allclose(plain, offset)
+    per = np.asarray(rep["per_scene_reference_cost"]["vae_offset"]).mean(0)[:, -1]
+    assert offset[0] == pytest.approx(per.mean(), abs=1e-6)
+    se = rep["flows"]["a"]["sample_efficiency"]["vae_offset@8"]
+    want = np.asarray(rep["flows"]["a"]["best_of_n"]["cost"]) - offset[0]
+    np.testing.assert_allclose(se["paired_diff"], want, rtol=1e-6, atol=1e-6)
+
+
 def test_parse_vae_decode():
     assert FS.parse_vae_decode(["steer_freeze_speeds=1,3", "steer_hold_speeds=none"]) == {
         "steer_freeze_speeds": (1.0, 3.0), "steer_hold_speeds": None}
@@ -138,6 +160,9 @@ def test_parse_vae_decode():
     (["--flows", "a={a}", "--vae-decode", "steer_freeze_speeds=3,1"], "steer_freeze_speeds"),
     (["--flows", "a={a}", "--oracle-accel-offsets", "0,-1"], "--oracle-accel-offsets"),
     (["--flows", "a={a}", "--oracle-samples", "-1"], "--oracle-samples"),
+    (["--flows", "a={a}", "--references", "vae_offset=8"], "--prior-accel-offset"),
+    (["--flows", "a={a}", "--prior-accel-offset", "1"], "--prior-accel-offset"),
+    (["--flows", "a={a}", "--prior-accel-offset", "-1"], "--prior-accel-offset"),
 ])
 def test_bad_arguments_are_one_line_errors(runs, argv, needle, capsys):
     argv = [a.format(a=runs["a"]) for a in argv]

@@ -112,3 +112,56 @@ def test_train_save_load_plan_and_density_cost(setup, tmp_path):
     assert out["proposal"]["accel_offset"] == 1.0
     for name in ("flowplan", "vae"):
         assert -1.0 <= out[name]["spearman"] <= 1.0 and np.isfinite(out[name]["slope"])
+
+
+def test_flow_variable_decoder_matches_a_manual_decode_and_checks_width(setup):
+    _, params, scene = setup
+    bic = BicycleConfig()
+    ctx = V.vae_context(learned.observation_of(scene))
+    z = jax.random.normal(jax.random.key(3), (5, 4))
+    got = np.asarray(learned.flow_variable_decoder(params.vae, ctx, bic, 2.0)(z))
+    base = np.asarray(V.decode(params.vae, z[:, :3], np.broadcast_to(ctx, (5, *ctx.shape))))
+    want = np.clip(base[..., 0] + 2.0 * np.asarray(z[:, 3])[:, None], bic.min_accel,
+                   bic.max_accel)
+    np.testing.assert_allclose(got[..., 0], want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got[..., 1], base[..., 1], rtol=1e-5, atol=1e-6)
+    plain = np.asarray(learned.flow_variable_decoder(params.vae, ctx, bic)(z[:, :3]))
+    np.testing.assert_allclose(plain, base, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="expected 4 coordinates.*latent 3"):
+        learned.flow_variable_decoder(params.vae, ctx, bic, 2.0)(z[:, :3])
+
+
+def test_prior_accel_offset_is_the_vae_prior_in_the_flow_variable(setup):
+    """The ablation of the offset coordinate: N(0, I) of D + 1 dims, decoded like the
+    flow's variable; it reaches the planner through PlannerConfig.prior_accel_offset."""
+    from flowplan_jax.candidates import scene_costs
+    from flowplan_jax.planner import PlannerConfig, plan
+
+    _, params, scene = setup
+    bic = BicycleConfig()
+    ops = learned.latent_ops("vae", params, scene, bic, prior_accel_offset=1.5)
+    assert ops.dim == 4
+    z, log_q = ops.sample(jax.random.key(2), 7)
+    np.testing.assert_allclose(np.asarray(z), np.asarray(jax.random.normal(
+        jax.random.key(2), (7, 4))))
+    np.testing.assert_allclose(np.asarray(log_q),
+                               -0.5 * np.sum(np.asarray(z) ** 2, 1) - 2 * np.log(2 * np.pi),
+                               rtol=1e-5)
+    # the same decode as FlowPlan's (same scale) on the same z
+    flow_ops = learned.latent_ops("flowplan", params, scene, bic)
+    np.testing.assert_allclose(np.asarray(ops.decode(z)), np.asarray(flow_ops.decode(z)),
+                               rtol=1e-6, atol=1e-6)
+    cfg = PlannerConfig(sampler="vae", num_samples=7, include_fallbacks=False,
+                        return_candidates=True, prior_accel_offset=1.5)
+    p = plan(params, scene, jax.random.key(2), cfg)
+    want, _ = scene_costs(ops.decode(z), scene, bic, cfg.cost)
+    np.testing.assert_allclose(np.asarray(p.candidate_costs), np.asarray(want), rtol=1e-4,
+                               atol=1e-4)
+    plain = plan(params, scene, jax.random.key(2),
+                 PlannerConfig(sampler="vae", num_samples=7, include_fallbacks=False,
+                               return_candidates=True))
+    assert not np.allclose(np.asarray(plain.candidate_costs), np.asarray(want))
+    with pytest.raises(ValueError, match="prior_accel_offset.*'vae' only"):
+        PlannerConfig(sampler="flowplan", prior_accel_offset=1.0)
+    with pytest.raises(ValueError, match="prior_accel_offset"):
+        learned.latent_ops("vae", params, scene, bic, prior_accel_offset=-1.0)

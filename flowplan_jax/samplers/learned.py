@@ -80,6 +80,32 @@ def with_accel_offset(controls: jnp.ndarray, offset: jnp.ndarray,
     return jnp.stack([accel, controls[..., 1]], axis=-1)
 
 
+def flow_variable_decoder(vae: Any, context: jnp.ndarray, bicycle: BicycleConfig,
+                          accel_offset: float = 0.0) -> Callable[[jnp.ndarray], jnp.ndarray]:
+    """The decoder of a flow variable in the sigma-VAE latent for one scene.
+
+    Returns `decode(z) -> controls (n, T, 2)`. `z` is `(n, D)` (D = the VAE's latent
+    size) or, with `accel_offset` > 0, `(n, D + 1)`: the last coordinate times
+    `accel_offset` m/s^2 is a constant added to every decoded acceleration
+    (`with_accel_offset`). `context` `(H, C)` is the scene's `models.vae.vae_context`.
+    One place for the "decode + offset" step shared by the samplers, the flow trainer's
+    reference log Z, the density-cost proposal and the latent oracle.
+    """
+    latent = vae.config.latent_dim
+    want = latent + (1 if accel_offset > 0 else 0)
+
+    def decode(z: jnp.ndarray) -> jnp.ndarray:
+        if z.shape[-1] != want:
+            raise ValueError(f"flow variable: expected {want} coordinates (sigma-VAE latent "
+                             f"{latent}, accel_offset {accel_offset}), got shape {z.shape}")
+        controls = vae_lib.decode_for_context(vae, z[:, :latent], context)
+        if accel_offset > 0:
+            controls = with_accel_offset(controls, accel_offset * z[:, latent], bicycle)
+        return controls
+
+    return decode
+
+
 def _require(value: Any, name: str, sampler: str) -> Any:
     if value is None:
         raise ValueError(f"sampler {sampler!r} needs SamplerParams.{name}, which is None")
@@ -87,14 +113,23 @@ def _require(value: Any, name: str, sampler: str) -> Any:
 
 
 def latent_ops(
-    sampler: str, params: SamplerParams, scene: Scene | Observation, bicycle: BicycleConfig
+    sampler: str, params: SamplerParams, scene: Scene | Observation, bicycle: BicycleConfig,
+    *, prior_accel_offset: float = 0.0,
 ) -> LatentOps:
     """The `LatentOps` of `sampler` for one scene (closures over params and the scene's
     `Observation`: a Scene is reduced to it, labels never reach the sampler). The scene
-    context is computed once here and shared by sample, decode and log_prob."""
+    context is computed once here and shared by sample, decode and log_prob.
+
+    `prior_accel_offset` > 0 ("vae" only) gives the sigma-VAE prior FlowPlan's offset
+    coordinate: z ~ N(0, I) of D + 1 dimensions, the last one times `prior_accel_offset`
+    m/s^2 added to every decoded acceleration (`flow_variable_decoder`). It is the
+    ablation of that coordinate: the flow's variable, sampled without the flow."""
     scene = observation_of(scene)
     if sampler not in LATENT_SAMPLERS:
         raise ValueError(f"latent_ops: sampler must be one of {LATENT_SAMPLERS}, got {sampler!r}")
+    if prior_accel_offset < 0 or (prior_accel_offset > 0 and sampler != "vae"):
+        raise ValueError(f"latent_ops: prior_accel_offset must be >= 0 and is for sampler "
+                         f"'vae' only, got {prior_accel_offset} for {sampler!r}")
     if params is None:
         raise ValueError(f"sampler {sampler!r} needs trained SamplerParams, got None")
 
@@ -115,7 +150,9 @@ def latent_ops(
         return vae_lib.decode_for_context(vae, z, vctx)
 
     if sampler == "vae":
-        dim = vae.config.latent_dim
+        dim = vae.config.latent_dim + (1 if prior_accel_offset > 0 else 0)
+        if prior_accel_offset > 0:
+            decode = flow_variable_decoder(vae, vctx, bicycle, prior_accel_offset)
 
         def sample(key: jax.Array, n: int) -> tuple[jnp.ndarray, jnp.ndarray]:
             z = jax.random.normal(key, (n, dim), jnp.float32)
@@ -132,12 +169,7 @@ def latent_ops(
         raise ValueError(f"sampler {sampler!r}: its flow's variable has {model.flow_config.dim} "
                          f"dimensions, the sigma-VAE latent {latent} (accel_offset {offset}): "
                          f"expected {want}")
-    if offset > 0:
-        def decode_with_offset(z: jnp.ndarray) -> jnp.ndarray:
-            return with_accel_offset(vae_lib.decode_for_context(vae, z[:, :latent], vctx),
-                                     offset * z[:, latent], bicycle)
-
-        decode = decode_with_offset
+    decode = flow_variable_decoder(vae, vctx, bicycle, offset)
     if sampler == "flowplan":
         sample = lambda key, n: model.sample(context, key=key, n=n)  # noqa: E731
     else:  # "il": trained zN -> z0 by maximum likelihood, sampled through the inverse

@@ -426,16 +426,9 @@ def _reference_log_z(batch: dict, config: FlowTrainConfig, dim: int, vae) -> jnp
             def decode(z):
                 return learned.controls_from_unbounded(z, config.bicycle)
         else:  # the VAE prior (with FlowPlan's offset coordinate, if it has one)
-            vae_decode = learned.latent_ops("vae", learned.SamplerParams(vae=vae), scene,
-                                            config.bicycle).decode
-            latent = vae.config.latent_dim
-
-            def decode(z):
-                if dim == latent:
-                    return vae_decode(z)
-                return learned.with_accel_offset(vae_decode(z[:, :latent]),
-                                                 config.accel_offset * z[:, latent],
-                                                 config.bicycle)
+            offset = config.accel_offset if dim > vae.config.latent_dim else 0.0
+            decode = learned.flow_variable_decoder(vae, vae_lib.vae_context(scene),
+                                                   config.bicycle, offset)
         ops = learned.LatentOps(dim, None, decode, flow_lib.standard_normal_log_prob)
         z0 = jax.random.normal(jax.random.fold_in(key, 2), (config.reference_samples, dim))
         c0, _ = scene_costs(ops.decode(z0), scene, config.bicycle, config.cost)
