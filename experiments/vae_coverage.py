@@ -69,7 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"speed bins (m/s): {rep['speed_bins']}  scenes per bin: {rep['expert']['count']}")
     print(f"expert p90 |y_T| (m): {_fmt(rep['expert']['abs_y_T_p90'])}")
     print(f"prior  p90 |y_T| (m): {_fmt(rep['vae']['abs_y_T_p90'])}")
-    print(f"ratio: {_fmt(rep['vae']['ratio_abs_y_T_p90'])}  target met: {rep['vae']['met']}")
+    ci = rep["vae"].get("ratio_abs_y_T_p90_ci95", [])
+    print(f"ratio: {_fmt(rep['vae']['ratio_abs_y_T_p90'])}  95 % interval over scenes: "
+          f"{ci}  target met: {rep['vae']['met']}")
     print(f"2 s position error median (m): {rep['vae_model']['pos_err_2s_median']:.3f}")
     if args.json:
         atomic_write_json(args.json, rep)

@@ -41,6 +41,7 @@ __all__ = [
     "SPEED_BINS",
     "binned_percentiles",
     "calibration_slope",
+    "coverage_ratio_ci",
     "coverage_report",
     "coverage_target",
     "density_cost",
@@ -259,6 +260,37 @@ def coverage_target(expert: dict[str, Any], sampler: dict[str, Any], *, min_spee
     return {"ratio_abs_y_T_p90": ratios, "met": bool(ok)}
 
 
+def coverage_ratio_ci(expert_abs: Any, sampler_abs: Any, speed: Any, bins=SPEED_BINS, *,
+                      q: float = 90.0, num_resamples: int = 1000,
+                      seed: int = 0) -> list[list[float] | None]:
+    """Per speed bin the 95 % bootstrap interval of p`q`(sampler) / p`q`(experts), the
+    ratio `coverage_target` checks: the scenes of the bin are resampled with replacement
+    (a scene's expert value and its S samples together), percentiles pooled as in
+    `binned_percentiles`. `expert_abs` `(N,)`, `sampler_abs` `(N, S)`, `speed` `(N,)`.
+    None for a bin with fewer than 2 scenes or an expert percentile of 0 in some resample.
+    A p90 over a few tens of scenes is the third-largest value or so: this says how far
+    the point ratio can move with the scene sample."""
+    e = np.asarray(expert_abs, np.float64).reshape(-1)
+    smp = np.asarray(sampler_abs, np.float64).reshape(e.shape[0], -1)
+    idx = speed_bin_index(speed, bins)
+    rng = np.random.default_rng(seed)
+    out: list[list[float] | None] = []
+    for i in range(len(bins)):
+        rows = np.flatnonzero(idx == i)
+        if rows.size < 2:
+            out.append(None)
+            continue
+        pick = rows[rng.integers(0, rows.size, (num_resamples, rows.size))]  # (R, n)
+        pe = np.percentile(e[pick], q, axis=1)
+        ps = np.percentile(smp[pick].reshape(num_resamples, -1), q, axis=1)
+        if np.any(pe <= 0):
+            out.append(None)
+            continue
+        lo, hi = np.percentile(ps / pe, [2.5, 97.5])
+        out.append([float(lo), float(hi)])
+    return out
+
+
 def coverage_report(
     vae: vae_lib.VAEModel | None,
     scenes: Scene,
@@ -271,7 +303,8 @@ def coverage_report(
     bins=SPEED_BINS,
 ) -> dict[str, Any]:
     """`results.json["coverage"]`: {"speed_bins", "expert": endpoint_stats, "<sampler>":
-    endpoint_stats + spread_stats + coverage_target per sampler, "vae_model":
+    endpoint_stats + spread_stats + coverage_target + "ratio_abs_y_T_p90_ci95"
+    (`coverage_ratio_ci`) per sampler, "vae_model":
     vae_diagnostics}. `samplers` maps names of `sampler_rollouts` to their params; with
     `vae` given and no "vae" entry, the VAE prior ("vae") is added."""
     samplers = dict(samplers or {})
@@ -289,6 +322,8 @@ def coverage_report(
         entry = endpoint_stats(r["y_T"], r["heading_T"], speed, bins)
         entry.update(spread_stats(r["xy_T"], speed, bins))
         entry.update(coverage_target(out["expert"], entry, bins=bins))
+        entry["ratio_abs_y_T_p90_ci95"] = coverage_ratio_ci(
+            np.abs(expert[0]), np.abs(np.asarray(r["y_T"])), speed, bins, seed=i)
         out[name] = entry
     if vae is not None:
         out["vae_model"] = vae_diagnostics(vae, scenes, lane_change, bicycle)

@@ -63,6 +63,25 @@ def test_binned_percentiles_match_np_percentile_on_hand_data():
     assert empty["p90"][1:] == [None, None, None]
 
 
+def test_coverage_ratio_ci_hand_cases():
+    rng = np.random.default_rng(0)
+    speed = np.concatenate([np.full(20, 5.0), np.full(30, 20.0), [1.0]])  # bins 1, 3, 0
+    e = rng.uniform(0.1, 2.0, 51)
+    # every sample of scene i is 1.3 x its expert's |y_T|: every resample's ratio is 1.3
+    same = np.repeat(1.3 * e[:, None], 4, 1)
+    ci = cv.coverage_ratio_ci(e, same, speed, num_resamples=200)
+    assert ci[0] is None and ci[2] is None  # one scene / no scene
+    for b in (1, 3):
+        assert ci[b] == pytest.approx([1.3, 1.3])
+    # noisy samples: the interval brackets the point ratio and widens with fewer scenes
+    noisy = np.abs(rng.normal(0.0, 1.0, (51, 8)))
+    ci = cv.coverage_ratio_ci(e, noisy, speed, num_resamples=500)
+    for b, m in ((1, speed == 5.0), (3, speed == 20.0)):
+        point = np.percentile(noisy[m], 90) / np.percentile(e[m], 90)
+        assert ci[b][0] < point < ci[b][1]
+    assert ci[1][1] - ci[1][0] > ci[3][1] - ci[3][0]
+
+
 def test_endpoint_and_spread_stats_hand_values():
     speed = np.array([5.0, 20.0])
     y = np.array([[-1.0, 1.0, 3.0], [0.0, 0.0, 0.0]])
