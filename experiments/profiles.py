@@ -193,6 +193,15 @@ PAPER = Profile(
 #   0.08], US-101 -3.25), paired interval below 0 from N = 4; -2.67 [-3.34, -2.02] against
 #   the sigma-VAE's best-of-64 (which has no offset coordinate); Spearman 0.78; lateral
 #   spread per speed bin 0.19 / 0.35 / 0.55 m above 3 m/s (0.15 / 0.32 / 0.54 without).
+# - the same settings on the fast profile's own sigma-VAE (`outputs/fast_run10`, whose VAE
+#   the trainer CLI reproduces bit for bit), two training seeds, with the offset's ablation
+#   as a reference (`flow_sweep --references frenet_random=1024,vae=64,vae_offset=64
+#   --prior-accel-offset 1`: the sigma-VAE prior drawn in the flow's 6-d variable). Seed 0 /
+#   seed 1, FlowPlan@16 minus: random Frenet's best-of-1024 -2.78 [-3.58, -2.04] / -2.53
+#   [-3.36, -1.75] (Lankershim -1.17 / -1.02, US-101 -4.39 / -4.05); the sigma-VAE's
+#   best-of-64 -3.21 / -2.97; the ablation's best-of-64 -1.75 [-2.11, -1.41] / -1.51
+#   [-1.89, -1.11] (the flow itself, not only its coordinate, buys the gain; the ablation's
+#   best-of-64 is 3.19 against the plain prior's 4.65); Spearman 0.744 / 0.736.
 FAST = dataclasses.replace(
     PAPER,
     name="fast",

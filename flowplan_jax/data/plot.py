@@ -12,7 +12,7 @@ from flowplan_jax.data.commonroad import Recording, read_recording
 from flowplan_jax.data.scenes import SceneBatch
 from flowplan_jax.types import Scene
 
-__all__ = ["lane_bounds_in_ego_frame", "plot_scenes"]
+__all__ = ["draw_scene", "lane_bounds_in_ego_frame", "plot_scenes", "scene_lane_bounds"]
 
 
 def lane_bounds_in_ego_frame(recording: Recording, vehicle_id: int, t0: int) -> list[np.ndarray]:
@@ -38,7 +38,10 @@ def _box(ax, x: float, y: float, heading: float, length: float, width: float, **
     ax.add_patch(Polygon(rot, closed=True, **kw))
 
 
-def _draw(ax, scene: Scene, meta: dict, bounds: list[np.ndarray] | None) -> None:
+def draw_scene(ax, scene: Scene, meta: dict, bounds: list[np.ndarray] | None) -> None:
+    """One scene on a matplotlib axis in the ego frame (metres): lane `bounds` (or none),
+    route centerline, actors with predictions and logged futures, ego history and the
+    expert's future (labels, drawn for the reader), title from `meta`."""
     for b in bounds or []:
         ax.plot(b[:, 0], b[:, 1], color="0.65", lw=0.8, zorder=1)
     cm = np.asarray(scene.centerline_mask)
@@ -72,6 +75,19 @@ def _draw(ax, scene: Scene, meta: dict, bounds: list[np.ndarray] | None) -> None
     ax.tick_params(labelsize=7)
 
 
+def scene_lane_bounds(meta: dict, data_dir: str | Path | None,
+                      cache: dict[str, Recording] | None = None) -> list[np.ndarray] | None:
+    """The lanelet bounds of a snippet's file in its ego frame (`lane_bounds_in_ego_frame`),
+    None for a synthetic snippet or without `data_dir`; `cache` keeps read recordings."""
+    if data_dir is None or meta.get("file", "synthetic") == "synthetic":
+        return None
+    cache = {} if cache is None else cache
+    name = meta["file"]
+    if name not in cache:
+        cache[name] = read_recording(Path(data_dir) / name)
+    return lane_bounds_in_ego_frame(cache[name], meta["vehicle_id"], meta["t0"])
+
+
 def plot_scenes(
     batch: SceneBatch,
     indices: list[int],
@@ -94,13 +110,8 @@ def plot_scenes(
     recordings: dict[str, Recording] = {}
     for ax, i in zip(axes.ravel(), indices, strict=False):
         meta = batch.meta[i]
-        bounds = None
-        if data_dir is not None and meta.get("file", "synthetic") != "synthetic":
-            name = meta["file"]
-            if name not in recordings:
-                recordings[name] = read_recording(Path(data_dir) / name)
-            bounds = lane_bounds_in_ego_frame(recordings[name], meta["vehicle_id"], meta["t0"])
-        _draw(ax, batch.scene(i), meta, bounds)
+        bounds = scene_lane_bounds(meta, data_dir, recordings)
+        draw_scene(ax, batch.scene(i), meta, bounds)
     for ax in axes.ravel()[len(indices):]:
         ax.axis("off")
     axes.ravel()[0].legend(fontsize=6, loc="upper left")
