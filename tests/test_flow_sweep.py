@@ -45,13 +45,22 @@ def test_sweep_compares_each_flow_with_the_references_on_val(runs, tmp_path, cap
     out = tmp_path / "sweep.json"
     code = FS.main(["--vae", str(runs["vae"]), "--flows", f"a={runs['a']},b={runs['b']}",
                     "--profile", "quick", "--scenes", "6", "--seeds", "1", "--ns", "1,4,16",
-                    "--references", "frenet_random=32,vae=8", "--density-scenes", "3",
+                    "--references", "frenet_random=32,vae=8,vae_offset=8",
+                    "--prior-accel-offset", "3", "--density-scenes", "3",
                     "--spread-samples", "4", "--oracle-samples", "8",
                     "--oracle-accel-offsets", "0,1", "--json", str(out)])
     assert code == 0
     rep = json.loads(out.read_text())
     assert rep["protocol"]["split"] == "val" and rep["protocol"]["num_scenes"] == 6
-    assert set(rep["references"]) == {"frenet_random", "vae"}
+    assert set(rep["references"]) == {"frenet_random", "vae", "vae_offset"}
+    # the offset ablation (the sigma-VAE prior with a 3 m/s^2 offset coordinate) plans
+    # differently from the plain prior; its mean is the mean of its per-scene costs
+    assert rep["protocol"]["prior_accel_offset"] == 3.0
+    plain = np.asarray(rep["references"]["vae"]["cost"])
+    offset = np.asarray(rep["references"]["vae_offset"]["cost"])
+    assert not np.allclose(plain, offset)
+    per = np.asarray(rep["per_scene_reference_cost"]["vae_offset"]).mean(0)[:, -1]
+    assert offset[0] == pytest.approx(per.mean(), abs=1e-6)
     assert rep["references"]["frenet_random"]["requested_n"] == [32]
     assert set(rep["flows"]) == {"a", "b"}
     assert rep["flows"]["a"]["temperature"] == 1.0  # no train_config.json: the default
@@ -59,7 +68,7 @@ def test_sweep_compares_each_flow_with_the_references_on_val(runs, tmp_path, cap
     a = rep["flows"]["a"]
     # best-of-n never rises with n (the first n of one sample set)
     assert np.all(np.diff(a["best_of_n"]["cost"]) <= 1e-6)
-    for ref in ("frenet_random@32", "vae@8"):
+    for ref in ("frenet_random@32", "vae@8", "vae_offset@8"):
         se = a["sample_efficiency"][ref]
         sampler = ref.split("@")[0]
         # paired mean difference = difference of the two means over the same scenes
@@ -117,28 +126,6 @@ def test_vae_decode_override_reaches_every_sampler(runs, tmp_path):
     for get in (lambda r: r["references"]["vae"]["cost"],
                 lambda r: r["flows"]["a"]["best_of_n"]["cost"]):
         assert not np.allclose(get(reps["plain"]), get(reps["frozen"]))
-
-
-def test_vae_offset_reference_is_the_prior_in_the_flow_variable(runs, tmp_path):
-    """The offset ablation: "vae_offset" draws the sigma-VAE prior with the offset
-    coordinate; with a 3 m/s^2 scale its plans differ from the plain prior's, and each
-    flow is compared with it like with any reference."""
-    out = tmp_path / "offset.json"
-    assert FS.main(["--vae", str(runs["vae"]), "--flows", f"a={runs['a']}",
-                    "--profile", "quick", "--scenes", "4", "--seeds", "1", "--ns", "1,16",
-                    "--references", "vae=8,vae_offset=8", "--prior-accel-offset", "3",
-                    "--density-scenes", "2", "--spread-samples", "4",
-                    "--json", str(out)]) == 0
-    rep = json.loads(out.read_text())
-    assert rep["protocol"]["prior_accel_offset"] == 3.0
-    plain = np.asarray(rep["references"]["vae"]["cost"])
-    offset = np.asarray(rep["references"]["vae_offset"]["cost"])
-    assert not np.allclose(plain, offset)
-    per = np.asarray(rep["per_scene_reference_cost"]["vae_offset"]).mean(0)[:, -1]
-    assert offset[0] == pytest.approx(per.mean(), abs=1e-6)
-    se = rep["flows"]["a"]["sample_efficiency"]["vae_offset@8"]
-    want = np.asarray(rep["flows"]["a"]["best_of_n"]["cost"]) - offset[0]
-    np.testing.assert_allclose(se["paired_diff"], want, rtol=1e-6, atol=1e-6)
 
 
 def test_parse_vae_decode():
