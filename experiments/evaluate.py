@@ -192,10 +192,10 @@ def evaluate_models(
     if offset > 0 and "vae" in rows.values():
         # the ablation of FlowPlan's offset coordinate: the sigma-VAE prior in the flow's
         # variable (latent + offset coordinate, same scale), sampled without the flow
-        per["best_of_n"]["vae_offset"] = timed(
-            "best_of_n/vae_offset", ev.best_of_n_per_scene, params, scenes, "vae",
-            profile.best_of_ns, keys=keys,
-            base=dataclasses.replace(base, sampler="vae", prior_accel_offset=offset),
+        sampler, offset_base = ev.row_sampler(ev.OFFSET_ABLATION, base, offset)
+        per["best_of_n"][ev.OFFSET_ABLATION] = timed(
+            f"best_of_n/{ev.OFFSET_ABLATION}", ev.best_of_n_per_scene, params, scenes, sampler,
+            profile.best_of_ns, keys=keys, base=offset_base,
         )
     results |= ev.summarise_protocol(per, meta, num_resamples=profile.bootstrap_resamples,
                                      seed=profile.seed)

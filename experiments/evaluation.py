@@ -231,6 +231,24 @@ def frenet_grid_config(n: int, base: FrenetConfig = FrenetConfig()) -> FrenetCon
     return sizing(n, base)
 
 
+# the offset coordinate's ablation (issue 12): sampler "vae" drawn in FlowPlan's variable
+OFFSET_ABLATION = "vae_offset"
+
+
+def row_sampler(name: str, base: PlannerConfig = PlannerConfig(),
+                prior_accel_offset: float = 0.0) -> tuple[str, PlannerConfig]:
+    """(planner sampler, base config) of an evaluated row: `OFFSET_ABLATION` is sampler
+    "vae" with `PlannerConfig.prior_accel_offset` (> 0 required); any other name is the
+    planner's sampler of that name with `base` unchanged."""
+    if name != OFFSET_ABLATION:
+        return name, base
+    if prior_accel_offset <= 0:
+        raise ValueError(f"{OFFSET_ABLATION!r} needs an offset scale > 0 (m/s^2), got "
+                         f"{prior_accel_offset}")
+    return "vae", dataclasses.replace(base, sampler="vae",
+                                      prior_accel_offset=prior_accel_offset)
+
+
 def sampler_config(
     sampler: str, n: int, base: PlannerConfig = PlannerConfig(), *,
     include_fallbacks: bool = False, size_grid: bool = True, **kw: Any,

@@ -246,11 +246,8 @@ def _reference_best_of_n(params: SamplerParams, scenes, sampler: str, n: int, ke
                          prior_accel_offset: float) -> dict[str, Any]:
     """`evaluation.best_of_n_per_scene` of one reference; "vae_offset" is sampler "vae"
     with `PlannerConfig.prior_accel_offset`."""
-    if sampler == "vae_offset":
-        return ev.best_of_n_per_scene(params, scenes, "vae", (n,), keys=keys,
-                                      base=PlannerConfig(sampler="vae",
-                                                        prior_accel_offset=prior_accel_offset))
-    return ev.best_of_n_per_scene(params, scenes, sampler, (n,), keys=keys)
+    name, base = ev.row_sampler(sampler, PlannerConfig(), prior_accel_offset)
+    return ev.best_of_n_per_scene(params, scenes, name, (n,), keys=keys, base=base)
 
 
 def _by_location_diff(a: np.ndarray, b: np.ndarray, locations: np.ndarray, resamples: int,

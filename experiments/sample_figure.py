@@ -17,6 +17,7 @@ lateral spread (std of y_T, m) and the mean pairwise endpoint distance (m).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -76,10 +77,9 @@ def sampler_plans(params: Any, scene: Scene, sampler: str, n: int, key: jax.Arra
                   offset: float) -> tuple[np.ndarray, np.ndarray]:
     """(xy `(n, T+1, 2)` m, cost `(n,)`) of `n` plans of `sampler` for one scene, no
     fallbacks; "vae_offset" is sampler "vae" with `prior_accel_offset` = `offset`."""
-    name, extra = ("vae", {"prior_accel_offset": offset}) if sampler == "vae_offset" \
-        else (sampler, {})
-    cfg = PlannerConfig(sampler=name, num_samples=n, include_fallbacks=False,
-                        return_candidates=True, **extra)
+    name, base = ev.row_sampler(sampler, PlannerConfig(), offset)
+    cfg = dataclasses.replace(base, sampler=name, num_samples=n, include_fallbacks=False,
+                              return_candidates=True)
     p = plan(params, scene, key, cfg)
     xy = np.stack([np.asarray(p.candidates.x), np.asarray(p.candidates.y)], -1)
     return xy, np.asarray(p.candidate_costs)

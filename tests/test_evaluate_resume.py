@@ -150,3 +150,15 @@ def test_an_offset_flowplan_adds_the_prior_offset_ablation(fakes, scenes_api, mo
     E.evaluate_models(plain, scenes, PROFILES["quick"], progress=False)
     assert bases["vae"] == [0.0] and "vae_offset" not in captured["best_of_n"]
     assert E.flowplan_accel_offset(plain) == 0.0
+
+
+def test_row_sampler_maps_the_offset_ablation_to_the_vae_sampler():
+    from flowplan_jax.planner import PlannerConfig
+
+    base = PlannerConfig(num_samples=7)
+    name, cfg = ev.row_sampler(ev.OFFSET_ABLATION, base, 2.0)
+    assert name == "vae" and cfg.sampler == "vae" and cfg.prior_accel_offset == 2.0
+    assert cfg.num_samples == 7
+    assert ev.row_sampler("frenet_random", base, 2.0) == ("frenet_random", base)
+    with pytest.raises(ValueError, match="offset scale > 0"):
+        ev.row_sampler(ev.OFFSET_ABLATION, base, 0.0)
