@@ -32,6 +32,7 @@ from experiments.profiles import PROFILES
 from experiments.report import SAMPLER_LABELS
 from flowplan_jax.checkpoints import load_planner_params
 from flowplan_jax.cli import main_guard
+from flowplan_jax.coverage import spread_stats
 from flowplan_jax.data.plot import draw_scene, scene_lane_bounds
 from flowplan_jax.paths import atomic_write_json
 from flowplan_jax.planner import PlannerConfig, plan
@@ -88,13 +89,11 @@ def sampler_plans(params: Any, scene: Scene, sampler: str, n: int, key: jax.Arra
 def panel_stats(xy: np.ndarray, cost: np.ndarray) -> dict[str, float]:
     """Best cost, lateral spread (std of the endpoints' y, m) and mean pairwise endpoint
     distance (m, i != j) of one panel's plans."""
-    end = xy[:, -1]
-    n = end.shape[0]
-    dist = np.linalg.norm(end[:, None] - end[None], axis=-1)
+    spread = spread_stats(xy[None, :, -1], np.zeros(1), bins=((-math.inf, math.inf),))
     finite = cost[np.isfinite(cost)]
     return {"best_cost": float(finite.min()) if finite.size else math.inf,
-            "lateral_spread": float(end[:, 1].std()),
-            "endpoint_spread": float(dist.sum() / max(n * (n - 1), 1))}
+            "lateral_spread": spread["lateral_spread"][0],
+            "endpoint_spread": spread["endpoint_spread"][0]}
 
 
 def sample_figure(checkpoint: Path, data: Path | None, out: Path, *, split: str = "val",
@@ -107,7 +106,7 @@ def sample_figure(checkpoint: Path, data: Path | None, out: Path, *, split: str 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    dataset, scenes = load_split(data, PROFILES[profile], split)
+    dataset, _ = load_split(data, PROFILES[profile], split)
     meta = ev.split_meta(dataset, split)
     idx = pick_lane_change(meta, num_scenes, seed)
     batch = getattr(dataset, split)
