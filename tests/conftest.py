@@ -35,8 +35,15 @@ def data_dir() -> Path:
     return path
 
 
+JAX_CACHE_ENV = "FLOWPLAN_TEST_JAX_CACHE"
+
+
 def pytest_configure(config: pytest.Config) -> None:
-    # Compiled XLA programs are cached on disk between runs (the first run compiles).
+    # The persistent XLA compilation cache is opt-in (`FLOWPLAN_TEST_JAX_CACHE=1`): a CI run
+    # starts cold, so it only pays the writes there, and jaxlib 0.10.2 once segfaulted in
+    # `executable.serialize()` while writing an entry, which took an xdist worker down.
+    if os.environ.get(JAX_CACHE_ENV, "") not in ("1", "true", "yes"):
+        return
     import jax
 
     from flowplan_jax.paths import cache_dir
