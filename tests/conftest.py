@@ -12,10 +12,15 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite is mostly XLA compilation of programs that then run for milliseconds: LLVM at
 # -O0 compiles them 20-30 % faster (measured on the planner, training and closed-loop
 # tests). Float semantics do not change (XLA:CPU does not enable fast-math either way);
-# benchmarks never run under it. An XLA_FLAGS that sets the level itself wins.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+# benchmarks never run under it. XLA:CPU's MLIR fusion emitters compile the planner 2-3x
+# slower than the classic elemental emitters (planner jit at -O0: 14-18 s -> 5-6 s with
+# frenet_random, 7-8 s -> 2 s with flowplan; `/tmp`-free script in the commit message of
+# this line), so the tests use the classic ones. An XLA_FLAGS that sets either itself wins.
+for _flag, _value in (("xla_backend_optimization_level", "0"),
+                      ("xla_cpu_use_fusion_emitters", "false")):
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (
+            os.environ.get("XLA_FLAGS", "") + f" --{_flag}={_value}").strip()
 
 from pathlib import Path  # noqa: E402
 

@@ -172,3 +172,24 @@ def test_cost_benchmark_variants_trace_with_their_flag_off_and_restore_it():
     assert float(ungrouped_lanes(seen)(jnp.float32(0))) == 2.0
     assert float(dense_obstacle(seen)(jnp.float32(0))) == 1.0
     assert costs._GROUPED_LANES and costs._PRUNE_OBSTACLE_ROWS
+
+
+def test_compile_time_summary_takes_medians_and_ratios_to_the_first_flag_set():
+    from benchmarks.compile_time import summarise
+
+    def rec(c, call=1.0):
+        return {"s": {"lower_s": 1.0, "compile_s": c, "call_ms": call, "first_call_ms": 9.0}}
+
+    rows = summarise({"A": [rec(4.0), rec(10.0), rec(6.0)], "B": [rec(3.0), rec(2.0, 5.0),
+                                                                   rec(1.0, 3.0)]})
+    a, b = rows
+    assert (a["xla_flags"], a["compile_s"], a["compile_over_first"]) == ("A", 6.0, 1.0)
+    assert (b["compile_s"], b["call_ms"], b["compile_over_first"]) == (2.0, 3.0, 0.333)
+    assert a["repeats"] == b["repeats"] == 3
+
+
+def test_compile_time_names_the_flags_of_a_failing_child():
+    from benchmarks.compile_time import run_child
+
+    with pytest.raises(RuntimeError, match="--xla_no_such_flag"):
+        run_child("--xla_no_such_flag=1", ["frenet_random"], 4)
