@@ -101,9 +101,20 @@ def main(argv: list[str] | None = None) -> int:
     flag_sets = [f.strip() for f in args.flags.split(";")]
     samplers = [s.strip() for s in args.samplers.split(",") if s.strip()]
     runs: dict[str, list[dict[str, Any]]] = {f: [] for f in flag_sets}
+    failed: dict[str, str] = {}
     for _ in range(args.repeats):
         for flags in flag_sets:
-            runs[flags].append(run_child(flags, samplers, args.num_samples))
+            if flags in failed:
+                continue
+            try:
+                runs[flags].append(run_child(flags, samplers, args.num_samples))
+            except RuntimeError as err:  # e.g. a flag this jaxlib does not know: say so, go on
+                failed[flags] = str(err).splitlines()[-1][-300:]
+                print(f"skipped {flags!r}: {failed[flags]}", file=sys.stderr)
+    runs = {f: r for f, r in runs.items() if f not in failed}
+    if not runs:
+        print("error: every flag set failed", file=sys.stderr)
+        return 1
     rows = summarise(runs)
     for r in rows:
         print(f"{r['xla_flags'] or '(none)':<80} {r['sampler']:<14} lower {r['lower_s']:6.2f} s"
@@ -111,8 +122,8 @@ def main(argv: list[str] | None = None) -> int:
               f"  call {r['call_ms']:8.2f} ms")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"rows": rows, "num_samples": args.num_samples},
-                                        indent=1))
+        args.json.write_text(json.dumps({"rows": rows, "num_samples": args.num_samples,
+                                         "failed": failed}, indent=1))
     return 0
 
 
