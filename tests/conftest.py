@@ -65,3 +65,20 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     # fixtures (datasets, the quick profile's run) and holds several GB.
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return max(1, min(cores or 1, 4))
+
+
+# Longest-first scheduling: xdist hands out whole files (`--dist loadfile`) in collection
+# order (`--no-loadscope-reorder` in pyproject: its default order, most tests first, left
+# the quick profile's ~8-minute file to start last and run alone at the end). These files
+# hold the longest fixtures and tests (`--durations` of a clean-clone `.ci/run`), so they
+# start first and the short files fill the other worker around them.
+SLOW_FILES_FIRST = (
+    "test_experiments.py", "test_provenance.py", "test_evaluation_fallbacks.py",
+    "test_samplers_learned_offset.py", "test_train_vae.py", "test_evaluation_partition.py",
+    "test_flow_sweep.py", "test_vae_coverage.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: rest keep order
