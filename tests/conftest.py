@@ -12,11 +12,11 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite is mostly XLA compilation of programs that then run for milliseconds: LLVM at
 # -O0 compiles them 20-30 % faster (measured on the planner, training and closed-loop
 # tests). Float semantics do not change (XLA:CPU does not enable fast-math either way);
-# benchmarks never run under it. XLA:CPU's MLIR fusion emitters compile the planner 2-3x
-# slower than the classic elemental emitters (`python -m benchmarks.compile_time`, at -O0:
-# frenet_random 9.5 -> 6.9 s, flowplan 5.9 -> 3.3 s on a loaded 2-core host; the quick
-# profile's run 804 -> 340 s), so the tests use the classic ones. An XLA_FLAGS that sets
-# either itself wins.
+# benchmarks never run under it. XLA:CPU's MLIR fusion emitters compile the planner
+# 1.4-1.8x slower than the classic elemental emitters (`python -m benchmarks.compile_time`,
+# one repeat at -O0 on a loaded 2-core host: frenet_random 9.5 -> 6.9 s, flowplan 5.9 ->
+# 3.3 s; the quick profile's run took 804 s without, beside a compile benchmark, 340 s
+# with), so the tests use the classic ones. An XLA_FLAGS that sets either itself wins.
 for _flag, _value in (("xla_backend_optimization_level", "0"),
                       ("xla_cpu_use_fusion_emitters", "false")):
     if _flag not in os.environ.get("XLA_FLAGS", ""):
