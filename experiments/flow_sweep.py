@@ -16,8 +16,9 @@ sampler, `--seeds` seeds averaged per scene, 95 % paired-bootstrap intervals ove
 `sample_efficiency` entries (paired difference FlowPlan@n minus each reference, and
 whether its interval lies below 0), the density-cost Spearman / slope over the common
 broad proposal (`coverage.density_cost`, at the flow's own training temperature) and the
-per-speed-bin lateral spread of its samples (`coverage.spread_stats`). Nothing is
-evaluated on the test split.
+per-speed-bin lateral spread of its samples (`coverage.spread_stats`). Settings are
+chosen on val, the default; `--split test` re-measures already chosen models on test (for
+example on every test snippet, `--scenes 0`), and nothing should be chosen from it.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ from flowplan_jax.planner import PlannerConfig
 from flowplan_jax.samplers.learned import SamplerParams
 from flowplan_jax.train.flow import FlowTrainConfig
 
+SPLITS = ("val", "test")
 REFERENCES = (("frenet_random", 1024), ("vae", 64))  # add vae_offset=64 for the ablation
 # "vae_offset": the sigma-VAE prior with FlowPlan's acceleration-offset coordinate
 # (`PlannerConfig.prior_accel_offset`, scale `--prior-accel-offset`), the offset's ablation
@@ -148,7 +150,7 @@ def sweep(
     references: tuple[tuple[str, int], ...] = REFERENCES, profile: str = "fast",
     seed: int = 0, resamples: int = 2000, vae_decode: dict[str, Any] | None = None,
     oracle_samples: int = 0, oracle_offsets: tuple[float, ...] = (0.0,),
-    prior_accel_offset: float = 0.0,
+    prior_accel_offset: float = 0.0, split: str = "val",
 ) -> dict[str, Any]:
     """The sweep's JSON: {"protocol", "references": {sampler: best-of-N}, "flows": {name:
     {"best_of_n", "sample_efficiency", "density_cost", "spread", "temperature",
@@ -164,8 +166,11 @@ def sweep(
     if "vae_offset" in names and prior_accel_offset <= 0:
         raise ValueError("--references: 'vae_offset' needs --prior-accel-offset > 0 (m/s^2 "
                          f"per unit of the offset coordinate), got {prior_accel_offset}")
-    dataset, scenes = load_split(data, PROFILES[profile], "val")
-    scenes, meta, chosen = ev.select_scenes(scenes, ev.split_meta(dataset, "val"), num_scenes, seed)
+    if split not in SPLITS:
+        raise ValueError(f"split: one of {SPLITS}, got {split!r}")
+    dataset, scenes = load_split(data, PROFILES[profile], split)
+    scenes, meta, chosen = ev.select_scenes(scenes, ev.split_meta(dataset, split), num_scenes,
+                                            seed)
     keys = ev.seed_keys(jax.random.key(seed + EVAL_SEED_OFFSET), num_seeds)
     vae = load_vae_checkpoint(vae_run)
     if vae_decode:
@@ -174,7 +179,7 @@ def sweep(
     refs = {s: _reference_best_of_n(base, scenes, s, n, keys, prior_accel_offset)
             for s, n in references}
     out: dict[str, Any] = {
-        "protocol": {"split": "val", "num_scenes": ev.num_scenes(scenes), "num_seeds": num_seeds,
+        "protocol": {"split": split, "num_scenes": ev.num_scenes(scenes), "num_seeds": num_seeds,
                      "ns": list(ns), "fallbacks": False, "seed": seed, "profile": profile,
                      "references": [list(r) for r in references],
                      "prior_accel_offset": prior_accel_offset,
@@ -326,6 +331,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--prior-accel-offset", type=float, default=0.0,
                    help="m/s^2 per unit of the 'vae_offset' reference's offset coordinate "
                         "(use the flows' --accel-offset)")
+    p.add_argument("--split", default="val", choices=SPLITS,
+                   help="val (default) to choose settings; test only to re-measure chosen "
+                        "models")
     p.add_argument("--json", type=Path, default=Path("outputs/sweep/flow_sweep.json"))
     args = p.parse_args(argv)
     try:
@@ -353,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
                    spread_samples=args.spread_samples, references=references,
                    profile=args.profile, seed=args.seed, vae_decode=vae_decode,
                    oracle_samples=args.oracle_samples, oracle_offsets=offsets,
-                   prior_accel_offset=args.prior_accel_offset)
+                   prior_accel_offset=args.prior_accel_offset, split=args.split)
     atomic_write_json(args.json, result)
     print(f"wrote {args.json}")
     return 0

@@ -110,22 +110,33 @@ def test_sweep_compares_each_flow_with_the_references_on_val(runs, tmp_path, cap
         assert (got is None) == (not np.any(bins == b))
 
 
-def test_vae_decode_override_reaches_every_sampler(runs, tmp_path):
+def test_vae_decode_override_reaches_every_sampler_and_split_test(runs, tmp_path):
     """Freezing the steering at every speed (0-100 m/s) changes the sigma-VAE reference and
-    the flow's decoded plans, and the protocol records it."""
+    the flow's decoded plans, and the protocol records it. Both runs re-measure on the test
+    split (`--split test`) with a `--scenes` above its size: every test scene, whose speeds
+    fill the spread's speed bins."""
     reps = {}
     for name, extra in (("plain", []),
                         ("frozen", ["--vae-decode", "steer_freeze_speeds=99,100"])):
         out = tmp_path / f"{name}.json"
         assert FS.main(["--vae", str(runs["vae"]), "--flows", f"a={runs['a']}",
-                        "--profile", "quick", "--scenes", "4", "--seeds", "1",
+                        "--profile", "quick", "--scenes", "1000", "--seeds", "1",
                         "--ns", "1,16", "--references", "vae=8", "--density-scenes", "2",
-                        "--spread-samples", "4", "--json", str(out), *extra]) == 0
+                        "--spread-samples", "4", "--split", "test", "--json", str(out),
+                        *extra]) == 0
         reps[name] = json.loads(out.read_text())
     assert reps["frozen"]["protocol"]["vae_decode"] == {"steer_freeze_speeds": [99.0, 100.0]}
     for get in (lambda r: r["references"]["vae"]["cost"],
                 lambda r: r["flows"]["a"]["best_of_n"]["cost"]):
         assert not np.allclose(get(reps["plain"]), get(reps["frozen"]))
+    _, test = load_split(None, PROFILES["quick"], "test")
+    speeds = np.asarray(test.history.speed)[:, -1]
+    assert reps["plain"]["protocol"]["split"] == "test"
+    assert reps["plain"]["protocol"]["num_scenes"] == len(speeds) == PROFILES[
+        "quick"].synthetic_sizes[2]
+    bins = FS.coverage.speed_bin_index(speeds)
+    for b, got in enumerate(reps["plain"]["flows"]["a"]["spread"]["lateral_spread"]):
+        assert (got is None) == (not np.any(bins == b))
 
 
 def test_parse_vae_decode():
