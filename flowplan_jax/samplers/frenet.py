@@ -250,7 +250,8 @@ def frenet_grid_config_for(n: int, base: FrenetConfig = FrenetConfig()) -> Frene
 
 
 def frenet_lane_offsets(
-    scene: Scene | Observation, config: FrenetConfig = FrenetConfig()
+    scene: Scene | Observation, config: FrenetConfig = FrenetConfig(),
+    lookup: geometry.CenterlineLookup | None = None,
 ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Lateral offsets `(L,)` (m, left > 0) of the lane options' centres from the current
     lane's, and which exist `(L,)` bool, L = `config.lane_options` (current lane first:
@@ -261,13 +262,15 @@ def frenet_lane_offsets(
     distance to the side lane (exact for parallel lanes; for diverging lanes it is the
     separation beside the ego). A side lane is an option when it has >= 2 valid points and
     its offset is on its own side (left > 0, right < 0) by at least `min_lane_offset`.
+    `lookup`: the route centerline's `geometry.CenterlineLookup`, if already built.
     """
     obs = observation_of(scene)
     num = config.lane_options
     cl, cmask = obs.centerline, obs.centerline_mask
+    lookup = _lookup_of(obs, lookup)
     ego = jnp.stack([obs.history.x[..., -1], obs.history.y[..., -1]], -1)
-    s_ego, _ = geometry.project_to_centerline(ego, cl, cmask)
-    foot, _, _ = geometry.frenet_to_cartesian(s_ego, jnp.zeros_like(s_ego), cl, cmask)
+    s_ego, _ = lookup.project(ego)
+    foot, _, _ = lookup.to_cartesian(s_ego, jnp.zeros_like(s_ego))
     offsets, valid = [jnp.zeros((), jnp.float32)], [jnp.ones((), bool)]
     for i in range(num - 1):
         lmask = obs.side_lanes_mask[i]
@@ -354,34 +357,46 @@ def frenet_random_params(
     return _random_draw(n, key, config, lane_offsets, lane_valid)[0]
 
 
-def _frame(s: jnp.ndarray, d: jnp.ndarray, scene: Scene):
+def _lookup_of(obs: Observation, lookup: geometry.CenterlineLookup | None = None):
+    # One segment table per scene for every centerline query of a sampler call: each
+    # rebuilt table is another copy in the compiled program.
+    if lookup is None:
+        lookup = geometry.CenterlineLookup(obs.centerline, obs.centerline_mask)
+    return lookup
+
+
+def _frame(s: jnp.ndarray, d: jnp.ndarray, lookup: geometry.CenterlineLookup):
     """Smooth Frenet frame: position r(s) + d n(theta_r(s)), theta_r, kappa_r, q."""
-    r, theta_r, kappa_r = geometry.frenet_to_cartesian(
-        s, jnp.zeros_like(s), scene.centerline, scene.centerline_mask
-    )
+    r, theta_r, kappa_r = lookup.to_cartesian(s, jnp.zeros_like(s))
     normal = jnp.stack([-jnp.sin(theta_r), jnp.cos(theta_r)], axis=-1)
     xy = r + d[..., None] * normal
     q = jnp.maximum(1.0 - kappa_r * d, 0.1)
     return xy, theta_r, kappa_r, q
 
 
-def _current_frame(scene: Scene):
+def _current_frame(scene: Scene | Observation,
+                   lookup: geometry.CenterlineLookup | None = None):
     """Current ego state and its smooth-frame (s, d, theta_r, kappa_r, q)."""
+    lookup = _lookup_of(scene, lookup)
     h = scene.history
     x, y, th, v, a, k = (h.stack()[..., -1, i] for i in range(6))
     v = jnp.maximum(v, 0.0)
     p = jnp.stack([x, y], -1)
-    s, d = geometry.project_to_centerline(p, scene.centerline, scene.centerline_mask)
+    s, d = lookup.project(p)
     # Refine (s, d) in the smooth frame (its normal is the interpolated one, not the
     # segment's), so that the sample's step 0 maps back exactly onto the current position.
-    for _ in range(_FRAME_ITERATIONS):
-        xy, theta_r, _, q = _frame(s, d, scene)
+    # A fori_loop, not a Python loop: one copy of the frame map in the program (each
+    # copy is a centerline search; unrolled they were a third of a Frenet plan's compile).
+    def refine(_, sd):
+        s, d = sd
+        xy, theta_r, _, q = _frame(s, d, lookup)
         err = p - xy
         tangent = jnp.stack([jnp.cos(theta_r), jnp.sin(theta_r)], -1)
         normal = jnp.stack([-jnp.sin(theta_r), jnp.cos(theta_r)], -1)
-        s = s + jnp.sum(err * tangent, -1) / q
-        d = d + jnp.sum(err * normal, -1)
-    _, theta_r, kappa_r, q = _frame(s, d, scene)
+        return s + jnp.sum(err * tangent, -1) / q, d + jnp.sum(err * normal, -1)
+
+    s, d = jax.lax.fori_loop(0, _FRAME_ITERATIONS, refine, (s, d))
+    _, theta_r, kappa_r, q = _frame(s, d, lookup)
     return s, d, th, v, a, k, theta_r, kappa_r, q
 
 
@@ -391,7 +406,11 @@ def initial_frenet_state(scene: Scene) -> tuple[jnp.ndarray, jnp.ndarray]:
     Returns:
       `(3,)` (s, s', s'') and `(3,)` (d, d', d'') in m, m/s, m/s^2 (time derivatives).
     """
-    s, d, th, v, a, k, theta_r, kappa_r, q = _current_frame(scene)
+    return _frenet_state_of(_current_frame(scene))
+
+
+def _frenet_state_of(frame) -> tuple[jnp.ndarray, jnp.ndarray]:
+    s, d, th, v, a, k, theta_r, kappa_r, q = frame
     dth = th - theta_r
     c, sn = jnp.cos(dth), jnp.sin(dth)
     s_dot = v * c / q
@@ -410,7 +429,11 @@ def initial_arc_lateral_state(scene: Scene) -> jnp.ndarray:
     (kappa q / cos(dth) - kappa_r) (Werling et al. 2010, kappa_r' = 0), with the heading
     offset dth clipped to +-1.2 rad. Defined at rest (it is geometry, not motion).
     """
-    _, d, th, _, _, k, theta_r, kappa_r, q = _current_frame(scene)
+    return _arc_lateral_state_of(_current_frame(scene))
+
+
+def _arc_lateral_state_of(frame) -> jnp.ndarray:
+    _, d, th, _, _, k, theta_r, kappa_r, q = frame
     dth = jnp.clip(geometry.wrap_angle(th - theta_r), -1.2, 1.2)
     c, tan = jnp.cos(dth), jnp.tan(dth)
     d1 = q * tan
@@ -453,20 +476,24 @@ def _quartic(s0: jnp.ndarray, speed: jnp.ndarray, tau: jnp.ndarray, t: jnp.ndarr
 
 
 def frenet_trajectories(
-    scene: Scene | Observation, params: jnp.ndarray, config: FrenetConfig = FrenetConfig()
+    scene: Scene | Observation, params: jnp.ndarray, config: FrenetConfig = FrenetConfig(),
+    lookup: geometry.CenterlineLookup | None = None,
 ) -> Trajectory:
     """Trajectories `(N, T+1)` for samples `params (N, 3)` = (D m, dV m/s, tau s).
 
     `scene` is one unbatched Observation or Scene (vmap over scenes); D is the lateral
     offset from the current lane (the route centerline). See the module docstring for the
-    polynomials and the Frenet -> Cartesian map.
+    polynomials and the Frenet -> Cartesian map. `lookup`: the route centerline's
+    `geometry.CenterlineLookup`, if already built.
     """
     scene = observation_of(scene)
+    lookup = _lookup_of(scene, lookup)
     params = jnp.asarray(params, jnp.float32)
     if params.ndim != 2 or params.shape[-1] != 3:
         raise ValueError(f"params: expected shape (N, 3) (D, dV, tau), got {params.shape}")
-    s_init, d_init = initial_frenet_state(scene)
-    arc_init = initial_arc_lateral_state(scene)
+    frame = _current_frame(scene, lookup)  # once for both initial states
+    s_init, d_init = _frenet_state_of(frame)
+    arc_init = _arc_lateral_state_of(frame)
     v0 = jnp.maximum(scene.history.speed[..., -1], 0.0)
     current_heading = scene.history.heading[..., -1]
     arc_mode = v0 < config.low_speed
@@ -490,7 +517,7 @@ def frenet_trajectories(
         d_dot = jnp.where(arc_mode, f1 * fwd, d1_t)
         d_ddot = jnp.where(arc_mode, f2 * fwd * fwd + f1 * s_ddot, d2_t)
 
-        xy, theta_r, kappa_r, q = _frame(s, d, scene)
+        xy, theta_r, kappa_r, q = _frame(s, d, lookup)
         # A quartic that brakes to V = 0 may undershoot to s' < 0 by round-off or a
         # strong initial deceleration: the sampler never reverses (headings stay within
         # +-pi/2 of the centerline's).
@@ -529,8 +556,10 @@ def frenet_grid(scene: Scene | Observation, config: FrenetConfig = FrenetConfig(
     """The grid's trajectories `(N, T+1)`, N = `config.grid_size`, in `frenet_grid_params`
     order, over the observation's lane options (`frenet_lane_offsets`)."""
     obs = observation_of(scene)
-    offsets, valid = frenet_lane_offsets(obs, config)
-    return frenet_trajectories(obs, frenet_grid_params(config, offsets, valid), config)
+    lookup = _lookup_of(obs)
+    offsets, valid = frenet_lane_offsets(obs, config, lookup)
+    return frenet_trajectories(obs, frenet_grid_params(config, offsets, valid), config,
+                               lookup)
 
 
 def frenet_random(
@@ -542,10 +571,11 @@ def frenet_random(
     jit with `jax.jit(frenet_random, static_argnums=1, static_argnames="config")`.
     """
     obs = observation_of(scene)
-    offsets, valid = frenet_lane_offsets(obs, config)
+    lookup = _lookup_of(obs)
+    offsets, valid = frenet_lane_offsets(obs, config, lookup)
     params = frenet_random_params(n, key=key, config=config, lane_offsets=offsets,
                                   lane_valid=valid)
-    return frenet_trajectories(obs, params, config)
+    return frenet_trajectories(obs, params, config, lookup)
 
 
 def frenet_controls(
@@ -606,7 +636,8 @@ def frenet_candidates(
     jit with `n`, `config`, `bicycle`, `grid` static.
     """
     obs = observation_of(scene)
-    offsets, lane_valid = frenet_lane_offsets(obs, config)
+    lookup = _lookup_of(obs)
+    offsets, lane_valid = frenet_lane_offsets(obs, config, lookup)
     if grid:
         params = frenet_grid_params(config, offsets, lane_valid)
         lanes = jnp.asarray(frenet_grid_lanes(config), jnp.int32)
@@ -616,7 +647,7 @@ def frenet_candidates(
             raise ValueError("frenet_candidates: the random mode needs a key")
         params, lanes = _random_draw(n, key, config, offsets, lane_valid)
         valid = jnp.ones(lanes.shape, bool)
-    poly = frenet_trajectories(obs, params, config)
+    poly = frenet_trajectories(obs, params, config, lookup)
     controls = invert_bicycle(poly, bicycle, config.inverse)
     state = initial_state_from(obs.history, -1)
     states = jnp.broadcast_to(state, (controls.shape[0], state.shape[-1]))
