@@ -84,7 +84,7 @@ def test_a_flow_whose_dim_does_not_match_names_both(setup):
 def test_train_save_load_plan_and_density_cost(setup, tmp_path):
     from flowplan_jax.checkpoints import load_flow_checkpoint
     from flowplan_jax.coverage import density_cost
-    from flowplan_jax.planner import PlannerConfig, plan
+    from flowplan_jax.planner import PlannerConfig, plan_jit
     from flowplan_jax.train import flow as TF
     from flowplan_jax.train.vae import scene_arrays
 
@@ -102,8 +102,8 @@ def test_train_save_load_plan_and_density_cost(setup, tmp_path):
     assert loaded.flow_config.dim == 4 and loaded.flow_config.accel_offset == 1.0
     params = learned.SamplerParams(vae=vae, flowplan=loaded)
     scene = ds.val.scene(0)
-    p = plan(params, scene, jax.random.key(0), PlannerConfig(sampler="flowplan",
-                                                             num_samples=8))
+    p = plan_jit(params, scene, jax.random.key(0), PlannerConfig(sampler="flowplan",
+                                                                 num_samples=8))
     assert np.isfinite(float(p.cost))
     sub = jax.tree.map(lambda a: a[:2], ds.val.scenes)
     out = density_cost(params, sub, key=jax.random.key(1), densities=("flowplan", "vae"),
@@ -135,7 +135,7 @@ def test_prior_accel_offset_is_the_vae_prior_in_the_flow_variable(setup):
     """The ablation of the offset coordinate: N(0, I) of D + 1 dims, decoded like the
     flow's variable; it reaches the planner through PlannerConfig.prior_accel_offset."""
     from flowplan_jax.candidates import scene_costs
-    from flowplan_jax.planner import PlannerConfig, plan
+    from flowplan_jax.planner import PlannerConfig, plan_jit
 
     _, params, scene = setup
     bic = BicycleConfig()
@@ -153,13 +153,13 @@ def test_prior_accel_offset_is_the_vae_prior_in_the_flow_variable(setup):
                                rtol=1e-6, atol=1e-6)
     cfg = PlannerConfig(sampler="vae", num_samples=7, include_fallbacks=False,
                         return_candidates=True, prior_accel_offset=1.5)
-    p = plan(params, scene, jax.random.key(2), cfg)
-    want, _ = scene_costs(ops.decode(z), scene, bic, cfg.cost)
+    p = plan_jit(params, scene, jax.random.key(2), cfg)
+    want, _ = jax.jit(lambda u: scene_costs(u, scene, bic, cfg.cost))(ops.decode(z))
     np.testing.assert_allclose(np.asarray(p.candidate_costs), np.asarray(want), rtol=1e-4,
                                atol=1e-4)
-    plain = plan(params, scene, jax.random.key(2),
-                 PlannerConfig(sampler="vae", num_samples=7, include_fallbacks=False,
-                               return_candidates=True))
+    plain = plan_jit(params, scene, jax.random.key(2),
+                     PlannerConfig(sampler="vae", num_samples=7, include_fallbacks=False,
+                                   return_candidates=True))
     assert not np.allclose(np.asarray(plain.candidate_costs), np.asarray(want))
     with pytest.raises(ValueError, match="prior_accel_offset.*'vae' only"):
         PlannerConfig(sampler="flowplan", prior_accel_offset=1.0)
