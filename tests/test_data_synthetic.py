@@ -102,3 +102,19 @@ def test_reference_arc_geometry():
 def test_bad_count_raises():
     with pytest.raises(ValueError, match="num_scenes"):
         synthetic_scenes(0, seed=0)
+
+
+def test_the_synthetic_dataset_is_built_once_per_process_and_each_caller_gets_a_copy():
+    from flowplan_jax.data.dataset import DatasetConfig, load_dataset
+
+    cfg = DatasetConfig(synthetic_sizes=(3, 2, 2), seed=5)
+    first = load_dataset(None, cfg)
+    first.train.scenes.centerline[...] = 99.0  # a caller writing into its arrays
+    first.train.meta[0]["file"] = "changed"
+    again = load_dataset(None, cfg)
+    assert not np.any(again.train.scenes.centerline == 99.0)
+    assert again.train.meta[0]["file"] == "synthetic"
+    # the same scenes as building them directly (seed * 1000 + split index)
+    direct = synthetic_scenes(3, seed=5000, config=cfg.scene)
+    np.testing.assert_array_equal(again.train.scenes.centerline, direct.scenes.centerline)
+    assert again.data_hash == first.data_hash

@@ -37,6 +37,7 @@ file is bad is an error.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import hashlib
@@ -538,19 +539,35 @@ def synthetic_hash(config: DatasetConfig) -> str:
 
 
 def _synthetic(config: DatasetConfig) -> Dataset:
+    """The built-in scenes of `config`: built once per process (building 512 scenes inverts
+    their controls, seconds of work), each caller gets its own copy of the arrays."""
+    built = _synthetic_built(config.scene, tuple(config.synthetic_sizes), config.seed)
+    return dataclasses.replace(
+        built,
+        **{split: _copy_batch(getattr(built, split)) for split in SPLITS},
+    )
+
+
+@functools.lru_cache(maxsize=4)
+def _synthetic_built(scene: SceneConfig, sizes: tuple[int, ...], seed: int) -> Dataset:
     from flowplan_jax.data.synthetic import synthetic_scenes
 
     batches = {
-        split: synthetic_scenes(n, seed=config.seed * 1000 + i, config=config.scene)
-        for i, (split, n) in enumerate(zip(SPLITS, config.synthetic_sizes, strict=True))
+        split: synthetic_scenes(n, seed=seed * 1000 + i, config=scene)
+        for i, (split, n) in enumerate(zip(SPLITS, sizes, strict=True))
     }
     return Dataset(
         **batches,
-        data_hash=synthetic_hash(config),
+        data_hash=synthetic_hash(DatasetConfig(scene=scene, synthetic_sizes=sizes, seed=seed)),
         split_of={},
         filtered={},
         source=None,
     )
+
+
+def _copy_batch(batch: SceneBatch) -> SceneBatch:
+    return SceneBatch(jax.tree_util.tree_map(np.array, batch.scenes),
+                      copy.deepcopy(batch.meta))
 
 
 def load_dataset(
