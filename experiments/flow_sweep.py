@@ -17,8 +17,9 @@ sampler, `--seeds` seeds averaged per scene, 95 % paired-bootstrap intervals ove
 whether its interval lies below 0), the density-cost Spearman / slope over the common
 broad proposal (`coverage.density_cost`, at the flow's own training temperature) and the
 per-speed-bin lateral spread of its samples (`coverage.spread_stats`). Settings are
-chosen on val, the default; `--split test` re-measures already chosen models on test (for
-example on every test snippet, `--scenes 0`), and nothing should be chosen from it.
+chosen on val, the default; `--split test` re-measures already chosen models on test
+(every test snippet with a `--scenes` above the split's size), and nothing should be chosen
+from it.
 """
 
 from __future__ import annotations

@@ -357,7 +357,8 @@ def frenet_random_params(
     return _random_draw(n, key, config, lane_offsets, lane_valid)[0]
 
 
-def _lookup_of(obs: Observation, lookup: geometry.CenterlineLookup | None = None):
+def _lookup_of(obs: Scene | Observation,
+               lookup: geometry.CenterlineLookup | None = None) -> geometry.CenterlineLookup:
     # One segment table per scene for every centerline query of a sampler call: each
     # rebuilt table is another copy in the compiled program.
     if lookup is None:
@@ -385,8 +386,8 @@ def _current_frame(scene: Scene | Observation,
     s, d = lookup.project(p)
     # Refine (s, d) in the smooth frame (its normal is the interpolated one, not the
     # segment's), so that the sample's step 0 maps back exactly onto the current position.
-    # A fori_loop, not a Python loop: one copy of the frame map in the program (each
-    # copy is a centerline search; unrolled they were a third of a Frenet plan's compile).
+    # A fori_loop, not a Python loop: one copy of the frame map (a centerline search) in
+    # the compiled program instead of one per iteration.
     def refine(_, sd):
         s, d = sd
         xy, theta_r, _, q = _frame(s, d, lookup)
