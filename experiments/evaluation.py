@@ -15,6 +15,7 @@ split are a seeded stratified sample over (location, file) (`sample_scenes`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -97,74 +98,12 @@ def _summarise(per_scene: dict[str, np.ndarray]) -> dict[str, Any]:
     return row
 
 
-def human_row(scenes: Scene, config: PlannerConfig = PlannerConfig()) -> dict[str, Any]:
-    """The logged expert's metrics and planner cost (the "Human" row)."""
-    fn = jax.jit(jax.vmap(lambda s: _metrics_of(s.expert, s, config)))
-    per_scene = map_chunks(lambda b, _k: fn(b), scenes, jax.random.key(0))
-    return _summarise(per_scene)
-
-
 def planner_row(
     params: Any, scenes: Scene, config: PlannerConfig, *, key: jax.Array
 ) -> dict[str, Any]:
-    """Mean metrics of `plan()`'s chosen trajectory over the scenes."""
-
-    def one(scene: Scene, k: jax.Array) -> dict[str, jnp.ndarray]:
-        p = plan(params, scene, k, config)
-        m = _metrics_of(p.trajectory, scene, config)
-        m["is_fallback"] = p.is_fallback
-        return m
-
-    fn = jax.jit(jax.vmap(one))
-    return _summarise(map_chunks(fn, scenes, key))
-
-
-def motion_planning_table(
-    params: Any,
-    scenes: Scene,
-    *,
-    num_samples: int,
-    key: jax.Array,
-    rows: dict[str, str] = TABLE_ROWS,
-    base: PlannerConfig = PlannerConfig(),
-) -> dict[str, dict[str, Any]]:
-    """The "Motion Planning Metrics" table: Human + one row per sampler at `num_samples`."""
-    table = {"Human": human_row(scenes, base)}
-    for name, sampler in rows.items():
-        cfg = dataclasses.replace(base, sampler=sampler, num_samples=num_samples)
-        table[name] = planner_row(params, scenes, cfg, key=key)
-        table[name]["sampler"] = sampler
-        table[name]["num_samples"] = (
-            cfg.frenet.grid_size if sampler == "frenet_grid" else num_samples
-        )
-    return table
-
-
-def best_of_n(
-    params: Any,
-    scenes: Scene,
-    sampler: str,
-    ns: tuple[int, ...],
-    *,
-    key: jax.Array,
-    base: PlannerConfig = PlannerConfig(),
-) -> dict[str, list]:
-    """Mean over scenes of the best-of-first-n sample cost (no fallbacks), for n in `ns`.
-
-    For "frenet_grid" the grid is one fixed set: a single point at n = grid size.
-    """
-    if sampler == "frenet_grid":
-        ns = (base.frenet.grid_size,)
-    cfg = dataclasses.replace(
-        base, sampler=sampler, num_samples=max(ns), include_fallbacks=False,
-        return_candidates=True,
-    )
-
-    def one(scene: Scene, k: jax.Array) -> jnp.ndarray:
-        return best_of_n_curve(plan(params, scene, k, cfg).candidate_costs, ns)
-
-    curves = map_chunks(jax.jit(jax.vmap(one)), scenes, key)
-    return {"n": list(ns), "cost": np.mean(curves, 0).astype(float).tolist()}
+    """Mean metrics of `plan()`'s chosen trajectory over the scenes (one seed, `key`)."""
+    per = planner_per_scene(params, scenes, config, [key])
+    return _summarise({m: v[0] for m, v in per.items()})
 
 
 # ----------------------------------------------------------------------------- scene choice
@@ -290,7 +229,17 @@ def planner_per_scene(
     rejected as not drivable by the bicycle).
     """
 
-    def one(scene: Scene, k: jax.Array) -> dict[str, jnp.ndarray]:
+    fn = _planner_metrics_fn(config)
+    return _over_seeds(lambda b, k: fn(params, b, k), scenes, keys,
+                       config.sampler in DETERMINISTIC)
+
+
+# The evaluation's compiled functions, one per static config: the weights are arguments, not
+# constants closed over, so the same config on weights of the same shapes (seeds, a second
+# flow of a sweep, a re-evaluation in the same process) reuses the executable.
+@functools.lru_cache(maxsize=64)
+def _planner_metrics_fn(config: PlannerConfig):
+    def one(params: Any, scene: Scene, k: jax.Array) -> dict[str, jnp.ndarray]:
         p = plan(params, scene, k, config)
         m = _metrics_of(p.trajectory, scene, config)
         m["is_fallback"] = p.is_fallback
@@ -299,13 +248,30 @@ def planner_per_scene(
             m["num_infeasible"] = jnp.asarray(infeasible, jnp.float32)
         return m
 
-    return _over_seeds(jax.jit(jax.vmap(one)), scenes, keys,
-                       config.sampler in DETERMINISTIC)
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+
+
+@functools.lru_cache(maxsize=16)
+def _human_metrics_fn(config: PlannerConfig):
+    return jax.jit(jax.vmap(lambda s: _metrics_of(s.expert, s, config)))
+
+
+@functools.lru_cache(maxsize=64)
+def _best_of_n_fn(config: PlannerConfig, ns: tuple[int, ...]):
+    def one(params: Any, scene: Scene, k: jax.Array) -> dict[str, jnp.ndarray]:
+        p = plan(params, scene, k, config)
+        res = {"cost": best_of_n_curve(p.candidate_costs, ns)}
+        infeasible = getattr(p, "num_infeasible", None)
+        if infeasible is not None:
+            res["num_infeasible"] = jnp.asarray(infeasible, jnp.float32)[None]
+        return res
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
 
 def human_per_scene(scenes: Scene, config: PlannerConfig = PlannerConfig()) -> dict:
     """The logged expert's per-scene metrics, {metric: (1, N scenes)}."""
-    fn = jax.jit(jax.vmap(lambda s: _metrics_of(s.expert, s, config)))
+    fn = _human_metrics_fn(config)
     return jax.tree_util.tree_map(lambda a: a[None],
                                   map_chunks(lambda b, _k: fn(b), scenes, jax.random.key(0)))
 
@@ -420,16 +386,8 @@ def best_of_n_per_scene(
             out["num_infeasible"] = np.stack(infeasible, -1).tolist()
         return out
     cfg = sampler_config(sampler, max(ns), base, return_candidates=True)
-
-    def one(scene: Scene, k: jax.Array) -> dict[str, jnp.ndarray]:
-        p = plan(params, scene, k, cfg)
-        res = {"cost": best_of_n_curve(p.candidate_costs, ns)}
-        infeasible = getattr(p, "num_infeasible", None)
-        if infeasible is not None:
-            res["num_infeasible"] = jnp.asarray(infeasible, jnp.float32)[None]
-        return res
-
-    per = _over_seeds(jax.jit(jax.vmap(one)), scenes, keys, False)
+    fn = _best_of_n_fn(cfg, tuple(ns))
+    per = _over_seeds(lambda b, k: fn(params, b, k), scenes, keys, False)
     out["n"] = list(ns)
     out |= {k: np.asarray(v, np.float64).tolist() for k, v in per.items()}
     return out
